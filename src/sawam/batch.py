@@ -1,0 +1,27 @@
+"""Named keys of observations and training batches, and their shape contracts.
+
+Observation (``SAWAMPolicy.predict_chunk``):
+    RGB          {camera: B,3,H,W uint8}  (B,H,W,3 is accepted and transposed)
+    DEPTH        {camera: B,H,W float metres}; 0 / NaN / inf are holes (only with depth)
+    PROPRIO      B,P float, dataset units
+    INSTRUCTION  list of B strings (or one string for the whole batch)
+
+Training batch adds:
+    FUTURE_RGB, FUTURE_DEPTH, FUTURE_PROPRIO   the observation at t + H, same contracts
+    ACTIONS      B,H,D float, dataset units: a_t .. a_{t+H-1}
+    ACTION_IS_PAD  B,H bool: True on steps padded past the episode end (no loss)
+    VALUE        B float in [-1,1]: rescaled Monte-Carlo return at t + H
+"""
+RGB = "rgb"
+DEPTH = "depth"
+PROPRIO = "proprio"
+INSTRUCTION = "instruction"
+FUTURE_RGB = "future_rgb"
+FUTURE_DEPTH = "future_depth"
+FUTURE_PROPRIO = "future_proprio"
+ACTIONS = "actions"
+ACTION_IS_PAD = "action_is_pad"
+VALUE = "value"
+
+OBSERVATION_KEYS = (RGB, DEPTH, PROPRIO, INSTRUCTION)
+TRAINING_KEYS = OBSERVATION_KEYS + (FUTURE_RGB, FUTURE_DEPTH, FUTURE_PROPRIO, ACTIONS, ACTION_IS_PAD, VALUE)

@@ -1,0 +1,153 @@
+"""The ``sawam`` command line.
+
+    sawam presets                         list the named presets
+    sawam config PRESET [--set k=v ...]   print a resolved, validated config as JSON
+    sawam predict [--preset tiny | --policy DIR] [--seed N] [--future] [--save DIR]
+                                          build (or load) a policy and predict one chunk on a
+                                          synthetic RGB-D observation; prints actions and timings
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Sequence
+
+import numpy as np
+
+
+def _parse_overrides(pairs: Sequence[str]) -> dict:
+    out = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"--set expects key=value, got {pair!r}")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
+
+
+def _config(args):
+    from .config import preset
+
+    cfg = preset(args.preset)
+    return cfg.replace(**_parse_overrides(args.set)) if args.set else cfg
+
+
+def synthetic_observation(cfg, seed: int = 0, batch: int = 1) -> dict:
+    """A table-top scene per camera: a textured floor plane and a box, with matching metric depth
+    (and a few sensor holes). Shapes follow :mod:`sawam.batch`."""
+    rng = np.random.default_rng(seed)
+    h, w = cfg.policy.image_size
+    yy, xx = np.mgrid[0:h, 0:w] / max(h, w)
+    rgb, depth = {}, {}
+    for i, cam in enumerate(cfg.policy.cameras):
+        base = 0.4 + 0.3 * i
+        d = np.broadcast_to(base + 0.8 * yy, (batch, h, w)).copy()
+        img = np.stack([120 + 60 * xx, 110 + 40 * yy, 90 + 30 * xx * yy], 0)
+        img = np.broadcast_to(img, (batch, 3, h, w)).copy()
+        for b in range(batch):
+            y0, x0 = rng.integers(h // 4, h // 2), rng.integers(w // 4, w // 2)
+            d[b, y0:y0 + h // 5, x0:x0 + w // 5] -= 0.1
+            img[b, :, y0:y0 + h // 5, x0:x0 + w // 5] = np.array([200, 40, 40])[:, None, None]
+        d[:, rng.integers(0, h, 5), rng.integers(0, w, 5)] = 0.0  # holes
+        rgb[cam] = np.clip(img + rng.normal(0, 4, img.shape), 0, 255).astype(np.uint8)
+        depth[cam] = d.astype(np.float32)
+    obs = {"rgb": rgb, "proprio": rng.uniform(-1, 1, (batch, cfg.policy.proprio_dim)).astype(np.float32),
+           "instruction": "lift the red cube"}
+    if cfg.policy.with_depth:
+        obs["depth"] = depth
+    return obs
+
+
+def cmd_presets(args) -> int:
+    from .config import PRESETS, preset
+
+    for name in PRESETS:
+        cfg = preset(name)
+        p = cfg.policy
+        print(f"{name:12s} cameras={','.join(p.cameras)} depth={p.with_depth}({p.depth_mode}) "
+              f"image={p.image_size[0]}x{p.image_size[1]} chunk={p.action_horizon}/{p.n_exec} "
+              f"action_dim={p.action_dim} slots={len(cfg.layout())} dit_layers={cfg.dit.num_layers} "
+              f"hidden={cfg.dit.hidden_size} text={cfg.text.kind}")
+    return 0
+
+
+def cmd_config(args) -> int:
+    print(json.dumps(_config(args).to_dict(), indent=2))
+    return 0
+
+
+def cmd_predict(args) -> int:
+    import torch
+
+    from .depth import DepthCodec
+    from .policy import SAWAMPolicy
+
+    t0 = time.perf_counter()
+    if args.policy:
+        policy = SAWAMPolicy.from_pretrained(args.policy)
+        cfg = policy.cfg
+    else:
+        cfg = _config(args)
+        codec = None
+        if cfg.policy.with_depth:
+            sample = synthetic_observation(cfg, seed=1000, batch=4)["depth"]
+            codec = DepthCodec.fit(sample, mode=cfg.policy.depth_mode, fill=cfg.policy.depth_fill)
+        policy = SAWAMPolicy.build(cfg, codec=codec)
+    built = time.perf_counter() - t0
+    obs = synthetic_observation(cfg, seed=args.seed)
+    t1 = time.perf_counter()
+    out = policy.predict_chunk(obs, return_future=args.future, seed=args.seed)
+    first = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    policy.predict_chunk(obs, return_future=args.future, seed=args.seed)
+    again = time.perf_counter() - t2
+    actions = out["actions"][0]
+    print(f"policy: preset={cfg.name} slots={len(policy.layout)} ({', '.join(policy.layout.names)})")
+    print(f"built/loaded in {built:.2f}s; predict_chunk {first:.3f}s (first), {again:.3f}s (warm)")
+    torch.set_printoptions(precision=4, sci_mode=False)
+    print(f"actions [H={actions.shape[0]}, D={actions.shape[1]}]:\n{actions}")
+    if "value" in out:
+        print(f"value: {out['value'][0].item():+.4f}")
+    if args.future:
+        for cam, d in out.get("future_depth", {}).items():
+            print(f"future depth {cam}: {d.min().item():.3f}..{d.max().item():.3f} m")
+    if args.save:
+        print(f"saved to {policy.save_pretrained(args.save)}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sawam", description="Spatially Aware World Action Models")
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("presets", help="list the named presets").set_defaults(fn=cmd_presets)
+    p = sub.add_parser("config", help="print a resolved config")
+    p.add_argument("preset")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dotted override (JSON value)")
+    p.set_defaults(fn=cmd_config)
+    p = sub.add_parser("predict", help="predict one chunk on a synthetic RGB-D observation")
+    p.add_argument("--preset", default="tiny")
+    p.add_argument("--policy", help="a saved policy folder instead of a fresh preset")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--future", action="store_true", help="also decode the predicted future RGB-D")
+    p.add_argument("--save", help="save the policy folder here")
+    p.set_defaults(fn=cmd_predict)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except (KeyError, ValueError, FileNotFoundError, TypeError) as e:
+        print(f"sawam {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,409 @@
+"""Typed, validated configuration and the named presets.
+
+``preset(name)`` returns a :class:`SAWAMConfig`: ``tiny`` (CPU-sized, the embedded default),
+``libero`` and ``robocasa`` (the paper: 2B Cosmos-Predict2 DiT, Wan2.1 VAE, 224x224, H=32 with
+16 executed, T5 1024-d text) and ``ur5-keystep`` (one fixed RGB-D camera, 8-D end-effector
+waypoints, chunk 3 with 2 executed). Configs round-trip through JSON (``to_dict``/``from_dict``)
+and a run writes its resolved config next to its outputs. This module imports nothing heavy.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Literal, Mapping
+
+from .depth import FILLS, MODES
+from .layout import LatentLayout
+
+WAN21_LATENTS_MEAN = (-0.7571, -0.7089, -0.9113, 0.1075, -0.1745, 0.9653, -0.1517, 1.5508,
+                      0.4134, -0.0715, 0.5517, -0.3632, -0.1922, -0.9497, 0.2503, -0.2921)
+WAN21_LATENTS_STD = (2.8184, 1.4541, 2.3275, 2.6558, 1.2196, 1.7708, 2.6052, 2.0743,
+                     3.2687, 2.1526, 2.8652, 1.5579, 1.6382, 1.1253, 2.8251, 1.9160)
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ValueError(msg)
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    """``diffusers.AutoencoderKLWan`` architecture (defaults: the released Wan2.1 VAE, 126.9M params)."""
+
+    base_dim: int = 96
+    z_dim: int = 16
+    dim_mult: tuple[int, ...] = (1, 2, 4, 4)
+    num_res_blocks: int = 2
+    temperal_downsample: tuple[bool, ...] = (False, True, True)
+    attn_scales: tuple[float, ...] = ()
+    latents_mean: tuple[float, ...] = WAN21_LATENTS_MEAN
+    latents_std: tuple[float, ...] = WAN21_LATENTS_STD
+
+    def validate(self) -> None:
+        _check(self.base_dim > 0 and self.z_dim > 0, "vae: base_dim and z_dim must be positive")
+        _check(len(self.temperal_downsample) == len(self.dim_mult) - 1,
+               "vae: temperal_downsample needs len(dim_mult) - 1 entries")
+        _check(len(self.latents_mean) == self.z_dim == len(self.latents_std), "vae: latents_mean/std need z_dim values")
+        _check(all(s > 0 for s in self.latents_std), "vae: latents_std must be positive")
+
+    @property
+    def spatial_factor(self) -> int:
+        return 2 ** (len(self.dim_mult) - 1)
+
+    def to_diffusers_kwargs(self) -> dict:
+        return {"base_dim": self.base_dim, "z_dim": self.z_dim, "dim_mult": list(self.dim_mult),
+                "num_res_blocks": self.num_res_blocks, "attn_scales": list(self.attn_scales),
+                "temperal_downsample": list(self.temperal_downsample), "dropout": 0.0,
+                "latents_mean": list(self.latents_mean), "latents_std": list(self.latents_std)}
+
+
+@dataclass(frozen=True)
+class TokenizerConfig:
+    """The frozen tokenizer: its architecture, where its weights come from, how slots are encoded.
+
+    ``mode``: ``independent`` (each image a 1-frame clip) or ``sequence`` (Cosmos-Policy: a blank
+    frame then every slot repeated 4x in one causal pass). ``weights``: a diffusers folder or an
+    original Wan2.1 ``.pth``; ``None`` builds the architecture with seeded random weights (tests,
+    or before ``sawam train-tokenizer``).
+    """
+
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    mode: Literal["independent", "sequence"] = "independent"
+    weights: str | None = None
+    blank_value: float = -1.0  # Cosmos-Policy: the blank frame and vector placeholders are black images
+    sigma_data: float = 1.0
+    seed: int = 0
+
+    def validate(self) -> None:
+        self.vae.validate()
+        _check(self.mode in ("independent", "sequence"), f"tokenizer.mode must be independent|sequence, got {self.mode!r}")
+        _check(-1.0 <= self.blank_value <= 1.0, "tokenizer.blank_value must lie in [-1,1]")
+
+
+def _pos_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v > 0
+
+
+@dataclass(frozen=True)
+class DiTConfig:
+    """Our subset of ``CosmosTransformer3DModel`` (RoPE only, no padding-mask channel, optional text projection).
+
+    ``in_channels`` counts the latent channels plus the condition-mask channel (16 + 1).
+    ``text_in_dim``: when set and != ``text_embed_dim``, a Linear+GELU maps text of that width to text_embed_dim.
+    """
+
+    num_layers: int
+    num_heads: int
+    head_dim: int
+    mlp_ratio: float = 4.0
+    in_channels: int = 17
+    out_channels: int = 16
+    text_embed_dim: int = 1024
+    text_in_dim: int | None = None
+    adaln_lora_dim: int = 256
+    patch_size: tuple[int, int, int] = (1, 2, 2)
+    rope_scale: tuple[float, float, float] = (1.0, 3.0, 3.0)
+    max_size: tuple[int, int, int] = (128, 240, 240)
+    # a learnable absolute (t, h, w) position embedding added in every block (diffusers' "learnable"
+    # extra_pos_embed_type). The released Cosmos-Predict2 weights use RoPE only (False); a model trained
+    # from scratch learns slot identity and in-frame position much faster with it.
+    learnable_pos_embed: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("patch_size", "rope_scale", "max_size"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+
+    @classmethod
+    def cosmos_predict2_2b(cls) -> "DiTConfig":
+        """Cosmos-Predict2-2B-Video2World: 28 layers, 16 heads x 128, T5-11B text (1024), AdaLN-LoRA 256."""
+        return cls(num_layers=28, num_heads=16, head_dim=128)
+
+    @property
+    def hidden_size(self) -> int:
+        return self.num_heads * self.head_dim
+
+    @property
+    def text_dim(self) -> int:
+        """Width of the text embeddings the model takes as input."""
+        return self.text_in_dim if self.text_in_dim is not None else self.text_embed_dim
+
+    def validate(self) -> "DiTConfig":
+        err = [f"{n} must be a positive int, got {getattr(self, n)!r}" for n in
+               ("num_layers", "num_heads", "head_dim", "in_channels", "out_channels", "text_embed_dim",
+                "adaln_lora_dim") if not _pos_int(getattr(self, n))]
+        if self.text_in_dim is not None and not _pos_int(self.text_in_dim):
+            err.append(f"text_in_dim must be None or a positive int, got {self.text_in_dim!r}")
+        if _pos_int(self.head_dim) and (self.head_dim % 2 or self.head_dim < 12):
+            err.append(f"head_dim must be even and >= 12 (the 3-D RoPE splits it into t/h/w parts), "
+                       f"got {self.head_dim}")
+        if _pos_int(self.in_channels) and self.in_channels < 2:
+            err.append(f"in_channels counts latent channels + 1 condition-mask channel, must be >= 2, "
+                       f"got {self.in_channels}")
+        if not (isinstance(self.mlp_ratio, (int, float)) and self.mlp_ratio > 0):
+            err.append(f"mlp_ratio must be > 0, got {self.mlp_ratio!r}")
+        if len(self.patch_size) != 3 or not all(map(_pos_int, self.patch_size)):
+            err.append(f"patch_size must be 3 positive ints (t, h, w), got {self.patch_size!r}")
+        elif self.patch_size[0] != 1:
+            err.append(f"patch_size[0] must be 1 (per-frame timesteps need one token row per latent frame), "
+                       f"got {self.patch_size!r}")
+        if len(self.max_size) != 3 or not all(map(_pos_int, self.max_size)):
+            err.append(f"max_size must be 3 positive ints (t, h, w), got {self.max_size!r}")
+        elif len(self.patch_size) == 3 and any(m % p for m, p in zip(self.max_size, self.patch_size)):
+            err.append(f"max_size {self.max_size} must be divisible by patch_size {self.patch_size}")
+        if len(self.rope_scale) != 3 or not all(isinstance(s, (int, float)) and s > 0 for s in self.rope_scale):
+            err.append(f"rope_scale must be 3 positive numbers (t, h, w), got {self.rope_scale!r}")
+        if _pos_int(self.in_channels) and _pos_int(self.out_channels) and self.in_channels != self.out_channels + 1:
+            err.append(f"in_channels must be out_channels + 1 (the condition mask), got {self.in_channels}")
+        if err:
+            raise ValueError("invalid DiTConfig: " + "; ".join(err))
+        return self
+
+    def to_diffusers_kwargs(self) -> dict[str, Any]:
+        kw: dict[str, Any] = dict(
+            in_channels=self.in_channels, out_channels=self.out_channels, num_attention_heads=self.num_heads,
+            attention_head_dim=self.head_dim, num_layers=self.num_layers, mlp_ratio=float(self.mlp_ratio),
+            text_embed_dim=self.text_embed_dim, adaln_lora_dim=self.adaln_lora_dim, max_size=self.max_size,
+            patch_size=self.patch_size, rope_scale=tuple(float(s) for s in self.rope_scale),
+            concat_padding_mask=False, extra_pos_embed_type="learnable" if self.learnable_pos_embed else None)
+        if self.text_in_dim is not None and self.text_in_dim != self.text_embed_dim:
+            kw.update(use_crossattn_projection=True, crossattn_proj_in_channels=self.text_in_dim,
+                      encoder_hidden_states_channels=self.text_embed_dim)
+        return kw
+
+    @classmethod
+    def from_diffusers_kwargs(cls, kwargs: Mapping[str, Any]) -> "DiTConfig":
+        """Inverse of :meth:`to_diffusers_kwargs`; absent keys take diffusers' defaults; ``concat_padding_mask``
+        is ignored (we always drop the padding channel); unsupported options raise."""
+        import inspect
+
+        from diffusers import CosmosTransformer3DModel
+
+        params = inspect.signature(CosmosTransformer3DModel.__init__).parameters
+        kw = {k: p.default for k, p in params.items() if p.default is not inspect.Parameter.empty}
+        given = {k: v for k, v in kwargs.items() if not k.startswith("_")}
+        unknown = sorted(set(given) - set(kw))
+        if unknown:
+            raise ValueError(f"unknown CosmosTransformer3DModel kwargs: {unknown[:10]}")
+        kw.update(given)
+        if kw["extra_pos_embed_type"] not in (None, "learnable"):
+            raise ValueError(f"extra_pos_embed_type={kw['extra_pos_embed_type']!r} is not supported (None or 'learnable')")
+        if kw["controlnet_block_every_n"] is not None or kw["img_context_dim_in"]:
+            raise ValueError("controlnet / image-context variants of CosmosTransformer3DModel are not supported")
+        text_in = None
+        if kw["use_crossattn_projection"]:
+            text_in = kw["crossattn_proj_in_channels"]
+            if kw["encoder_hidden_states_channels"] != kw["text_embed_dim"] or text_in == kw["text_embed_dim"]:
+                raise ValueError("use_crossattn_projection needs encoder_hidden_states_channels == text_embed_dim "
+                                 "and crossattn_proj_in_channels != text_embed_dim")
+        return cls(num_layers=kw["num_layers"], num_heads=kw["num_attention_heads"],
+                   head_dim=kw["attention_head_dim"], mlp_ratio=kw["mlp_ratio"], in_channels=kw["in_channels"],
+                   out_channels=kw["out_channels"], text_embed_dim=kw["text_embed_dim"], text_in_dim=text_in,
+                   adaln_lora_dim=kw["adaln_lora_dim"], patch_size=kw["patch_size"], rope_scale=kw["rope_scale"],
+                   max_size=kw["max_size"], learnable_pos_embed=kw["extra_pos_embed_type"] == "learnable")
+
+
+
+@dataclass(frozen=True)
+class TextConfig:
+    """Instruction encoder: ``minilm`` (bundled 384-d, offline) or ``t5`` (a local T5 folder)."""
+
+    kind: Literal["minilm", "t5"] = "minilm"
+    path: str | None = None
+    max_tokens: int = 32
+    dim: int = 384
+
+    def validate(self) -> None:
+        _check(self.kind in ("minilm", "t5"), f"text.kind must be minilm|t5, got {self.kind!r}")
+        _check(self.max_tokens > 0 and self.dim > 0, "text.max_tokens and text.dim must be positive")
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    """Preconditioning, training noise and the sampler (DESIGN section 5)."""
+
+    precond: Literal["rf", "edm"] = "rf"
+    sigma_data: float = 1.0
+    # hybrid training noise: p_lognormal of ln(sigma) ~ N(lognormal_mean, lognormal_std), else U(uniform_low, uniform_high)
+    p_lognormal: float = 0.7
+    lognormal_mean: float = math.log(4.0)
+    lognormal_std: float = 1.2
+    uniform_low: float = 1.0
+    uniform_high: float = 85.0
+    scale_by_frames: bool = True  # multiply sigma by sqrt(number of latent frames), as Cosmos-Policy trains
+    # noise level reported to the DiT for clean conditioning frames (Cosmos-Predict2: 1e-4; Cosmos-Policy
+    # overrides it to 0, which EDM's c_noise = ln(sigma)/4 cannot take; the two differ by 1e-4 in c_noise for RF)
+    sigma_cond: float = 1e-4
+    # sampler: 2nd-order multistep on a Karras schedule; num_steps denoiser calls, the last an x0 read
+    num_steps: int = 5
+    sigma_min: float = 4.0
+    sigma_max: float = 80.0
+    rho: float = 7.0
+
+    def validate(self) -> None:
+        _check(self.precond in ("rf", "edm"), f"diffusion.precond must be rf|edm, got {self.precond!r}")
+        _check(0.0 <= self.p_lognormal <= 1.0, "diffusion.p_lognormal must lie in [0,1]")
+        _check(0 < self.uniform_low < self.uniform_high, "diffusion: need 0 < uniform_low < uniform_high")
+        _check(self.lognormal_std > 0 and self.sigma_data > 0 and self.sigma_cond >= 0, "diffusion: bad sigma params")
+        _check(self.num_steps >= 1, "diffusion.num_steps must be >= 1")
+        _check(0 < self.sigma_min <= self.sigma_max, "diffusion: need 0 < sigma_min <= sigma_max")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """The task side: cameras, image size, depth codec, action chunk, dims."""
+
+    cameras: tuple[str, ...] = ("wrist", "agentview")
+    with_depth: bool = True
+    depth_mode: Literal["linear", "inverse", "log"] = "log"
+    depth_fill: Literal["far", "near"] = "far"
+    image_size: tuple[int, int] = (64, 64)
+    action_horizon: int = 16
+    n_exec: int = 8
+    action_dim: int = 7
+    proprio_dim: int = 9
+    with_value: bool = True
+    action_space: str = "delta_eef"  # documentation for users/servers: delta_eef | abs_eef_waypoint | joint
+
+    def validate(self, spatial_factor: int = 8, patch: int = 2) -> None:
+        _check(len(self.cameras) > 0 and len(set(self.cameras)) == len(self.cameras), "policy.cameras must be unique")
+        _check(self.depth_mode in MODES, f"policy.depth_mode must be one of {MODES}")
+        _check(self.depth_fill in FILLS, f"policy.depth_fill must be one of {FILLS}")
+        m = spatial_factor * patch
+        _check(all(s > 0 and s % m == 0 for s in self.image_size),
+               f"policy.image_size {self.image_size} must be a multiple of {m} (VAE x{spatial_factor}, patch {patch})")
+        _check(1 <= self.n_exec <= self.action_horizon, "policy: need 1 <= n_exec <= action_horizon")
+
+    def layout(self) -> LatentLayout:
+        return LatentLayout(cameras=self.cameras, with_depth=self.with_depth, action_horizon=self.action_horizon,
+                            action_dim=self.action_dim, proprio_dim=self.proprio_dim, with_value=self.with_value)
+
+
+@dataclass(frozen=True)
+class SAWAMConfig:
+    name: str = "tiny"
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
+    dit: DiTConfig = field(default_factory=DiTConfig.cosmos_predict2_2b)
+    text: TextConfig = field(default_factory=TextConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    # initial DiT weights: a diffusers folder or an original Cosmos-Predict2 .pt (None: random init)
+    dit_weights: str | None = None
+    seed: int = 0
+
+    def validate(self) -> "SAWAMConfig":
+        for part in (self.tokenizer, self.dit, self.text, self.diffusion):
+            part.validate()
+        self.policy.validate(self.tokenizer.vae.spatial_factor, self.dit.patch_size[1])
+        _check(self.dit.out_channels == self.tokenizer.vae.z_dim, "dit.out_channels must equal the VAE z_dim")
+        _check(self.dit.text_dim == self.text.dim,
+               f"text.dim {self.text.dim} must equal dit.text_in_dim (or text_embed_dim)")
+        layout, (h, w) = self.layout(), self.latent_hw
+        frame = self.tokenizer.vae.z_dim * h * w
+        _check(layout.vector_size("action") <= frame,
+               f"an action chunk of {layout.vector_size('action')} values does not fit a {frame}-value latent frame")
+        _check(len(layout) <= self.dit.max_size[0], f"{len(layout)} slots exceed dit.max_size[0]")
+        return self
+
+    def layout(self) -> LatentLayout:
+        return self.policy.layout()
+
+    @property
+    def latent_hw(self) -> tuple[int, int]:
+        f = self.tokenizer.vae.spatial_factor
+        return self.policy.image_size[0] // f, self.policy.image_size[1] // f
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "SAWAMConfig":
+        return _build(cls, data, "config").validate()
+
+    def replace(self, **overrides: Any) -> "SAWAMConfig":
+        """Dotted overrides, e.g. ``replace(**{"policy.with_depth": False, "diffusion.num_steps": 10})``."""
+        d = self.to_dict()
+        for key, value in overrides.items():
+            node, *path = key.split(".")
+            target = d
+            for part in [node, *path][:-1]:
+                if not isinstance(target.get(part), dict):
+                    raise KeyError(f"unknown config section {part!r} in {key!r}")
+                target = target[part]
+            if [node, *path][-1] not in target:
+                raise KeyError(f"unknown config field {key!r}")
+            target[[node, *path][-1]] = value
+        return SAWAMConfig.from_dict(d)
+
+
+def _build(cls, data: Mapping[str, Any], where: str):
+    """Typed construction of a (nested) frozen dataclass from JSON-like data; unknown keys are errors."""
+    if not isinstance(data, Mapping):
+        raise TypeError(f"{where}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = set(data) - names
+    if unknown:
+        raise KeyError(f"{where}: unknown fields {sorted(unknown)}; valid: {sorted(names)}")
+    kwargs = {k: _coerce(hints[k], v, f"{where}.{k}") for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def _coerce(tp, value, where: str):
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, where)
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        return tuple(value)
+    if origin in (typing.Union, types.UnionType) and value is not None:
+        inner = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _coerce(inner[0], value, where)
+    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+# ----------------------------------------------------------------------------- presets
+def _tiny() -> SAWAMConfig:
+    return SAWAMConfig(
+        name="tiny",
+        policy=PolicyConfig(cameras=("wrist", "agentview"), image_size=(64, 64), action_horizon=16, n_exec=8),
+        tokenizer=TokenizerConfig(vae=VAEConfig(base_dim=8)),
+        dit=DiTConfig(num_layers=4, num_heads=4, head_dim=32, text_embed_dim=128, text_in_dim=384, adaln_lora_dim=32,
+                      learnable_pos_embed=True),
+        text=TextConfig(kind="minilm", max_tokens=32, dim=384),
+    )
+
+
+def _paper(name: str, cameras: tuple[str, ...]) -> SAWAMConfig:
+    return SAWAMConfig(
+        name=name,
+        policy=PolicyConfig(cameras=cameras, image_size=(224, 224), action_horizon=32, n_exec=16),
+        tokenizer=TokenizerConfig(vae=VAEConfig(), mode="sequence"),
+        dit=DiTConfig.cosmos_predict2_2b(),
+        text=TextConfig(kind="t5", max_tokens=512, dim=1024),
+    )
+
+
+def _ur5_keystep() -> SAWAMConfig:
+    base = _paper("ur5-keystep", ("front",))
+    return dataclasses.replace(base, policy=PolicyConfig(
+        cameras=("front",), image_size=(224, 224), action_horizon=3, n_exec=2, action_dim=8, proprio_dim=8,
+        action_space="abs_eef_waypoint"))
+
+
+PRESETS = {
+    "tiny": _tiny,
+    "libero": lambda: _paper("libero", ("wrist", "agentview")),
+    "robocasa": lambda: _paper("robocasa", ("wrist", "left", "right")),
+    "ur5-keystep": _ur5_keystep,
+}
+
+
+def preset(name: str) -> SAWAMConfig:
+    """A named, validated preset: one of ``PRESETS``."""
+    if name not in PRESETS:
+        raise KeyError(f"unknown preset {name!r}; presets: {sorted(PRESETS)}")
+    return PRESETS[name]().validate()

@@ -1,0 +1,1 @@
+"""Adapters over the heavy pretrained parts (Wan VAE, Cosmos DiT, text encoders); imported lazily."""

@@ -1,0 +1,289 @@
+"""Cosmos-Predict2 DiT backbone (diffusers ``CosmosTransformer3DModel``): config, builder, loaders, forward.
+
+Shape contract of :func:`dit_forward` (latent grid, i.e. after the 8x VAE):
+    x          B,C,T,h,w  float   C = in_channels - 1 (16 Wan latent channels); h, w divisible by the patch
+    timestep   B,T        float   per-frame network time input (clean conditioning frames get their own value)
+    cond_mask  B,1,T,h,w  float   1.0 on conditioning frames, 0.0 elsewhere
+    text       B,L,D      float   D = text_in_dim when a text projection is configured, else text_embed_dim
+    -> output  B,out_channels,T,h,w  raw network output F(x), before any preconditioning
+
+Padding mask: the published weights were trained with ``concat_padding_mask=True`` (an extra all-zero input
+channel here), and diffusers resizes that mask with torchvision, which we do not use. Every model built or
+loaded here has ``concat_padding_mask=False``; the loaders drop the padding channel's ``pt*ph*pw`` input
+columns of ``patch_embed.proj.weight`` (the last ones), which leaves the output unchanged because the mask is
+zero. The 2B model is therefore 1,956,413,440 - 4*2048 = 1,956,405,248 parameters as built here.
+
+fps: diffusers rescales the temporal RoPE whenever ``fps`` is given; the released weights use none, so
+:func:`dit_forward` always passes ``fps=None``.
+
+The checkpoint helpers at the top (reading torch/safetensors files, strict loading) are shared with tokenizer.py.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+from diffusers import CosmosTransformer3DModel
+from diffusers.loaders.single_file_utils import convert_cosmos_transformer_checkpoint_to_diffusers
+
+from sawam.config import DiTConfig
+from sawam.io import read_json, read_safetensors
+
+log = logging.getLogger(__name__)
+PathLike = str | os.PathLike
+_PATCH_KEY = "patch_embed.proj.weight"
+
+
+# ---------------------------------------------------------------- checkpoint helpers (shared with tokenizer.py)
+def _listing(names: list[str], limit: int = 10) -> str:
+    more = f", ... (+{len(names) - limit} more)" if len(names) > limit else ""
+    return ", ".join(names[:limit]) + more
+
+
+def read_torch_checkpoint(path: PathLike) -> dict[str, torch.Tensor]:
+    """``torch.load(weights_only=True)`` on CPU; flattens ``{"model": sd}`` / ``{"state_dict": sd}`` wrappers."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint file")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated zip, pickle with non-tensor objects, not a torch file, ...
+        raise ValueError(f"{path}: not a readable torch checkpoint (truncated or corrupt?): {e}") from e
+    for _ in range(3):
+        wrapper = next((k for k in ("model", "state_dict") if isinstance(obj, Mapping)
+                        and isinstance(obj.get(k), Mapping)), None)
+        if wrapper is None:
+            break
+        obj = obj[wrapper]
+    if not isinstance(obj, Mapping):
+        raise ValueError(f"{path}: expected a state dict (str -> Tensor), got {type(obj).__name__}")
+    bad = [str(k) for k, v in obj.items() if not (isinstance(k, str) and isinstance(v, torch.Tensor))]
+    if bad:
+        raise ValueError(f"{path}: state dict has {len(bad)} non-tensor entries: {_listing(bad)}")
+    return dict(obj)
+
+
+def load_strict(model: torch.nn.Module, state_dict: Mapping[str, torch.Tensor], source: Any) -> torch.nn.Module:
+    """Load ``state_dict`` strictly (``assign=True``, so ``model`` may live on the meta device).
+
+    Missing keys, unexpected keys and shape mismatches raise one ValueError naming ``source`` and listing up to 10
+    of each; nothing of ``model`` may be left on the meta device afterwards.
+    """
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state_dict))
+    unexpected = sorted(set(state_dict) - set(expected))
+    shapes = [f"{k} {tuple(v.shape)} vs {tuple(expected[k].shape)}" for k, v in sorted(state_dict.items())
+              if k in expected and tuple(v.shape) != tuple(expected[k].shape)]
+    problems = [f"{len(names)} {what}: {_listing(names)}" for what, names in
+                (("missing key(s)", missing), ("unexpected key(s)", unexpected),
+                 ("shape mismatch(es) (checkpoint vs model)", shapes)) if names]
+    if problems:
+        raise ValueError(f"{source}: does not match {type(model).__name__}: " + "; ".join(problems))
+    model.load_state_dict(dict(state_dict), strict=True, assign=True)
+    left = [n for n, t in [*model.named_parameters(), *model.named_buffers()] if t.is_meta]
+    if left:
+        raise ValueError(f"{source}: tensors left uninitialised after loading: {_listing(left)}")
+    return model
+
+
+def cast_floats(state_dict: Mapping[str, torch.Tensor], dtype: torch.dtype) -> dict[str, torch.Tensor]:
+    """Floating tensors -> ``dtype`` (checkpoints may be stored in bf16/fp16); all made contiguous."""
+    return {k: (v.to(dtype) if v.is_floating_point() else v).contiguous() for k, v in state_dict.items()}
+
+
+def read_config_kwargs(config: Mapping[str, Any] | PathLike) -> dict[str, Any]:
+    """Constructor kwargs from a dict, a json file or a folder with ``config.json``.
+
+    Accepts plain kwargs, a diffusers ``config.json`` (``_*`` keys are dropped) or a fixture-style json with
+    ``{"diffusers": {"kwargs": {...}}}``.
+    """
+    if isinstance(config, Mapping):
+        data: Any = dict(config)
+    else:
+        path = Path(config)
+        data = read_json(path / "config.json" if path.is_dir() else path)
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a json object of constructor kwargs")
+    if isinstance(data.get("diffusers"), Mapping) and isinstance(data["diffusers"].get("kwargs"), Mapping):
+        data = dict(data["diffusers"]["kwargs"])
+    return {k: v for k, v in data.items() if not k.startswith("_")}
+
+
+def resolve_diffusers_folder(path: PathLike, subfolder: str, class_name: str) -> Path:
+    """The folder holding ``class_name``'s config.json: ``path`` itself or a pipeline's ``path/subfolder``."""
+    path = Path(path)
+    for folder in (path, path / subfolder):
+        cfg = folder / "config.json"
+        if cfg.is_file() and read_json(cfg).get("_class_name", class_name) == class_name:
+            return folder
+    raise FileNotFoundError(f"{path}: no diffusers {class_name} folder here (need config.json of that class in "
+                            f"the folder itself or in {subfolder}/)")
+
+
+def as_dit_config(config: DiTConfig | Mapping[str, Any] | PathLike) -> DiTConfig:
+    """A DiTConfig from itself, a dict of diffusers kwargs, or a json path / config folder holding them."""
+    if isinstance(config, DiTConfig):
+        return config.validate()
+    return DiTConfig.from_diffusers_kwargs(read_config_kwargs(config)).validate()
+
+
+# ---------------------------------------------------------------------------------------------- building
+def build_dit(cfg: DiTConfig | Mapping[str, Any] | PathLike, device: str | torch.device = "cpu", *,
+              dtype: torch.dtype | None = None, concat_padding_mask: bool = False) -> CosmosTransformer3DModel:
+    """A randomly initialised model (train mode); ``device="meta"`` allocates nothing.
+
+    ``concat_padding_mask=True`` reproduces the published layout (for parameter counts or for writing test
+    folders); such a model's forward needs torchvision.
+    """
+    kwargs = as_dit_config(cfg).to_diffusers_kwargs()
+    kwargs["concat_padding_mask"] = bool(concat_padding_mask)
+    with torch.device(device):
+        model = CosmosTransformer3DModel(**kwargs)
+    return model.to(dtype) if dtype is not None else model
+
+
+def count_parameters(model: torch.nn.Module, trainable_only: bool = False) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only)
+
+
+def drop_padding_mask_columns(weight: torch.Tensor, in_channels: int,
+                              patch_size: tuple[int, int, int]) -> torch.Tensor:
+    """``hidden, (in_channels+1)*pt*ph*pw`` -> ``hidden, in_channels*pt*ph*pw`` (a contiguous copy).
+
+    The patch embedding flattens (C, pt, ph, pw) channel-major and the padding mask is the last channel, so its
+    ``pt*ph*pw`` columns are the last ones.
+    """
+    p = math.prod(patch_size)
+    if weight.ndim != 2 or weight.shape[1] != (in_channels + 1) * p:
+        raise ValueError(f"patch-embed weight of shape {tuple(weight.shape)} has no padding-mask columns: expected "
+                         f"(hidden, {(in_channels + 1) * p}) = (in_channels {in_channels} + 1) * {p}")
+    return weight[:, : in_channels * p].contiguous().clone()
+
+
+def _drop_padding_if_present(sd: dict[str, torch.Tensor], in_channels: int, patch_size, source: Any) -> None:
+    w = sd.get(_PATCH_KEY)
+    if w is None or w.ndim != 2:
+        return  # load_strict reports it
+    p = math.prod(patch_size)
+    if w.shape[1] == (in_channels + 1) * p:
+        sd[_PATCH_KEY] = drop_padding_mask_columns(w, in_channels, patch_size)
+    elif w.shape[1] != in_channels * p:
+        raise ValueError(f"{source}: {_PATCH_KEY} has {w.shape[1]} input columns; in_channels={in_channels} with "
+                         f"patch {tuple(patch_size)} needs {in_channels * p} (or {(in_channels + 1) * p} with the "
+                         "padding-mask channel)")
+
+
+# ---------------------------------------------------------------------------------------------- loaders
+def _read_diffusers_weights(folder: Path) -> dict[str, torch.Tensor]:
+    single = folder / "diffusion_pytorch_model.safetensors"
+    index = folder / "diffusion_pytorch_model.safetensors.index.json"
+    if single.is_file():
+        return read_safetensors(single)
+    if not index.is_file():
+        raise FileNotFoundError(f"{folder}: no diffusion_pytorch_model.safetensors[.index.json] (pickled .bin "
+                                "weights are not loaded)")
+    weight_map = read_json(index).get("weight_map")
+    if not isinstance(weight_map, dict):
+        raise ValueError(f"{index}: no 'weight_map' object")
+    sd: dict[str, torch.Tensor] = {}
+    for shard in sorted(set(weight_map.values())):
+        sd.update(read_safetensors(folder / shard))
+    absent = sorted(set(weight_map) - set(sd))
+    if absent:
+        raise ValueError(f"{index}: keys listed but not found in the shards: {_listing(absent)}")
+    return sd
+
+
+def load_dit_pretrained(path: PathLike, *, dtype: torch.dtype | None = None) -> CosmosTransformer3DModel:
+    """Load a local diffusers folder (or a pipeline folder with ``transformer/``); returns the model in eval mode.
+
+    Returns only the model: ``DiTConfig.from_diffusers_kwargs(model.config)`` recovers our config. The folder's
+    config.json and safetensors (single or sharded with an index json) are read here and loaded strictly into a
+    ``concat_padding_mask=False`` model; a folder saved with ``concat_padding_mask=True`` (the published one) has
+    its padding-mask columns dropped. ``dtype`` None means float32. (diffusers' own ``from_pretrained`` refuses
+    this class without ``accelerate`` installed, because of its ``_keep_in_fp32_modules``.)
+    """
+    folder = resolve_diffusers_folder(path, "transformer", "CosmosTransformer3DModel")
+    kwargs = {k: v for k, v in read_json(folder / "config.json").items() if not k.startswith("_")}
+    padded = kwargs.get("concat_padding_mask", True)  # diffusers' default is True
+    kwargs["concat_padding_mask"] = False
+    sd = _read_diffusers_weights(folder)
+    if padded:
+        _drop_padding_if_present(sd, kwargs.get("in_channels", 16), kwargs.get("patch_size", (1, 2, 2)), folder)
+    with torch.device("meta"):
+        model = CosmosTransformer3DModel.from_config(kwargs)
+    return load_strict(model, cast_floats(sd, dtype or torch.float32), folder).eval()
+
+
+def _select_net(sd: dict[str, torch.Tensor], source: Any) -> dict[str, torch.Tensor]:
+    """Keep the DiT's keys as ``net.*``: EMA (``net_ema.*``) when present, else ``net.*``, else unprefixed."""
+    ema = {"net." + k[len("net_ema."):]: v for k, v in sd.items() if k.startswith("net_ema.")}
+    net = {k: v for k, v in sd.items() if k.startswith("net.")}
+    chosen = ema or net or sd
+    if ema and net:
+        log.info("%s: has both net. and net_ema. weights; using the EMA ones", source)
+    if chosen is not sd and len(ema) + len(net) < len(sd):
+        log.info("%s: ignoring %d keys outside net./net_ema.", source, len(sd) - len(ema) - len(net))
+    return dict(chosen)
+
+
+def load_dit_original(ckpt_path: PathLike, config: DiTConfig | Mapping[str, Any] | PathLike, *,
+                      dtype: torch.dtype = torch.float32) -> CosmosTransformer3DModel:
+    """Load an original Cosmos-Predict2 single-file checkpoint into a ``concat_padding_mask=False`` model (eval).
+
+    The file is a flat dict (or ``{"model": ...}`` / ``{"state_dict": ...}``) with keys prefixed ``net.`` or
+    ``net_ema.``; if both are present the EMA weights are used (keys outside them are ignored). Keys are mapped
+    by diffusers' ``convert_cosmos_transformer_checkpoint_to_diffusers`` (which drops the accum_* counters, the
+    RoPE tables and ``_extra_state``); padding-mask columns are dropped when present (detected from the column
+    count), floats are cast to ``dtype`` (float32 by default, whatever the file stores) and loading is strict.
+    ``config``: a DiTConfig, a dict of diffusers kwargs, or a path to a json holding them.
+    """
+    cfg = as_dit_config(config)
+    sd = _select_net(read_torch_checkpoint(ckpt_path), ckpt_path)
+    sd = convert_cosmos_transformer_checkpoint_to_diffusers(sd)  # note: empties its input dict
+    _drop_padding_if_present(sd, cfg.in_channels, cfg.patch_size, ckpt_path)
+    model = build_dit(cfg, device="meta")
+    return load_strict(model, cast_floats(sd, dtype), ckpt_path).eval()
+
+
+# ---------------------------------------------------------------------------------------------- forward
+def dit_forward(model: CosmosTransformer3DModel, x: torch.Tensor, timestep_bt: torch.Tensor,
+                cond_mask: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+    """Raw DiT output ``B,out_channels,T,h,w`` for ``x B,C,T,h,w``, per-frame ``timestep_bt B,T`` (or ``B``),
+    ``cond_mask B,1,T,h,w`` and ``text B,L,D``; no padding mask, ``fps=None``. Inputs are cast to the model's
+    dtype/device (timesteps stay float32); gradients flow (no ``no_grad`` here)."""
+    c = model.config
+    if c.concat_padding_mask:
+        raise ValueError("model has concat_padding_mask=True (its forward needs torchvision); load it with "
+                         "load_dit_pretrained / load_dit_original, which drop the padding-mask columns")
+    if x.ndim != 5:
+        raise ValueError(f"x must be B,C,T,h,w, got shape {tuple(x.shape)}")
+    B, C, T, h, w = x.shape
+    if C + 1 != c.in_channels:
+        raise ValueError(f"x has {C} channels; the model takes in_channels={c.in_channels} = latent channels + 1 "
+                         f"condition-mask channel, so x needs {c.in_channels - 1}")
+    if tuple(cond_mask.shape) != (B, 1, T, h, w):
+        raise ValueError(f"cond_mask must be B,1,T,h,w = {(B, 1, T, h, w)}, got {tuple(cond_mask.shape)}")
+    pt, ph, pw = c.patch_size
+    if T % pt or h % ph or w % pw:
+        raise ValueError(f"latent T,h,w = {T},{h},{w} must be divisible by the patch size {tuple(c.patch_size)}")
+    mt, mh, mw = c.max_size
+    if T > mt or h > mh or w > mw:
+        raise ValueError(f"latent T,h,w = {T},{h},{w} exceeds the model's max_size {tuple(c.max_size)}")
+    if timestep_bt.ndim == 1 and timestep_bt.shape[0] == B:
+        timestep_bt = timestep_bt[:, None].expand(B, T)
+    if tuple(timestep_bt.shape) != (B, T):
+        raise ValueError(f"timestep_bt must be B,T = {(B, T)} (or B), got {tuple(timestep_bt.shape)}")
+    d_text = c.crossattn_proj_in_channels if c.use_crossattn_projection else c.text_embed_dim
+    if text.ndim != 3 or text.shape[0] != B or text.shape[2] != d_text:
+        raise ValueError(f"text must be B,L,D = ({B}, L, {d_text}), got {tuple(text.shape)}")
+    p = next(model.parameters())
+    dev, dt = p.device, p.dtype
+    out = model(hidden_states=x.to(dev, dt), timestep=timestep_bt.to(dev, torch.float32).reshape(B, 1, T, 1, 1),
+                encoder_hidden_states=text.to(dev, dt), condition_mask=cond_mask.to(dev, dt), padding_mask=None,
+                fps=None, return_dict=False)[0]
+    return out

@@ -1,0 +1,319 @@
+"""SAWAMPolicy: RGB-D observation -> action chunk (+ optional future RGB, depth, value).
+
+One object for training (``compute_loss``) and inference (``predict_chunk``, ``select_action``),
+so normalisation, depth codec, latent layout and tokenizer are applied identically in both.
+Shape contracts of observations and batches are in :mod:`sawam.batch`.
+
+Saved as a folder (``save_pretrained``), safetensors + JSON only::
+
+    config.json  model.safetensors  normalization.json  depth_codec.json  tokenizer/  [text_embeddings.safetensors]
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+from torch import nn
+
+from . import batch as K
+from .config import SAWAMConfig
+from .depth import DepthCodec
+from .diffusion import karras_sigmas, sample_2ab, sample_training_sigma, weighted_x0_loss
+from .images import as_tensor, model_to_rgb, resize_depth, rgb_channels_first, rgb_to_model
+from .io import atomic_dir, read_json, read_safetensors, write_json, write_safetensors
+from .layout import SlotKind, tile
+from .normalize import Normalization
+from .models.text import InstructionEmbedder
+
+FORMAT_VERSION = 1
+
+
+class SAWAMPolicy(nn.Module):
+    def __init__(self, cfg: SAWAMConfig, tokenizer, denoiser, normalization: Normalization,
+                 codec: DepthCodec | None = None, text: InstructionEmbedder | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg.validate()
+        self.layout = cfg.layout()
+        self.tokenizer = tokenizer
+        self.denoiser = denoiser
+        self.normalization = normalization
+        normalization.check_dims(cfg.policy.action_dim, cfg.policy.proprio_dim)
+        if cfg.policy.with_depth:
+            if codec is None:
+                raise ValueError("this policy uses depth: fit a DepthCodec on the training depth and pass it")
+            missing = [c for c in cfg.policy.cameras if c not in codec.bounds]
+            if missing:
+                raise ValueError(f"the depth codec has no bounds for cameras {missing} (it has {list(codec.bounds)})")
+            if codec.mode != cfg.policy.depth_mode:
+                raise ValueError(f"depth codec mode {codec.mode!r} differs from the config's {cfg.policy.depth_mode!r}")
+        self.codec = codec
+        self.text = text or InstructionEmbedder(cfg.text)
+        self._queue: torch.Tensor | None = None
+        self._generator_seed = cfg.seed
+        self._generator: torch.Generator | None = None
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def build(cls, cfg: SAWAMConfig, normalization: Normalization | None = None,
+              codec: DepthCodec | None = None) -> "SAWAMPolicy":
+        """A policy with the tokenizer of ``cfg.tokenizer`` and a freshly initialised DiT (seeded)."""
+        from .models.denoiser import Denoiser
+        from .models.tokenizer import build_tokenizer
+
+        cfg = cfg.validate()
+        dit = _initial_dit(cfg)
+        norm = normalization or Normalization.identity(cfg.policy.action_dim, cfg.policy.proprio_dim)
+        return cls(cfg, build_tokenizer(cfg.tokenizer), Denoiser(dit, cfg.diffusion), norm, codec)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.denoiser.parameters()).device
+
+    # ------------------------------------------------------------------ observation -> pixels
+    def _pixels(self, obs: Mapping[str, Any], future: bool) -> dict[str, torch.Tensor]:
+        """Image slots' model inputs ``B,3,H,W`` in [-1,1], keyed by slot name."""
+        rgb_key, depth_key = (K.FUTURE_RGB, K.FUTURE_DEPTH) if future else (K.RGB, K.DEPTH)
+        size, dev, out = self.cfg.policy.image_size, self.device, {}
+        for slot in self.layout.image_slots(future):
+            cam = slot.camera
+            key = rgb_key if slot.kind is SlotKind.RGB else depth_key
+            group = obs.get(key)
+            if not isinstance(group, Mapping) or cam not in group:
+                have = sorted(group) if isinstance(group, Mapping) else None
+                raise KeyError(f"observation[{key!r}] has no camera {cam!r} (cameras given: {have}; "
+                               f"expected: {list(self.cfg.policy.cameras)})")
+            x = as_tensor(group[cam], f"{key}/{cam}").to(dev)
+            if slot.kind is SlotKind.RGB:
+                out[slot.name] = rgb_to_model(rgb_channels_first(x, f"{key}/{cam}"), size)
+            else:
+                if x.ndim != 3:
+                    raise ValueError(f"{key}/{cam}: expected depth B,H,W in metres, got shape {tuple(x.shape)}")
+                out[slot.name] = self.codec.encode(resize_depth(x.to(torch.float32), size), cam)
+        sizes = {n: v.shape[0] for n, v in out.items()}
+        if len(set(sizes.values())) > 1:
+            raise ValueError(f"cameras disagree on the batch size: {sizes}")
+        return out
+
+    def _vector(self, obs: Mapping[str, Any], key: str, size: int, batch: int) -> torch.Tensor:
+        if key not in obs:
+            raise KeyError(f"observation has no {key!r} (expected B,{size})")
+        v = as_tensor(obs[key], key).to(self.device, torch.float32)
+        if v.shape != (batch, size):
+            raise ValueError(f"{key}: expected shape ({batch}, {size}), got {tuple(v.shape)}")
+        if not torch.isfinite(v).all():
+            raise ValueError(f"{key}: contains NaN or inf")
+        return v
+
+    def _instructions(self, obs: Mapping[str, Any], batch: int) -> list[str]:
+        text = obs.get(K.INSTRUCTION)
+        texts = [text] * batch if isinstance(text, str) else list(text or [])
+        if len(texts) != batch or not all(isinstance(t, str) for t in texts):
+            raise ValueError(f"{K.INSTRUCTION!r}: expected {batch} strings (or one string), got {text!r}")
+        return texts
+
+    # ------------------------------------------------------------------ pixels -> latents
+    def _encode(self, pixels: Mapping[str, torch.Tensor], upto: int) -> torch.Tensor:
+        """Raw latents ``B,C,upto,h,w`` of slots ``[0, upto)``; vector slots hold placeholders."""
+        slots = self.layout.slots[:upto]
+        batch = next(iter(pixels.values())).shape[0]
+        h, w = self.cfg.policy.image_size
+        black = torch.full((batch, 3, h, w), self.cfg.tokenizer.blank_value, device=self.device)
+        if self.cfg.tokenizer.mode == "sequence":
+            frames = torch.stack([pixels.get(s.name, black) for s in slots[1:]], dim=1)
+            return self.tokenizer.encode_sequence(frames, blank_value=self.cfg.tokenizer.blank_value)
+        names = [s.name for s in slots if s.name in pixels]
+        lat = self.tokenizer.encode_images(torch.cat([black[:1]] + [pixels[n] for n in names]))
+        blank, rest = lat[:1], lat[1:].view(len(names), batch, *lat.shape[1:])
+        by_name = dict(zip(names, rest))
+        return torch.stack([by_name.get(s.name, blank.expand(batch, -1, -1, -1)) for s in slots], dim=2)
+
+    def _frame_shape(self) -> tuple[int, int, int]:
+        h, w = self.cfg.latent_hw
+        return (self.cfg.tokenizer.vae.z_dim, h, w)
+
+    def _pack(self, latents: torch.Tensor, vectors: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """Full ``B,C,T,h,w`` from raw latents (first slots) and normalised vectors; rest zero."""
+        parts = {s.name: latents[:, :, s.index] for s in self.layout.slots[: latents.shape[2]] if not s.is_vector}
+        parts.update(vectors)
+        zero = torch.zeros(1, *self._frame_shape(), device=latents.device)
+        return self.layout.pack(parts, self._frame_shape(), fill={s.name: zero for s in self.layout.slots})
+
+    # ------------------------------------------------------------------ training
+    def compute_loss(self, batch: Mapping[str, Any], generator: torch.Generator | None = None
+                     ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Weighted x0 loss of one training batch (keys in :mod:`sawam.batch`)."""
+        pix = {**self._pixels(batch, future=False), **self._pixels(batch, future=True)}
+        b = next(iter(pix.values())).shape[0]
+        pc, norm, lay = self.cfg.policy, self.normalization, self.layout
+        actions = as_tensor(batch[K.ACTIONS], K.ACTIONS).to(self.device, torch.float32)
+        if actions.shape != (b, pc.action_horizon, pc.action_dim):
+            raise ValueError(f"{K.ACTIONS}: expected ({b}, {pc.action_horizon}, {pc.action_dim}), got {tuple(actions.shape)}")
+        vectors = {"proprio": norm.proprio.normalize(self._vector(batch, K.PROPRIO, pc.proprio_dim, b)),
+                   "future_proprio": norm.proprio.normalize(self._vector(batch, K.FUTURE_PROPRIO, pc.proprio_dim, b)),
+                   "action": norm.action.normalize(actions)}
+        if pc.with_value:
+            if K.VALUE not in batch:
+                raise KeyError(f"batch has no {K.VALUE!r} (expected B values in [-1,1])")
+            value = as_tensor(batch[K.VALUE], K.VALUE).reshape(-1, 1)
+            vectors["value"] = self._vector({K.VALUE: value}, K.VALUE, 1, b)
+        with torch.no_grad():
+            x0 = self._pack(self._encode(pix, len(lay)), vectors)
+        weights = self._loss_weights(batch, b)
+        cfg = self.cfg.diffusion
+        sigma = sample_training_sigma(b, cfg, len(lay), generator=generator).to(self.device)
+        noise = torch.randn(x0.shape, generator=generator).to(self.device)
+        x_sigma = x0 + sigma.view(-1, 1, 1, 1, 1) * noise
+        text = self.text(self._instructions(batch, b), self.device)
+        x0_hat = self.denoiser(x_sigma, sigma, x0, ~lay.target_frames(self.device), text)
+        loss = weighted_x0_loss(x0_hat, x0, sigma, weights, cfg)
+        with torch.no_grad():
+            a_hat = lay.extract(x0_hat, "action")
+            a_err = (a_hat - vectors["action"]).abs().mean().item()
+        return loss, {"loss": loss.item(), "action_l1_norm": a_err, "sigma_mean": sigma.mean().item()}
+
+    def _loss_weights(self, batch: Mapping[str, Any], b: int) -> torch.Tensor:
+        """``B,1|C,T,h,w``: 1 on denoised slots, 0 on conditioning slots and on padded action steps."""
+        lay, shape = self.layout, self._frame_shape()
+        w = lay.target_frames(self.device).to(torch.float32).view(1, 1, -1, 1, 1).expand(b, shape[0], -1, *shape[1:])
+        w = w.clone()
+        pad = batch.get(K.ACTION_IS_PAD)
+        if pad is not None:
+            pad = as_tensor(pad, K.ACTION_IS_PAD).to(self.device).bool()
+            if pad.shape != (b, self.cfg.policy.action_horizon):
+                raise ValueError(f"{K.ACTION_IS_PAD}: expected ({b}, {self.cfg.policy.action_horizon}), got {tuple(pad.shape)}")
+            keep = (~pad).to(torch.float32).repeat_interleave(self.cfg.policy.action_dim, dim=1)
+            w[:, :, lay.index("action")] = tile(keep, shape)
+        return w
+
+    # ------------------------------------------------------------------ inference
+    def _rng(self, seed: int | None) -> torch.Generator:
+        if seed is not None:
+            return torch.Generator().manual_seed(int(seed))
+        if self._generator is None:
+            self._generator = torch.Generator().manual_seed(self._generator_seed)
+        return self._generator
+
+    @torch.inference_mode()
+    def predict_chunk(self, obs: Mapping[str, Any], *, return_future: bool = False, seed: int | None = None,
+                      num_steps: int | None = None) -> dict[str, Any]:
+        """One action chunk per sample.
+
+        Returns ``actions: B,H,D`` (dataset units), ``value: B`` (in [-1,1], with ``with_value``) and,
+        when ``return_future``: ``future_rgb {camera: B,3,H,W uint8}``, ``future_depth {camera: B,H,W
+        metres}`` and ``future_proprio: B,P``. Same observation and ``seed``, same chunk.
+        """
+        self.eval()
+        pc, lay, cfg = self.cfg.policy, self.layout, self.cfg.diffusion
+        pix = self._pixels(obs, future=False)
+        b = next(iter(pix.values())).shape[0]
+        proprio = self.normalization.proprio.normalize(self._vector(obs, K.PROPRIO, pc.proprio_dim, b))
+        text = self.text(self._instructions(obs, b), self.device)
+        raw = self._encode(pix, lay.num_conditioning)
+        cond = self._pack(raw, {"proprio": proprio})
+        cond_frames = ~lay.target_frames(self.device)
+        noise = torch.randn(cond.shape, generator=self._rng(seed)).to(self.device)
+        x = torch.where(cond_frames.view(1, 1, -1, 1, 1), cond, cfg.sigma_max * noise)
+
+        def denoise(x_t: torch.Tensor, sigma: float) -> torch.Tensor:
+            return self.denoiser(x_t, torch.full((b,), sigma, device=self.device), cond, cond_frames, text)
+
+        sigmas = karras_sigmas(num_steps or cfg.num_steps, cfg.sigma_min, cfg.sigma_max, cfg.rho)
+        x0 = sample_2ab(denoise, x, sigmas)
+        out: dict[str, Any] = {K.ACTIONS: self.normalization.action.unnormalize(lay.extract(x0, "action"))}
+        if pc.with_value:
+            out[K.VALUE] = lay.extract(x0, "value").clamp(-1.0, 1.0)
+        if return_future:
+            out.update(self._decode_future(x0, raw))
+        return out
+
+    def _decode_future(self, x0: torch.Tensor, raw: torch.Tensor) -> dict[str, Any]:
+        lay = self.layout
+        slots = lay.image_slots(future=True)
+        if self.cfg.tokenizer.mode == "sequence":
+            # decode the whole causal sequence; vector slots get the placeholder latent of the prefix
+            placeholder = raw[:, :, lay.index("proprio")]
+            seq = torch.stack([placeholder if s.is_vector else x0[:, :, s.index] for s in lay.slots], dim=2)
+            video = self.tokenizer.decode_clip(seq)  # B,3,1+4(T-1),H,W; slot k -> frames 4k-3 .. 4k
+            images = {s.name: video[:, :, 4 * s.index - 3: 4 * s.index + 1].mean(dim=2) for s in slots}
+        else:
+            flat = self.tokenizer.decode_images(torch.cat([x0[:, :, s.index] for s in slots]))
+            images = dict(zip((s.name for s in slots), flat.chunk(len(slots))))
+        rgb = {s.camera: model_to_rgb(images[s.name]) for s in slots if s.kind is SlotKind.RGB}
+        depth = {s.camera: self.codec.decode(images[s.name], s.camera) for s in slots if s.kind is SlotKind.DEPTH}
+        out = {K.FUTURE_RGB: rgb, K.FUTURE_PROPRIO: self.normalization.proprio.unnormalize(
+            lay.extract(x0, "future_proprio"))}
+        if depth:
+            out[K.FUTURE_DEPTH] = depth
+        return out
+
+    def reset(self, seed: int | None = None) -> None:
+        """Clear the action queue; restart the sampling noise stream (``seed`` or the config's)."""
+        self._queue = None
+        self._generator_seed = self.cfg.seed if seed is None else int(seed)
+        self._generator = None
+
+    def select_action(self, obs: Mapping[str, Any]) -> torch.Tensor:
+        """``B,D``: the next action; a new chunk is predicted every ``n_exec`` calls."""
+        if self._queue is None or self._queue.shape[1] == 0:
+            self._queue = self.predict_chunk(obs)[K.ACTIONS][:, : self.cfg.policy.n_exec]
+        action, self._queue = self._queue[:, 0], self._queue[:, 1:]
+        return action
+
+    # ------------------------------------------------------------------ persistence
+    def save_pretrained(self, path: str | Path) -> Path:
+        """Write the policy folder atomically (a reader sees the old folder or the complete new one)."""
+        path = Path(path)
+        with atomic_dir(path) as tmp:
+            write_json(tmp / "config.json", self.cfg.to_dict())
+            write_safetensors(tmp / "model.safetensors", self.denoiser.dit.state_dict(),
+                              metadata={"format": "sawam", "version": str(FORMAT_VERSION)})
+            write_json(tmp / "normalization.json", self.normalization.to_dict())
+            if self.codec is not None:
+                self.codec.save(tmp / "depth_codec.json")
+            self.tokenizer.save_pretrained(tmp / "tokenizer")
+            self.text.save(tmp / "text_embeddings.safetensors")
+            write_json(tmp / "sawam.json", {"format_version": FORMAT_VERSION, "layout": self.layout.names,
+                                            "tokenizer_fingerprint": self.tokenizer.fingerprint()})
+        return path
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu") -> "SAWAMPolicy":
+        from .models.backbone import build_dit, load_strict
+        from .models.denoiser import Denoiser
+        from .models.tokenizer import WanTokenizer
+
+        path = Path(path)
+        if not (path / "config.json").is_file():
+            raise FileNotFoundError(f"{path}: not a sawam policy folder (no config.json)")
+        meta = read_json(path / "sawam.json")
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise ValueError(f"{path}: policy format {meta.get('format_version')} is not {FORMAT_VERSION}")
+        cfg = SAWAMConfig.from_dict(read_json(path / "config.json"))
+        dit = load_strict(build_dit(cfg.dit, "meta"), read_safetensors(path / "model.safetensors"),
+                          path / "model.safetensors")
+        codec = DepthCodec.load(path / "depth_codec.json") if (path / "depth_codec.json").exists() else None
+        text = InstructionEmbedder(cfg.text)
+        if (path / "text_embeddings.safetensors").exists():
+            text.load(path / "text_embeddings.safetensors")
+        norm = Normalization.from_dict(read_json(path / "normalization.json"))
+        policy = cls(cfg, WanTokenizer.from_pretrained(path / "tokenizer"), Denoiser(dit, cfg.diffusion), norm,
+                     codec, text)
+        return policy.to(device)
+
+
+def _initial_dit(cfg: SAWAMConfig) -> nn.Module:
+    """The DiT to start from: ``cfg.dit_weights`` (diffusers folder or original .pt) or a seeded random init."""
+    from .config import DiTConfig
+    from .models.backbone import build_dit, load_dit_original, load_dit_pretrained
+
+    if cfg.dit_weights is None:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            return build_dit(cfg.dit)
+    path = Path(cfg.dit_weights)
+    dit = load_dit_pretrained(path) if path.is_dir() else load_dit_original(path, cfg.dit)
+    got = DiTConfig.from_diffusers_kwargs(dict(dit.config))
+    if got != cfg.dit:
+        raise ValueError(f"DiT weights {str(path)!r} have architecture {got}, the config says {cfg.dit}")
+    return dit.train()

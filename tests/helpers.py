@@ -1,0 +1,54 @@
+"""Shared test helpers: a CPU-fast config and synthetic RGB-D batches."""
+MICRO = {  # a CPU-fast variant of the tiny preset, for tests
+    "dit.num_layers": 2, "dit.num_heads": 2, "dit.head_dim": 32, "dit.text_embed_dim": 64, "dit.adaln_lora_dim": 16,
+    "policy.image_size": (32, 32), "policy.action_horizon": 8, "policy.n_exec": 4, "tokenizer.vae.base_dim": 4,
+    "text.max_tokens": 16,
+}
+
+
+def micro_config(**overrides):
+    from sawam import preset
+
+    return preset("tiny").replace(**{**MICRO, **overrides})
+
+
+def synthetic_batch(cfg, batch: int = 2, seed: int = 0, future: bool = True):
+    """A random but valid observation / training batch for ``cfg`` (uint8 RGB, metric depth with holes)."""
+    import numpy as np
+    import torch
+
+    rng = np.random.default_rng(seed)
+    h, w = cfg.policy.image_size
+    pc = cfg.policy
+
+    def views():
+        rgb = {c: torch.from_numpy(rng.integers(0, 256, (batch, 3, h, w), dtype=np.uint8)) for c in pc.cameras}
+        depth = {}
+        for c in pc.cameras:
+            d = rng.uniform(0.1, 2.0, (batch, h, w)).astype(np.float32)
+            d[:, :2, :2] = 0.0  # sensor holes
+            depth[c] = torch.from_numpy(d)
+        return rgb, depth
+
+    rgb, depth = views()
+    out = {"rgb": rgb, "proprio": torch.from_numpy(rng.uniform(-1, 1, (batch, pc.proprio_dim)).astype(np.float32)),
+           "instruction": ["lift the red cube", "stack the cubes"][:batch] + ["lift"] * max(0, batch - 2)}
+    if pc.with_depth:
+        out["depth"] = depth
+    if future:
+        frgb, fdepth = views()
+        out.update(future_rgb=frgb,
+                   future_proprio=torch.from_numpy(rng.uniform(-1, 1, (batch, pc.proprio_dim)).astype(np.float32)),
+                   actions=torch.from_numpy(rng.uniform(-1, 1, (batch, pc.action_horizon, pc.action_dim))
+                                            .astype(np.float32)),
+                   action_is_pad=torch.zeros(batch, pc.action_horizon, dtype=torch.bool),
+                   value=torch.from_numpy(rng.uniform(-1, 1, batch).astype(np.float32)))
+        if pc.with_depth:
+            out["future_depth"] = fdepth
+    return out
+
+
+def codec_for(cfg, batch):
+    from sawam import DepthCodec
+
+    return DepthCodec.fit({c: batch["depth"][c].numpy() for c in cfg.policy.cameras}, mode=cfg.policy.depth_mode)

@@ -1,0 +1,59 @@
+"""Presets, validation, JSON round trip, dotted overrides."""
+import json
+
+import pytest
+
+from sawam import PRESETS, SAWAMConfig, preset
+from sawam.models.backbone import build_dit, count_parameters
+
+
+def test_paper_presets():
+    for name, slots in (("libero", 13), ("robocasa", 17), ("ur5-keystep", 9)):
+        cfg = preset(name)
+        assert cfg.policy.image_size == (224, 224) and cfg.text.kind == "t5" and cfg.text.max_tokens == 512
+        assert cfg.text.dim == 1024 and cfg.tokenizer.vae.base_dim == 96 and len(cfg.layout()) == slots
+    robocasa = preset("robocasa")
+    assert (robocasa.policy.action_horizon, robocasa.policy.n_exec) == (32, 16)
+    assert robocasa.policy.cameras == ("wrist", "left", "right")
+    ur5 = preset("ur5-keystep")
+    assert (ur5.policy.action_horizon, ur5.policy.n_exec, ur5.policy.action_dim) == (3, 2, 8)
+    assert ur5.policy.cameras == ("front",) and ur5.policy.with_depth
+    assert len(preset("robocasa").replace(**{"policy.with_depth": False}).layout()) == 11
+
+
+@pytest.mark.parametrize("name", ["libero", "robocasa", "ur5-keystep"])
+def test_2b_presets_build_on_meta_with_the_published_parameter_count(name):
+    dit = preset(name).dit
+    assert count_parameters(build_dit(dit, "meta", concat_padding_mask=True)) == 1_956_413_440
+    # sawam runs it without the all-zero padding-mask channel: 4 x 2048 patch-embedding weights fewer
+    assert count_parameters(build_dit(dit, "meta")) == 1_956_413_440 - 4 * 2048
+
+
+def test_json_round_trip_and_overrides(tmp_path):
+    for name in PRESETS:
+        cfg = preset(name)
+        again = SAWAMConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+        assert again == cfg
+    cfg = preset("tiny").replace(**{"policy.depth_mode": "inverse", "diffusion.num_steps": 10,
+                                    "tokenizer.vae.base_dim": 4})
+    assert cfg.policy.depth_mode == "inverse" and cfg.diffusion.num_steps == 10 and cfg.tokenizer.vae.base_dim == 4
+
+
+def test_validation_errors_are_specific():
+    tiny = preset("tiny")
+    with pytest.raises(KeyError, match="unknown preset 'nope'"):
+        preset("nope")
+    with pytest.raises(KeyError, match="unknown config field 'policy.colour'"):
+        tiny.replace(**{"policy.colour": 1})
+    with pytest.raises(ValueError, match="multiple of 16"):
+        tiny.replace(**{"policy.image_size": (60, 60)})
+    with pytest.raises(ValueError, match="n_exec"):
+        tiny.replace(**{"policy.n_exec": 99})
+    with pytest.raises(ValueError, match="depth_mode"):
+        tiny.replace(**{"policy.depth_mode": "sqrt"})
+    with pytest.raises(ValueError, match="does not fit"):
+        tiny.replace(**{"policy.action_horizon": 200, "policy.n_exec": 1})
+    with pytest.raises(ValueError, match="text.dim"):
+        tiny.replace(**{"text.dim": 512})
+    with pytest.raises(KeyError, match="unknown fields"):
+        SAWAMConfig.from_dict({**tiny.to_dict(), "extra": 1})
