@@ -8,5 +8,5 @@ PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet "torch==2.13.0"
-.venv/bin/python -m pip install --quiet -e ".[dev]"
+.venv/bin/python -m pip install --quiet -e ".[all,dev]"
 .venv/bin/python -c "import sawam, torch, diffusers; print('sawam', sawam.__version__, '| torch', torch.__version__, '| diffusers', diffusers.__version__)"

@@ -215,3 +215,15 @@ def test_a_tiny_policy_overfits_one_batch(batch):
     err = (pol.predict_chunk(b, seed=0)["actions"] - b["actions"]).abs()
     assert before / after > 10, (before, after)
     assert err.mean() < 0.1 and err.max() < 0.35, (err.mean().item(), err.max().item())
+
+
+def test_training_from_cached_latents_equals_training_from_pixels(policy, batch):
+    latents = policy.encode_latents(batch)
+    assert latents.shape == (2, 16, len(policy.layout), 4, 4)
+    cached = {k: v for k, v in batch.items() if k not in ("rgb", "depth", "future_rgb", "future_depth")}
+    cached["latents"] = latents
+    l_pix = policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))[0]
+    l_lat = policy.compute_loss(cached, generator=torch.Generator().manual_seed(0))[0]
+    assert torch.equal(l_pix, l_lat)
+    with pytest.raises(ValueError, match="latents: expected"):
+        policy.compute_loss({**cached, "latents": latents[:, :, :5]})

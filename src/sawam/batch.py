@@ -11,6 +11,9 @@ Training batch adds:
     ACTIONS      B,H,D float, dataset units: a_t .. a_{t+H-1}
     ACTION_IS_PAD  B,H bool: True on steps padded past the episode end (no loss)
     VALUE        B float in [-1,1]: rescaled Monte-Carlo return at t + H
+    LATENTS      optional, B,C,T,h,w: the tokenizer latents of the whole slot sequence, exactly what
+                 ``SAWAMPolicy.encode_latents`` returns (vector slots hold placeholders). When present the
+                 batch needs no RGB/depth: training reads a latent cache instead of pixels.
 """
 RGB = "rgb"
 DEPTH = "depth"
@@ -22,6 +25,7 @@ FUTURE_PROPRIO = "future_proprio"
 ACTIONS = "actions"
 ACTION_IS_PAD = "action_is_pad"
 VALUE = "value"
+LATENTS = "latents"
 
 OBSERVATION_KEYS = (RGB, DEPTH, PROPRIO, INSTRUCTION)
 TRAINING_KEYS = OBSERVATION_KEYS + (FUTURE_RGB, FUTURE_DEPTH, FUTURE_PROPRIO, ACTIONS, ACTION_IS_PAD, VALUE)

@@ -128,6 +128,13 @@ class SAWAMPolicy(nn.Module):
         by_name = dict(zip(names, rest))
         return torch.stack([by_name.get(s.name, blank.expand(batch, -1, -1, -1)) for s in slots], dim=2)
 
+    @torch.no_grad()
+    def encode_latents(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        """``B,C,T,h,w`` tokenizer latents of every slot of a training batch (current and future images);
+        vector slots hold placeholders. What a latent cache stores and ``batch["latents"]`` carries."""
+        pix = {**self._pixels(batch, future=False), **self._pixels(batch, future=True)}
+        return self._encode(pix, len(self.layout))
+
     def _frame_shape(self) -> tuple[int, int, int]:
         h, w = self.cfg.latent_hw
         return (self.cfg.tokenizer.vae.z_dim, h, w)
@@ -142,10 +149,17 @@ class SAWAMPolicy(nn.Module):
     # ------------------------------------------------------------------ training
     def compute_loss(self, batch: Mapping[str, Any], generator: torch.Generator | None = None
                      ) -> tuple[torch.Tensor, dict[str, float]]:
-        """Weighted x0 loss of one training batch (keys in :mod:`sawam.batch`)."""
-        pix = {**self._pixels(batch, future=False), **self._pixels(batch, future=True)}
-        b = next(iter(pix.values())).shape[0]
+        """Weighted x0 loss of one training batch (keys in :mod:`sawam.batch`; pixels or ``latents``)."""
         pc, norm, lay = self.cfg.policy, self.normalization, self.layout
+        if K.LATENTS in batch:
+            latents = as_tensor(batch[K.LATENTS], K.LATENTS).to(self.device, torch.float32)
+            b = latents.shape[0]
+            want = (b, *self._frame_shape()[:1], len(lay), *self._frame_shape()[1:])
+            if tuple(latents.shape) != want:
+                raise ValueError(f"{K.LATENTS}: expected {want} (B,C,T,h,w), got {tuple(latents.shape)}")
+        else:
+            latents = self.encode_latents(batch)
+            b = latents.shape[0]
         actions = as_tensor(batch[K.ACTIONS], K.ACTIONS).to(self.device, torch.float32)
         if actions.shape != (b, pc.action_horizon, pc.action_dim):
             raise ValueError(f"{K.ACTIONS}: expected ({b}, {pc.action_horizon}, {pc.action_dim}), got {tuple(actions.shape)}")
@@ -157,8 +171,7 @@ class SAWAMPolicy(nn.Module):
                 raise KeyError(f"batch has no {K.VALUE!r} (expected B values in [-1,1])")
             value = as_tensor(batch[K.VALUE], K.VALUE).reshape(-1, 1)
             vectors["value"] = self._vector({K.VALUE: value}, K.VALUE, 1, b)
-        with torch.no_grad():
-            x0 = self._pack(self._encode(pix, len(lay)), vectors)
+        x0 = self._pack(latents, vectors)
         weights = self._loss_weights(batch, b)
         cfg = self.cfg.diffusion
         sigma = sample_training_sigma(b, cfg, len(lay), generator=generator).to(self.device)
