@@ -116,7 +116,19 @@ def test_weighted_loss_ignores_zero_weight_elements():
     x0, x0_hat = torch.zeros(2, 1, 3, 1, 1), torch.ones(2, 1, 3, 1, 1)
     w = torch.tensor([0.0, 1.0, 1.0]).view(1, 1, 3, 1, 1)
     sigma = torch.tensor([1.0, 1.0])
-    loss = weighted_x0_loss(x0_hat, x0, sigma, w, cfg)
-    assert loss.item() == pytest.approx(4.0)  # lambda(1) = (1+1)^2/1 = 4, mean over weighted elements
+    loss = weighted_x0_loss(x0_hat, x0, sigma, w, cfg, elements_per_sample=2)
+    assert loss.item() == pytest.approx(4.0)  # lambda(1) = (1+1)^2/1 = 4, mean over the 2 denoised elements
     x0_hat[:, :, 0] = 100.0  # a conditioning slot: no effect
-    assert weighted_x0_loss(x0_hat, x0, sigma, w, cfg).item() == pytest.approx(4.0)
+    assert weighted_x0_loss(x0_hat, x0, sigma, w, cfg, 2).item() == pytest.approx(4.0)
+
+
+def test_weighted_loss_is_a_mean_over_samples():
+    """Two half batches average to the full batch (what data-parallel gradient averaging relies on)."""
+    cfg = DiffusionConfig()
+    g = torch.Generator().manual_seed(0)
+    x0, x0_hat = torch.randn(4, 2, 3, 2, 2, generator=g), torch.randn(4, 2, 3, 2, 2, generator=g)
+    w = (torch.rand(4, 2, 3, 2, 2, generator=g) > 0.3).float()  # e.g. padded steps differ per sample
+    sigma = torch.rand(4, generator=g) * 10 + 0.5
+    full = weighted_x0_loss(x0_hat, x0, sigma, w, cfg, 24)
+    halves = [weighted_x0_loss(x0_hat[i:i + 2], x0[i:i + 2], sigma[i:i + 2], w[i:i + 2], cfg, 24) for i in (0, 2)]
+    assert torch.allclose(full, sum(halves) / 2)

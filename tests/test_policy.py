@@ -227,3 +227,23 @@ def test_training_from_cached_latents_equals_training_from_pixels(policy, batch)
     assert torch.equal(l_pix, l_lat)
     with pytest.raises(ValueError, match="latents: expected"):
         policy.compute_loss({**cached, "latents": latents[:, :, :5]})
+
+
+def test_per_sample_seeds_make_the_loss_independent_of_batch_composition(policy, batch):
+    """Loss of a batch = mean of the losses of its halves, when each sample carries its own seed."""
+    seeds = [11, 12]
+    full = policy.compute_loss(batch, sample_seeds=seeds)[0]
+    halves = []
+    for i in range(2):
+        part = {k: ({c: x[i:i + 1] for c, x in v.items()} if isinstance(v, dict) else
+                    (v[i:i + 1] if not isinstance(v, (str, list)) else v[i:i + 1])) for k, v in batch.items()}
+        halves.append(policy.compute_loss(part, sample_seeds=seeds[i:i + 1])[0])
+    assert torch.allclose(full, sum(halves) / 2, rtol=1e-5)
+
+
+def test_edm_preconditioning_trains_and_samples(batch):
+    cfg = micro_config(**{"diffusion.precond": "edm", "diffusion.sigma_data": 0.5})
+    pol = SAWAMPolicy.build(cfg, codec=codec_for(cfg, batch))
+    loss, _ = pol.compute_loss(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(pol.predict_chunk(batch, seed=0)["actions"]).all()

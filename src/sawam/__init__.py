@@ -2,23 +2,24 @@
 
     from sawam import DepthCodec, LatentLayout, SAWAMPolicy, preset
 
-Heavy parts (diffusers, transformers) are imported only when a policy is built or loaded.
+Everything is imported lazily: ``import sawam`` (and ``from sawam.client import PolicyClient``, which
+a simulator environment with other pins may use) loads no torch until a name below is touched.
 """
-from .config import PRESETS, SAWAMConfig, preset
-from .depth import DepthCodec
-from .layout import LatentLayout, Slot, SlotKind
-from .normalize import MinMaxNormalizer, Normalization
+from importlib import import_module
 
 __version__ = "0.1.0"
 
+_EXPORTS = {
+    "DepthCodec": ".depth", "LatentLayout": ".layout", "Slot": ".layout", "SlotKind": ".layout",
+    "MinMaxNormalizer": ".normalize", "Normalization": ".normalize", "PRESETS": ".config",
+    "SAWAMConfig": ".config", "preset": ".config", "SAWAMPolicy": ".policy",
+}
+
 
 def __getattr__(name: str):
-    if name == "SAWAMPolicy":
-        from .policy import SAWAMPolicy
-
-        return SAWAMPolicy
+    if name in _EXPORTS:
+        return getattr(import_module(_EXPORTS[name], __name__), name)
     raise AttributeError(f"module 'sawam' has no attribute {name!r}")
 
 
-__all__ = ["DepthCodec", "LatentLayout", "MinMaxNormalizer", "Normalization", "PRESETS", "SAWAMConfig",
-           "SAWAMPolicy", "Slot", "SlotKind", "preset", "__version__"]
+__all__ = [*_EXPORTS, "__version__"]

@@ -137,6 +137,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--future", action="store_true", help="also decode the predicted future RGB-D")
     p.add_argument("--save", help="save the policy folder here")
     p.set_defaults(fn=cmd_predict)
+    from .data import cache_cli
+    from .data import cli as data_cli
+    from .serve import cli as serve_cli
+    from .train import cli as train_cli
+
+    for module in (data_cli, cache_cli, train_cli, serve_cli):  # each area registers its own subcommands; heavy imports stay inside them
+        module.register(sub)
     return parser
 
 

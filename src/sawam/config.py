@@ -252,6 +252,49 @@ class DiffusionConfig:
 
 
 @dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation recipe (paper + Cosmos-Policy) and run mechanics.
+
+    Learning rate: linear warm-up over ``warmup_steps`` to ``lr``, linear decay to ``lr * min_factor``
+    at ``decay_until``, then a further ``/ final_drop`` held constant (paper: decay until 30k, then /5).
+    """
+
+    lr: float = 1e-4
+    weight_decay: float = 0.1
+    betas: tuple[float, float] = (0.9, 0.99)
+    eps: float = 1e-8
+    grad_clip: float = 1.0
+    warmup_steps: int = 1000
+    decay_until: int = 30000
+    min_factor: float = 0.3
+    final_drop: float = 5.0
+    max_steps: int = 45000
+    batch_size: int = 800  # global, over all ranks and accumulation steps
+    grad_accum: int = 1
+    bf16: bool = True  # autocast on GPU; ignored on CPU
+    grad_checkpointing: bool = False
+    strategy: Literal["ddp", "fsdp"] = "ddp"
+    num_workers: int = 4
+    val_fraction: float = 0.05  # held-out episodes
+    val_every: int = 1000
+    val_batches: int = 4
+    checkpoint_every: int = 1000
+    keep_last: int = 3
+    log_every: int = 10
+    augment: bool = True
+
+    def validate(self) -> None:
+        _check(self.lr > 0 and self.eps > 0 and self.grad_clip >= 0, "train: lr, eps must be > 0, grad_clip >= 0")
+        _check(all(0 <= b < 1 for b in self.betas), "train.betas must lie in [0,1)")
+        _check(0 < self.min_factor <= 1 and self.final_drop >= 1, "train: need 0 < min_factor <= 1, final_drop >= 1")
+        _check(self.max_steps > 0 and self.batch_size > 0 and self.grad_accum > 0, "train: steps/batch must be > 0")
+        _check(self.batch_size % self.grad_accum == 0, "train.batch_size must be divisible by grad_accum")
+        _check(self.strategy in ("ddp", "fsdp"), f"train.strategy must be ddp|fsdp, got {self.strategy!r}")
+        _check(0 <= self.val_fraction < 1, "train.val_fraction must lie in [0,1)")
+        _check(self.keep_last >= 1 and self.checkpoint_every > 0, "train: keep_last >= 1, checkpoint_every > 0")
+
+
+@dataclass(frozen=True)
 class PolicyConfig:
     """The task side: cameras, image size, depth codec, action chunk, dims."""
 
@@ -289,12 +332,13 @@ class SAWAMConfig:
     dit: DiTConfig = field(default_factory=DiTConfig.cosmos_predict2_2b)
     text: TextConfig = field(default_factory=TextConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
     # initial DiT weights: a diffusers folder or an original Cosmos-Predict2 .pt (None: random init)
     dit_weights: str | None = None
     seed: int = 0
 
     def validate(self) -> "SAWAMConfig":
-        for part in (self.tokenizer, self.dit, self.text, self.diffusion):
+        for part in (self.tokenizer, self.dit, self.text, self.diffusion, self.train):
             part.validate()
         self.policy.validate(self.tokenizer.vae.spatial_factor, self.dit.patch_size[1])
         _check(self.dit.out_channels == self.tokenizer.vae.z_dim, "dit.out_channels must equal the VAE z_dim")
@@ -374,12 +418,15 @@ def _tiny() -> SAWAMConfig:
         dit=DiTConfig(num_layers=4, num_heads=4, head_dim=32, text_embed_dim=128, text_in_dim=384, adaln_lora_dim=32,
                       learnable_pos_embed=True),
         text=TextConfig(kind="minilm", max_tokens=32, dim=384),
+        train=TrainConfig(lr=5e-4, weight_decay=0.01, warmup_steps=100, decay_until=3000, max_steps=4000,
+                          batch_size=32, num_workers=0, val_every=500, checkpoint_every=500, val_batches=2),
     )
 
 
-def _paper(name: str, cameras: tuple[str, ...]) -> SAWAMConfig:
+def _paper(name: str, cameras: tuple[str, ...], max_steps: int = 45000, batch_size: int = 800) -> SAWAMConfig:
     return SAWAMConfig(
         name=name,
+        train=TrainConfig(max_steps=max_steps, batch_size=batch_size, strategy="fsdp", grad_checkpointing=True),
         policy=PolicyConfig(cameras=cameras, image_size=(224, 224), action_horizon=32, n_exec=16),
         tokenizer=TokenizerConfig(vae=VAEConfig(), mode="sequence"),
         dit=DiTConfig.cosmos_predict2_2b(),
@@ -396,7 +443,7 @@ def _ur5_keystep() -> SAWAMConfig:
 
 PRESETS = {
     "tiny": _tiny,
-    "libero": lambda: _paper("libero", ("wrist", "agentview")),
+    "libero": lambda: _paper("libero", ("wrist", "agentview"), max_steps=40000, batch_size=960),
     "robocasa": lambda: _paper("robocasa", ("wrist", "left", "right")),
     "ur5-keystep": _ur5_keystep,
 }

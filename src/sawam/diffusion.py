@@ -84,16 +84,17 @@ def sample_training_sigma(batch: int, cfg: DiffusionConfig, num_frames: int,
 
 
 def weighted_x0_loss(x0_hat: torch.Tensor, x0: torch.Tensor, sigma: torch.Tensor, weights: torch.Tensor,
-                     cfg: DiffusionConfig) -> torch.Tensor:
-    """Mean of ``lambda(sigma_b) * weights * (x0_hat - x0)^2`` over the weighted elements.
+                     cfg: DiffusionConfig, elements_per_sample: int) -> torch.Tensor:
+    """``mean_b [ sum lambda(sigma_b) * weights * (x0_hat - x0)^2 / elements_per_sample ]``.
 
     ``x0_hat, x0: B,C,T,h,w``; ``sigma: B``; ``weights``: broadcastable to ``x0`` (0 on conditioning
-    slots and padded action steps, 1 elsewhere).
+    slots and padded action steps, 1 elsewhere); ``elements_per_sample``: the number of elements in
+    the denoised slots. A fixed per-sample denominator makes the batch loss a plain mean over samples,
+    so data-parallel ranks averaging their gradients reproduce the single-process gradient exactly.
     """
     lam = loss_weight(sigma, cfg.precond, cfg.sigma_data).view(-1, 1, 1, 1, 1)
-    w = weights.expand_as(x0).to(x0.dtype)
-    denom = w.sum().clamp_min(1.0)
-    return (lam * w * (x0_hat.float() - x0.float()) ** 2).sum() / denom
+    err = weights.to(x0.dtype) * (x0_hat.float() - x0.float()) ** 2
+    return (lam * err).sum() / (x0.shape[0] * elements_per_sample)
 
 
 def karras_sigmas(num_steps: int, sigma_min: float, sigma_max: float, rho: float = 7.0) -> torch.Tensor:

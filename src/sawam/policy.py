@@ -11,7 +11,7 @@ Saved as a folder (``save_pretrained``), safetensors + JSON only::
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import torch
 from torch import nn
@@ -71,8 +71,14 @@ class SAWAMPolicy(nn.Module):
         return next(self.denoiser.parameters()).device
 
     # ------------------------------------------------------------------ observation -> pixels
-    def _pixels(self, obs: Mapping[str, Any], future: bool) -> dict[str, torch.Tensor]:
-        """Image slots' model inputs ``B,3,H,W`` in [-1,1], keyed by slot name."""
+    def _pixels(self, obs: Mapping[str, Any], future: bool, crop: bool = False) -> dict[str, torch.Tensor]:
+        """Image slots' model inputs ``B,3,H,W`` in [-1,1], keyed by slot name.
+
+        ``crop``: the test-time view of a policy trained with augmentation (the centred 90%-area crop,
+        resized to the model's size), so a raw camera image is seen as the training crops were.
+        """
+        if crop:
+            from .data.augment import center_crop
         rgb_key, depth_key = (K.FUTURE_RGB, K.FUTURE_DEPTH) if future else (K.RGB, K.DEPTH)
         size, dev, out = self.cfg.policy.image_size, self.device, {}
         for slot in self.layout.image_slots(future):
@@ -85,11 +91,13 @@ class SAWAMPolicy(nn.Module):
                                f"expected: {list(self.cfg.policy.cameras)})")
             x = as_tensor(group[cam], f"{key}/{cam}").to(dev)
             if slot.kind is SlotKind.RGB:
-                out[slot.name] = rgb_to_model(rgb_channels_first(x, f"{key}/{cam}"), size)
+                x = rgb_channels_first(x, f"{key}/{cam}")
+                out[slot.name] = rgb_to_model(center_crop(x, size) if crop else x, size)
             else:
                 if x.ndim != 3:
                     raise ValueError(f"{key}/{cam}: expected depth B,H,W in metres, got shape {tuple(x.shape)}")
-                out[slot.name] = self.codec.encode(resize_depth(x.to(torch.float32), size), cam)
+                x = x.to(torch.float32)
+                out[slot.name] = self.codec.encode(center_crop(x, size) if crop else resize_depth(x, size), cam)
         sizes = {n: v.shape[0] for n, v in out.items()}
         if len(set(sizes.values())) > 1:
             raise ValueError(f"cameras disagree on the batch size: {sizes}")
@@ -147,9 +155,16 @@ class SAWAMPolicy(nn.Module):
         return self.layout.pack(parts, self._frame_shape(), fill={s.name: zero for s in self.layout.slots})
 
     # ------------------------------------------------------------------ training
-    def compute_loss(self, batch: Mapping[str, Any], generator: torch.Generator | None = None
+    def compute_loss(self, batch: Mapping[str, Any], generator: torch.Generator | None = None,
+                     sample_seeds: Sequence[int] | None = None, denoiser: nn.Module | None = None
                      ) -> tuple[torch.Tensor, dict[str, float]]:
-        """Weighted x0 loss of one training batch (keys in :mod:`sawam.batch`; pixels or ``latents``)."""
+        """Weighted x0 loss of one training batch (keys in :mod:`sawam.batch`; pixels or ``latents``).
+
+        Noise levels and noise come from ``generator``, or, with ``sample_seeds`` (one int per sample),
+        from a generator per sample: then a sample's loss term does not depend on which batch or rank
+        it lands in (what makes data-parallel training reproduce single-process training).
+        ``denoiser``: the module to run instead of ``self.denoiser`` (its DDP/FSDP-wrapped self).
+        """
         pc, norm, lay = self.cfg.policy, self.normalization, self.layout
         if K.LATENTS in batch:
             latents = as_tensor(batch[K.LATENTS], K.LATENTS).to(self.device, torch.float32)
@@ -174,16 +189,29 @@ class SAWAMPolicy(nn.Module):
         x0 = self._pack(latents, vectors)
         weights = self._loss_weights(batch, b)
         cfg = self.cfg.diffusion
-        sigma = sample_training_sigma(b, cfg, len(lay), generator=generator).to(self.device)
-        noise = torch.randn(x0.shape, generator=generator).to(self.device)
+        sigma, noise = self._training_noise(x0.shape, generator, sample_seeds)
         x_sigma = x0 + sigma.view(-1, 1, 1, 1, 1) * noise
         text = self.text(self._instructions(batch, b), self.device)
-        x0_hat = self.denoiser(x_sigma, sigma, x0, ~lay.target_frames(self.device), text)
-        loss = weighted_x0_loss(x0_hat, x0, sigma, weights, cfg)
+        x0_hat = (denoiser or self.denoiser)(x_sigma, sigma, x0, ~lay.target_frames(self.device), text)
+        c, _, h, w = x0.shape[1:]
+        loss = weighted_x0_loss(x0_hat, x0, sigma, weights, cfg, c * h * w * len(lay.targets))
         with torch.no_grad():
             a_hat = lay.extract(x0_hat, "action")
             a_err = (a_hat - vectors["action"]).abs().mean().item()
         return loss, {"loss": loss.item(), "action_l1_norm": a_err, "sigma_mean": sigma.mean().item()}
+
+    def _training_noise(self, shape, generator, sample_seeds) -> tuple[torch.Tensor, torch.Tensor]:
+        cfg, frames = self.cfg.diffusion, len(self.layout)
+        if sample_seeds is None:
+            sigma = sample_training_sigma(shape[0], cfg, frames, generator=generator)
+            noise = torch.randn(shape, generator=generator)
+        else:
+            if len(sample_seeds) != shape[0]:
+                raise ValueError(f"sample_seeds: expected {shape[0]} seeds, got {len(sample_seeds)}")
+            gens = [torch.Generator().manual_seed(int(s)) for s in sample_seeds]
+            sigma = torch.cat([sample_training_sigma(1, cfg, frames, generator=g) for g in gens])
+            noise = torch.stack([torch.randn(shape[1:], generator=g) for g in gens])
+        return sigma.to(self.device), noise.to(self.device)
 
     def _loss_weights(self, batch: Mapping[str, Any], b: int) -> torch.Tensor:
         """``B,1|C,T,h,w``: 1 on denoised slots, 0 on conditioning slots and on padded action steps."""
@@ -209,8 +237,11 @@ class SAWAMPolicy(nn.Module):
 
     @torch.inference_mode()
     def predict_chunk(self, obs: Mapping[str, Any], *, return_future: bool = False, seed: int | None = None,
-                      num_steps: int | None = None) -> dict[str, Any]:
+                      num_steps: int | None = None, crop: bool | None = None) -> dict[str, Any]:
         """One action chunk per sample.
+
+        ``crop``: apply the test-time centre crop (default: when the policy was trained with
+        augmentation, ``cfg.train.augment``); pass False for images already cropped by the data pipeline.
 
         Returns ``actions: B,H,D`` (dataset units), ``value: B`` (in [-1,1], with ``with_value``) and,
         when ``return_future``: ``future_rgb {camera: B,3,H,W uint8}``, ``future_depth {camera: B,H,W
@@ -218,7 +249,7 @@ class SAWAMPolicy(nn.Module):
         """
         self.eval()
         pc, lay, cfg = self.cfg.policy, self.layout, self.cfg.diffusion
-        pix = self._pixels(obs, future=False)
+        pix = self._pixels(obs, future=False, crop=self.cfg.train.augment if crop is None else crop)
         b = next(iter(pix.values())).shape[0]
         proprio = self.normalization.proprio.normalize(self._vector(obs, K.PROPRIO, pc.proprio_dim, b))
         text = self.text(self._instructions(obs, b), self.device)
@@ -274,12 +305,15 @@ class SAWAMPolicy(nn.Module):
         return action
 
     # ------------------------------------------------------------------ persistence
-    def save_pretrained(self, path: str | Path) -> Path:
-        """Write the policy folder atomically (a reader sees the old folder or the complete new one)."""
+    def save_pretrained(self, path: str | Path, dit_state: Mapping[str, torch.Tensor] | None = None) -> Path:
+        """Write the policy folder atomically (a reader sees the old folder or the complete new one).
+
+        ``dit_state``: the DiT weights to write instead of ``self.denoiser.dit``'s (a gathered, unsharded
+        state dict when training under FSDP)."""
         path = Path(path)
         with atomic_dir(path) as tmp:
             write_json(tmp / "config.json", self.cfg.to_dict())
-            write_safetensors(tmp / "model.safetensors", self.denoiser.dit.state_dict(),
+            write_safetensors(tmp / "model.safetensors", dit_state or self.denoiser.dit.state_dict(),
                               metadata={"format": "sawam", "version": str(FORMAT_VERSION)})
             write_json(tmp / "normalization.json", self.normalization.to_dict())
             if self.codec is not None:

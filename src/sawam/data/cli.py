@@ -1,0 +1,193 @@
+"""``sawam convert | stats | inspect``: dataset subcommands, added to the ``sawam`` CLI by :func:`register`.
+
+    sawam convert SRC DST [--to lerobot|hdf5] [--mapping robosuite|libero|robocasa] [--fps N]
+                  [--rgb-storage video|image] [--depth-storage float32|uint16_mm] [--overwrite]
+    sawam stats PATH [--recompute] [--depth-mode log|linear|inverse] [--json]
+    sawam inspect PATH [--sheet out.png] [--episodes 0,1] [--frames 4]
+
+HDF5 reading options (all three): --mapping, --camera NAME=OBS_PREFIX (repeatable), --cameras a,b,
+--instruction TEXT (used when the file has none), --flip/--no-flip, --flip-mode, --depth-unit,
+--depth-near/--depth-far (metres), --proprio-keys k1,k2. Heavy imports happen inside the commands.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+MAPPING_PRESETS = ("robosuite", "libero", "robocasa")  # sawam.data.hdf5.PRESETS (not imported here: h5py)
+HDF5_SUFFIXES = (".hdf5", ".h5")
+
+
+def _add_read_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("HDF5 reading (robomimic / LIBERO / RoboCasa)")
+    g.add_argument("--mapping", choices=MAPPING_PRESETS, help="key-mapping preset (default: robosuite key names, "
+                   "no flip, depth in metres)")
+    g.add_argument("--camera", action="append", default=[], metavar="NAME=OBS_PREFIX",
+                   help="camera name -> obs key prefix, e.g. wrist=robot0_eye_in_hand (replaces the preset's)")
+    g.add_argument("--cameras", help="comma-separated subset of cameras to read")
+    g.add_argument("--instruction", help="instruction text for demos whose file has none")
+    g.add_argument("--flip", action=argparse.BooleanOptionalAction, default=None, help="flip images (and depth)")
+    g.add_argument("--flip-mode", choices=("vertical", "rot180"))
+    g.add_argument("--depth-unit", choices=("m", "mm", "normalized-robosuite"))
+    g.add_argument("--depth-near", type=float, help="near clip plane [m] for normalized-robosuite depth")
+    g.add_argument("--depth-far", type=float, help="far clip plane [m] for normalized-robosuite depth")
+    g.add_argument("--proprio-keys", help="comma-separated obs keys concatenated into proprio")
+
+
+def _mapping(args):
+    from .hdf5 import HDF5Mapping
+
+    m = HDF5Mapping.preset(args.mapping) if args.mapping else HDF5Mapping()
+    over: dict = {}
+    if args.camera:
+        cams = {}
+        for pair in args.camera:
+            name, sep, prefix = pair.partition("=")
+            if not sep or not name or not prefix:
+                raise ValueError(f"--camera expects NAME=OBS_PREFIX, got {pair!r}")
+            cams[name] = prefix
+        over["cameras"] = cams
+    for attr, val in (("instruction", args.instruction), ("flip_images", args.flip), ("flip_mode", args.flip_mode),
+                      ("depth_unit", args.depth_unit), ("depth_near", args.depth_near), ("depth_far", args.depth_far)):
+        if val is not None:
+            over[attr] = val
+    if args.proprio_keys:
+        over.update(proprio_keys=tuple(k for k in args.proprio_keys.split(",") if k), proprio_dims=None)
+    return replace(m, **over)
+
+
+def _open(args, path: str):
+    from .stats import open_dataset
+
+    cameras = tuple(c for c in args.cameras.split(",") if c) if args.cameras else None
+    if Path(path).suffix.lower() in HDF5_SUFFIXES:
+        return open_dataset(path, mapping=_mapping(args), cameras=cameras)
+    return open_dataset(path, cameras=cameras)
+
+
+def cmd_convert(args) -> int:
+    from ..io import atomic_dir
+    from .stats import load_or_compute_stats
+
+    src = _open(args, args.src)
+    dst = Path(args.dst)
+    to = args.to or ("hdf5" if dst.suffix.lower() in HDF5_SUFFIXES else "lerobot")
+    if dst.exists() and not args.overwrite:
+        raise ValueError(f"{dst}: already exists (pass --overwrite to replace it)")
+    if len(src) == 0:
+        raise ValueError(f"{src.path}: no episodes to convert")
+    fps = args.fps or src.fps
+    t0, steps = time.perf_counter(), 0
+
+    def episodes():
+        nonlocal steps
+        for i in range(len(src)):
+            ep = src.episode(i)
+            steps += ep.length
+            if not args.quiet:
+                print(f"  episode {i + 1}/{len(src)}: {ep.length} steps", file=sys.stderr)
+            yield ep
+
+    if to == "lerobot":
+        from .lerobot import LeRobotDataset, LeRobotWriter
+
+        with atomic_dir(dst) as tmp:  # nothing appears at dst unless the whole conversion succeeds
+            writer = LeRobotWriter(tmp, fps=fps, robot_type=args.robot_type, rgb_storage=args.rgb_storage,
+                                   depth_storage=args.depth_storage)
+            for ep in episodes():
+                writer.add_episode(ep)
+            writer.finalize()
+        out = LeRobotDataset(dst)
+    else:
+        from .hdf5 import HDF5Dataset, write_hdf5
+
+        m = _mapping(args)
+        first = src.episode(0, rgb=False) if hasattr(src, "frame") else src.episode(0)
+        cams = {**m.cameras, **{c: c for c in src.cameras if c not in m.cameras}}
+        over = {"cameras": cams, "fps": fps}
+        dims = m.proprio_dims or ()
+        if sum(dims) != first.proprio.shape[1] and len(m.proprio_keys) != 1:
+            over.update(proprio_keys=("proprio",), proprio_dims=(first.proprio.shape[1],))
+        m = replace(m, **over)
+        write_hdf5(dst, episodes(), m)
+        out = HDF5Dataset(dst, m, cameras=src.cameras)
+    print(f"wrote {len(out)} episodes ({steps} steps) to {dst} [{to}] in {time.perf_counter() - t0:.1f}s")
+    if not args.no_stats:
+        load_or_compute_stats(out)
+        from .stats import stats_path
+
+        print(f"statistics: {stats_path(dst)}")
+    return 0
+
+
+def cmd_stats(args) -> int:
+    from .inspect import describe
+    from .stats import load_or_compute_stats, stats_path
+
+    src = _open(args, args.path)
+    st = load_or_compute_stats(src, depth_mode=args.depth_mode, recompute=args.recompute)
+    if args.json:
+        print(json.dumps(st.to_dict(), indent=2))
+    else:
+        print(describe(src, st))
+        print(f"statistics: {stats_path(src.path)}")
+    return 0
+
+
+def cmd_inspect(args) -> int:
+    from .inspect import contact_sheet, describe
+    from .stats import load_or_compute_stats
+
+    src = _open(args, args.path)
+    st = load_or_compute_stats(src)
+    print(describe(src, st))
+    for i in range(min(len(src), args.list)):
+        ep = src.episode(i, rgb=False) if hasattr(src, "frame") else src.episode(i)
+        print(f"  episode {i}: {ep.length} steps  success={ep.success}  {ep.instruction!r}")
+    if len(src) > args.list:
+        print(f"  ... {len(src) - args.list} more")
+    if args.sheet:
+        episodes = [int(e) for e in args.episodes.split(",") if e.strip()]
+        print(f"contact sheet: {contact_sheet(src, args.sheet, episodes=episodes, frames=args.frames, stats=st)}")
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``convert``, ``stats`` and ``inspect`` to an ``argparse`` subparsers object (``fn`` default set)."""
+    p = subparsers.add_parser("convert", help="convert robomimic-style HDF5 <-> LeRobot v3 (atomic)")
+    p.add_argument("src", help="source: LeRobot v3 folder or .hdf5/.h5 file")
+    p.add_argument("dst", help="destination (written to a temporary path, then renamed)")
+    p.add_argument("--to", choices=("lerobot", "hdf5"),
+                   help="output format (default: hdf5 for .hdf5/.h5, else lerobot)")
+    p.add_argument("--fps", type=int, help="frames per second (default: the source's)")
+    p.add_argument("--robot-type", default="panda")
+    p.add_argument("--rgb-storage", choices=("video", "image"), default="video",
+                   help="LeRobot RGB: H.264 mp4 (lossy, small) or PNG in parquet (exact)")
+    p.add_argument("--depth-storage", choices=("float32", "uint16_mm"), default="float32",
+                   help="LeRobot depth: float32 metres (exact) or uint16 millimetres (1 mm steps)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing destination")
+    p.add_argument("--no-stats", action="store_true", help="do not compute the statistics JSON afterwards")
+    p.add_argument("--quiet", action="store_true")
+    _add_read_options(p)
+    p.set_defaults(fn=cmd_convert)
+
+    p = subparsers.add_parser("stats", help="compute (or load) dataset statistics, saved next to the dataset")
+    p.add_argument("path")
+    p.add_argument("--recompute", action="store_true", help="ignore the saved statistics")
+    p.add_argument("--depth-mode", choices=("log", "linear", "inverse"), default="log")
+    p.add_argument("--json", action="store_true", help="print the statistics JSON")
+    _add_read_options(p)
+    p.set_defaults(fn=cmd_stats)
+
+    p = subparsers.add_parser("inspect", help="print episodes, cameras, depth/action ranges; render a contact sheet")
+    p.add_argument("path")
+    p.add_argument("--sheet", metavar="PNG", help="write a contact sheet of RGB and colour-mapped depth")
+    p.add_argument("--episodes", default="0", help="comma-separated episodes for the sheet (default 0)")
+    p.add_argument("--frames", type=int, default=4, help="steps per camera row in the sheet")
+    p.add_argument("--list", type=int, default=10, help="how many episodes to list")
+    _add_read_options(p)
+    p.set_defaults(fn=cmd_inspect)

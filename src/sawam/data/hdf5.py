@@ -1,0 +1,413 @@
+"""robomimic-style HDF5 (robosuite collection, LIBERO, RoboCasa) as Episodes, and writing it back.
+
+Layout read and written (``T`` steps per demo)::
+
+    data/                      attrs: env_args (JSON), problem_info (LIBERO, JSON), total
+      demo_<i>/                attrs: num_samples, ep_meta (RoboCasa JSON), instruction/success (sawam)
+        actions                T,D
+        states                 T,S (optional)
+        obs/<cam><image_suffix>   T,H,W,3 uint8        e.g. obs/agentview_image
+        obs/<cam><depth_suffix>   T,H,W[,1]           in ``depth_unit`` (below)
+        obs/<proprio key>         T,k                 concatenated in ``proprio_keys`` order
+        camera/<cam>/intrinsics   3,3 ; camera/<cam>/extrinsics T,4,4    (sawam, optional)
+
+``depth_unit``: "m" metres; "mm" millimetres (uint16 or float; 0 = hole); "normalized-robosuite" the raw
+OpenGL depth buffer z in [0,1] that robosuite records, converted with the scene's clip planes as
+``near / (1 - z (1 - near/far))`` (robosuite's ``get_real_depth_map``; ``depth_near``/``depth_far`` in
+metres are ``model.vis.map.znear/zfar * model.stat.extent`` and must be given).
+A proprio key without '/' is looked up in ``obs/`` and then in the demo group (LIBERO's ``robot_states``).
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from .episode import Episode
+from .lerobot_frames import assert_metric_depth
+
+DEPTH_UNITS = ("m", "mm", "normalized-robosuite")
+FLIP_MODES = ("vertical", "rot180")
+__all__ = ["PRESETS", "HDF5Dataset", "HDF5Mapping", "instruction_from_filename", "write_hdf5"]
+COSMOS_PROPRIO = ("robot0_gripper_qpos", "robot0_eef_pos", "robot0_eef_quat")  # 2 + 3 + 4 = 9-D
+DEFAULT_INSTRUCTION_SOURCES = ("demo_attr:instruction", "demo_attr:ep_meta:lang",
+                               "file_attr:problem_info:language_instruction", "file_attr:instruction")
+ROBOSUITE_INSTRUCTIONS = {
+    "Lift": "lift the cube", "Stack": "stack the red cube on the green cube", "Door": "open the door",
+    "PickPlaceCan": "pick up the can and place it in its bin", "Wipe": "wipe the table",
+    "NutAssemblySquare": "put the square nut on the square peg", "ToolHang": "hang the tool on the frame",
+    "NutAssemblyRound": "put the round nut on the round peg", "TwoArmLift": "lift the pot with both arms",
+}
+
+
+@dataclass
+class HDF5Mapping:
+    """How a robomimic-style file maps onto :class:`Episode` (see the module docstring for the layout).
+
+    ``cameras``: sawam camera name -> obs key prefix. ``flip_images`` flips RGB and depth on read (and
+    back on write): ``flip_mode`` "vertical" (robosuite's OpenGL convention) or "rot180" (LIBERO, as
+    Cosmos-Policy/OpenVLA preprocess it). ``instruction_sources`` are tried in order:
+    ``demo_attr:NAME[:JSON_KEY...]``, ``file_attr:NAME[:JSON_KEY...]`` (on ``data`` then the file root),
+    ``filename`` (LIBERO file names) or ``env_name`` (robosuite ``env_args``); ``instruction`` is the
+    constant used when none yields text. ``proprio_dims`` split proprio back into keys when writing.
+    """
+
+    cameras: dict[str, str] = field(default_factory=lambda: {"wrist": "robot0_eye_in_hand", "agentview": "agentview"})
+    image_suffix: str = "_image"
+    depth_suffix: str = "_depth"
+    proprio_keys: tuple[str, ...] = COSMOS_PROPRIO
+    proprio_dims: tuple[int, ...] | None = (2, 3, 4)
+    action_key: str = "actions"
+    states_key: str | None = "states"
+    flip_images: bool = False
+    flip_mode: str = "vertical"
+    depth_unit: str = "m"
+    depth_near: float | None = None
+    depth_far: float | None = None
+    instruction_sources: tuple[str, ...] = DEFAULT_INSTRUCTION_SOURCES
+    instruction: str | None = None
+    fps: int | None = None  # None: env_args.env_kwargs.control_freq, else 20
+    filter_key: str | None = None  # e.g. "train": only the demos listed in mask/train
+
+    def __post_init__(self) -> None:
+        self.proprio_keys = tuple(self.proprio_keys)
+        self.instruction_sources = tuple(self.instruction_sources)
+        self.proprio_dims = tuple(self.proprio_dims) if self.proprio_dims is not None else None
+        if self.depth_unit not in DEPTH_UNITS:
+            raise ValueError(f"depth_unit must be one of {DEPTH_UNITS}, got {self.depth_unit!r}")
+        if self.flip_mode not in FLIP_MODES:
+            raise ValueError(f"flip_mode must be one of {FLIP_MODES}, got {self.flip_mode!r}")
+        if self.proprio_dims is not None and len(self.proprio_dims) != len(self.proprio_keys):
+            raise ValueError(f"proprio_dims {self.proprio_dims} must have one entry per proprio key "
+                             f"{self.proprio_keys}")
+        near, far = self.depth_near, self.depth_far
+        if near is not None and far is not None and not 0 < near < far:
+            raise ValueError(f"need 0 < depth_near < depth_far, got {near}, {far}")
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> HDF5Mapping:
+        if name not in PRESETS:
+            raise KeyError(f"HDF5 mapping preset {name!r} is unknown; presets: {sorted(PRESETS)}")
+        return replace(cls(**PRESETS[name]), **overrides)
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def image_key(self, cam: str) -> str:
+        return self.cameras[cam] + self.image_suffix
+
+    def depth_key(self, cam: str) -> str:
+        return self.cameras[cam] + self.depth_suffix
+
+
+PRESETS: dict[str, dict] = {
+    "robosuite": dict(flip_images=True, flip_mode="vertical", depth_unit="normalized-robosuite",
+                      instruction_sources=DEFAULT_INSTRUCTION_SOURCES + ("env_name",)),
+    "libero": dict(cameras={"wrist": "eye_in_hand", "agentview": "agentview"}, image_suffix="_rgb",
+                   proprio_keys=("robot_states",), proprio_dims=(9,), flip_images=True, flip_mode="rot180",
+                   instruction_sources=DEFAULT_INSTRUCTION_SOURCES + ("filename",), fps=20),
+    "robocasa": dict(cameras={"wrist": "robot0_eye_in_hand", "left": "robot0_agentview_left",
+                              "right": "robot0_agentview_right"}, fps=20),
+}
+
+
+def _flip(arr: np.ndarray, mapping: HDF5Mapping) -> np.ndarray:
+    """Flip ``T,H,W[,C]`` frames (an involution: the same call undoes it)."""
+    if not mapping.flip_images:
+        return arr
+    out = arr[:, ::-1] if mapping.flip_mode == "vertical" else arr[:, ::-1, ::-1]
+    return np.ascontiguousarray(out)
+
+
+def _demo_sort_key(name: str) -> tuple:
+    m = re.search(r"(\d+)$", name)
+    return (0, int(m.group(1)), name) if m else (1, 0, name)
+
+
+def _text(value) -> str | None:
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", "replace")
+    if isinstance(value, np.ndarray) and value.size == 1:
+        return _text(value.item())
+    return value if isinstance(value, str) else None
+
+
+class HDF5Dataset:
+    """A robomimic-style HDF5 file as an :class:`EpisodeSource` (one demo = one episode, read lazily)."""
+
+    def __init__(self, path, mapping: HDF5Mapping | None = None, *, cameras: Sequence[str] | None = None) -> None:
+        self.file = Path(path)
+        self.path = str(self.file)
+        self.mapping = mapping or HDF5Mapping()
+        self._h5, self._pid, self._lengths = None, None, None
+        f = self._open()
+        if "data" not in f:
+            raise KeyError(f"{self.path}: no 'data' group (expected robomimic layout data/demo_<i>/...)")
+        demos = sorted(f["data"].keys(), key=_demo_sort_key)
+        if self.mapping.filter_key is not None:
+            mask = f.get(f"mask/{self.mapping.filter_key}")
+            if mask is None:
+                raise KeyError(f"{self.path}: filter key 'mask/{self.mapping.filter_key}' not found")
+            keep = {_text(x) for x in mask[()]}
+            demos = [d for d in demos if d in keep]
+        self.demos = demos
+        cams = tuple(cameras) if cameras is not None else tuple(self.mapping.cameras)
+        unknown = [c for c in cams if c not in self.mapping.cameras]
+        if unknown:
+            raise KeyError(f"cameras {unknown} are not in the mapping's cameras {sorted(self.mapping.cameras)}")
+        self._cameras = cams
+        self._depth_cams: tuple[str, ...] = ()
+        if demos:
+            obs = self._group(demos[0]).get("obs")
+            if obs is None:
+                raise KeyError(f"{self.path}: data/{demos[0]}: no 'obs' group")
+            for cam in cams:
+                if self.mapping.image_key(cam) not in obs:
+                    raise KeyError(f"{self.path}: data/{demos[0]}: camera {cam!r} missing: expected key "
+                                   f"obs/{self.mapping.image_key(cam)}; obs keys: {sorted(obs.keys())}")
+            self._depth_cams = tuple(c for c in cams if self.mapping.depth_key(c) in obs)
+        if self._depth_cams and self.mapping.depth_unit == "normalized-robosuite" and (
+                self.mapping.depth_near is None or self.mapping.depth_far is None):
+            raise ValueError(f"{self.path}: depth_unit 'normalized-robosuite' needs depth_near and depth_far in metres "
+                             "(model.vis.map.znear/zfar * model.stat.extent); or give depth in metres")
+        self.fps = int(self.mapping.fps or self._control_freq() or 20)
+
+    # ------------------------------------------------------------------ EpisodeSource
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self._cameras
+
+    @property
+    def has_depth(self) -> bool:
+        return bool(self._depth_cams)
+
+    @property
+    def depth_cameras(self) -> tuple[str, ...]:
+        return self._depth_cams
+
+    def __len__(self) -> int:
+        return len(self.demos)
+
+    def lengths(self) -> list[int]:
+        if self._lengths is None:
+            key = self.mapping.action_key
+            self._lengths = [int(self._group(d)[key].shape[0]) if key in self._group(d) else 0 for d in self.demos]
+        return list(self._lengths)
+
+    def image_size(self, camera: str) -> tuple[int, int]:
+        shape = self._group(self.demos[0])["obs"][self.mapping.image_key(camera)].shape
+        return int(shape[1]), int(shape[2])
+
+    def episode(self, index: int, *, rgb: bool = True) -> Episode:
+        """Demo ``index`` (in ``demo_<i>`` numeric order); ``rgb=False`` leaves ``Episode.rgb`` empty."""
+        name = self._demo(index)
+        return self._read(name, slice(None), rgb)
+
+    def frame(self, episode_index: int, step: int) -> dict:
+        """One step: ``{"rgb": {cam: H,W,3}, "depth": {cam: H,W}, "proprio": P, "action": D}`` (h5py slicing)."""
+        name = self._demo(episode_index)
+        n = self.lengths()[episode_index]
+        if not 0 <= step < n:
+            raise IndexError(f"{self.path}: data/{name} has {n} steps, step {step} is out of range")
+        ep = self._read(name, slice(step, step + 1), True, validate=False)
+        return {"rgb": {c: v[0] for c, v in ep.rgb.items()}, "depth": {c: v[0] for c, v in ep.depth.items()},
+                "proprio": ep.proprio[0], "action": ep.actions[0]}
+
+    def close(self) -> None:
+        if self._h5 is not None:
+            self._h5.close()
+            self._h5 = None
+
+    def __enter__(self) -> HDF5Dataset:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"HDF5Dataset({self.path!r}, demos={len(self)}, cameras={self._cameras}, depth={self._depth_cams})"
+
+    # ------------------------------------------------------------------ internals
+    def _open(self) -> h5py.File:
+        if self._h5 is None or self._pid != os.getpid():
+            if not self.file.is_file():
+                raise FileNotFoundError(f"{self.path}: no such HDF5 file")
+            try:
+                self._h5, self._pid = h5py.File(self.file, "r"), os.getpid()
+            except OSError as e:
+                raise ValueError(f"{self.path}: cannot open as HDF5 ({e}); truncated or not an HDF5 file?") from e
+        return self._h5
+
+    def _group(self, name: str) -> h5py.Group:
+        return self._open()["data"][name]
+
+    def _demo(self, index: int) -> str:
+        n = len(self.demos)
+        if not -n <= index < n:
+            raise IndexError(f"{self.path}: episode {index} out of range ({n} demos)")
+        return self.demos[index % n]
+
+    def _control_freq(self) -> int | None:
+        try:
+            env = json.loads(_text(self._open()["data"].attrs.get("env_args")) or "{}")
+            return int(env.get("env_kwargs", {}).get("control_freq")) or None
+        except (ValueError, TypeError):
+            return None
+
+    def _array(self, g: h5py.Group, key: str, rows: slice, where: str) -> np.ndarray:
+        try:
+            return np.asarray(g[key][rows])
+        except KeyError:
+            raise KeyError(f"{where}/{key}: missing; keys here: {sorted(g.keys())}") from None
+        except OSError as e:
+            raise ValueError(f"{where}/{key}: unreadable ({e}); truncated file?") from e
+
+    def _read(self, name: str, rows: slice, with_rgb: bool, validate: bool = True) -> Episode:
+        m, g = self.mapping, self._group(name)
+        where = f"{self.path}: data/{name}"
+        actions = self._array(g, m.action_key, rows, where)
+        t = actions.shape[0] if actions.ndim else 0
+        if actions.ndim != 2:
+            raise ValueError(f"{where}/{m.action_key}: expected shape (T, D), got {actions.shape}")
+        if t == 0:
+            raise ValueError(f"{where}: empty episode (0 steps in {m.action_key})")
+        if t and not np.isfinite(actions).all():
+            steps = np.unique(np.nonzero(~np.isfinite(actions))[0])[:5].tolist()
+            raise ValueError(f"{where}/{m.action_key}: NaN/inf at steps {steps} (expected finite actions)")
+        obs = g.get("obs")
+        if obs is None:
+            raise KeyError(f"{where}: no 'obs' group")
+
+        def steps(arr: np.ndarray, key: str, trailing: tuple | None = None) -> np.ndarray:
+            if arr.shape[:1] != (t,):
+                raise ValueError(f"{where}/{key}: {arr.shape[0] if arr.ndim else 0} steps, expected {t} "
+                                 f"(the length of {m.action_key})")
+            if trailing is not None and (arr.ndim != 1 + len(trailing) or any(
+                    w is not None and a != w for a, w in zip(arr.shape[1:], trailing))):
+                want = ",".join("*" if w is None else str(w) for w in trailing)
+                raise ValueError(f"{where}/{key}: expected shape (T,{want}), got {arr.shape}")
+            return arr
+
+        parts = []
+        for key in m.proprio_keys:
+            if "/" not in key and key in obs:
+                src, label = obs, f"obs/{key}"
+            elif key in g:
+                src, label = g, key
+            else:
+                raise KeyError(f"{where}: proprio key {key!r} missing: expected obs/{key} (or {key} in the demo "
+                               f"group); obs keys: {sorted(obs.keys())}")
+            a = self._array(src, key, rows, where)
+            parts.append(steps(a.reshape(a.shape[0], -1) if a.ndim >= 1 else a, label))
+        proprio = np.concatenate(parts, axis=1).astype(np.float32) if parts else np.zeros((t, 0), np.float32)
+        rgb, depth = {}, {}
+        for cam in self._cameras if with_rgb else ():
+            img = steps(self._array(obs, m.image_key(cam), rows, f"{where}/obs"), f"obs/{m.image_key(cam)}",
+                        (None, None, 3))
+            if img.dtype != np.uint8:
+                raise TypeError(f"{where}/obs/{m.image_key(cam)}: expected uint8 RGB, got {img.dtype}")
+            rgb[cam] = _flip(img, m)
+        for cam in self._depth_cams:
+            key = m.depth_key(cam)
+            raw = self._array(obs, key, rows, f"{where}/obs")
+            if raw.ndim == 4 and raw.shape[-1] == 1:
+                raw = raw[..., 0]
+            raw = steps(raw, f"obs/{key}", (None, None))
+            d = _flip(self._to_metres(raw), m)
+            assert_metric_depth(d, f"{where}/obs/{key}", f"read as depth_unit={m.depth_unit!r}; "
+                                "set depth_unit='mm' if the file stores millimetres")
+            depth[cam] = d
+        states = None
+        if m.states_key and m.states_key in g:
+            states = steps(self._array(g, m.states_key, rows, where), m.states_key).astype(np.float64)
+            states = states.reshape(t, -1)
+        intr, extr = {}, {}
+        for cam in self._cameras:
+            c = g.get(f"camera/{cam}")
+            if c is not None and "intrinsics" in c:
+                intr[cam] = np.asarray(c["intrinsics"][()], np.float64)
+            if c is not None and "extrinsics" in c:
+                extr[cam] = steps(np.asarray(c["extrinsics"][rows], np.float64), f"camera/{cam}/extrinsics", (4, 4))
+        meta = json.loads(_text(g.attrs.get("sawam_meta")) or "{}")
+        meta.setdefault("source", self.path)
+        meta.setdefault("demo", name)
+        meta.setdefault("proprio_names", [f"{k}.{i}" for k, p in zip(m.proprio_keys, parts) for i in range(p.shape[1])])
+        ep = Episode(rgb=rgb, proprio=proprio, actions=actions.astype(np.float32),
+                     instruction=self._instruction(g, name), depth=depth, success=bool(g.attrs.get("success", True)),
+                     intrinsics=intr, extrinsics=extr, states=states, meta=meta)
+        if not validate:
+            return ep
+        if with_rgb:
+            return ep.validate(where)
+        ep.rgb = {c: np.broadcast_to(np.zeros((1, *self.image_size(c), 3), np.uint8), (t, *self.image_size(c), 3))
+                  for c in self._cameras}
+        ep.validate(where)
+        ep.rgb = {}
+        return ep
+
+    def _to_metres(self, raw: np.ndarray) -> np.ndarray:
+        m = self.mapping
+        if m.depth_unit == "m":
+            return raw.astype(np.float32)
+        if m.depth_unit == "mm":
+            return raw.astype(np.float32) / np.float32(1000.0)
+        z = raw.astype(np.float64)
+        near, far = float(m.depth_near), float(m.depth_far)
+        with np.errstate(divide="ignore", invalid="ignore"):  # z = 1 / (1 - near/far) would be a hole at infinity
+            return (near / (1.0 - z * (1.0 - near / far))).astype(np.float32)
+
+    def _instruction(self, g: h5py.Group, name: str) -> str:
+        m, f = self.mapping, self._open()
+        for src in m.instruction_sources:
+            kind, _, rest = src.partition(":")
+            text = None
+            if kind == "demo_attr":
+                text = _attr_text(g.attrs, rest)
+            elif kind == "file_attr":
+                text = _attr_text(f["data"].attrs, rest) or _attr_text(f.attrs, rest)
+            elif kind == "filename":
+                text = instruction_from_filename(self.file.name)
+            elif kind == "env_name":
+                env = _attr_text(f["data"].attrs, "env_args:env_name")
+                text = ROBOSUITE_INSTRUCTIONS.get(env, re.sub(r"(?<!^)(?=[A-Z])", " ", env).lower()) if env else None
+            else:
+                raise ValueError(f"instruction source {src!r}: kind must be demo_attr, file_attr, filename or env_name")
+            if text and text.strip():
+                return text.strip()
+        if m.instruction:
+            return m.instruction
+        raise ValueError(f"{self.path}: data/{name}: no instruction text: tried {list(m.instruction_sources)}; "
+                         "set HDF5Mapping.instruction (sawam convert --instruction TEXT)")
+
+
+def _attr_text(attrs, spec: str) -> str | None:
+    """``NAME[:KEY...]`` -> the attribute's text, walking JSON keys after the first ':'."""
+    name, *keys = spec.split(":")
+    value = _text(attrs.get(name)) if name in attrs else None
+    if value is None or not keys:
+        return value
+    try:
+        obj = json.loads(value)
+        for k in keys:
+            obj = obj[k]
+    except (ValueError, KeyError, TypeError):
+        return None
+    return obj if isinstance(obj, str) else None
+
+
+def instruction_from_filename(name: str) -> str | None:
+    """LIBERO: ``KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5`` -> ``turn on the stove``."""
+    stem = re.sub(r"(_demo)?\.(hdf5|h5)$", "", name)
+    words = stem.split("_")
+    scene = [i for i, w in enumerate(words) if "SCENE" in w]
+    words = words[scene[-1] + 1:] if scene else words
+    return " ".join(words) or None
+
+
+from .hdf5_write import write_hdf5  # noqa: E402  (re-exported via __all__; it needs HDF5Mapping above)

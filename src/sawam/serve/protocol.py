@@ -1,0 +1,358 @@
+"""The sawam policy-server wire protocol, version 1 (numpy + msgpack only; no torch, no pickle).
+
+Bodies are msgpack (``application/x-msgpack``, preferred) or JSON (``application/json``); a response
+uses the request's encoding. An n-d array is a tagged map, little-endian, C order::
+
+    {"__ndarray__": 1, "dtype": "uint8", "shape": [1, 3, 224, 224], "data": <bytes>}   (JSON: base64 text)
+
+dtypes: bool uint8 uint16 int32 int64 float16 float32 float64. ``POST /act`` request::
+
+    {"v": 1, "mode": "chunk" | "step", "session": "robot-1" (optional; or header X-Sawam-Session),
+     "seed": int | null, "return_future": bool, "num_steps": int | null, "future_depth_unit": "m" | "mm",
+     "obs": {"rgb":   {camera: uint8 B,3,H,W (or B,H,W,3)},
+             "depth": {camera: float32 B,H,W metres | uint16 B,H,W millimetres},    (depth policies)
+             "depth_unit": "m" | "mm" (required with depth; holes: 0 / NaN / inf in m, 0 in mm),
+             "proprio": float32 B,P,  "instruction": str | [B strings]}}
+
+``mode="chunk"``: ``{"v", "session", "actions": float32 B,H,D, ["value": B], ["future_rgb": {cam: uint8
+B,3,H,W}, "future_depth": {cam: B,H,W in future_depth_unit}, "future_depth_unit", "future_proprio": B,P],
+"timing": {"wait_ms", "model_ms"}}``. ``mode="step"``: the session's next action (``SAWAMPolicy.select_action``
+semantics: a new chunk every ``n_exec`` steps): ``{"v", "session", "action": B,D, "new_chunk": bool,
+"queued": int, "timing"}``. ``POST /reset`` ``{"v": 1, "session", "seed"}``. Errors (4xx/5xx) are JSON:
+``{"error": {"status", "message", "field"}}``. ``GET /metadata``: :class:`PolicyMetadata` as JSON.
+"""
+from __future__ import annotations
+
+import base64
+import json
+import math
+import re
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any, Mapping
+
+import msgpack
+import numpy as np
+
+PROTOCOL_VERSION = 1
+MSGPACK, JSON = "application/x-msgpack", "application/json"
+SESSION_HEADER = "X-Sawam-Session"
+ARRAY_TAG = "__ndarray__"
+DTYPES = ("bool", "uint8", "uint16", "int32", "int64", "float16", "float32", "float64")
+DEPTH_UNITS = {"m": "float32 metres", "mm": "uint16 millimetres"}
+MAX_PLAUSIBLE_METRES = 100.0  # = sawam.depth.MAX_PLAUSIBLE_METRES (not imported: that module needs torch)
+UNIT_SLACK = 10.0  # depth whose median is 10x outside the policy's bounds was sent in the wrong unit
+MAX_NDIM = 8
+SESSION_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,128}$")
+OBS_KEYS = ("rgb", "depth", "depth_unit", "proprio", "instruction")
+
+
+class ProtocolError(ValueError):
+    """A request the server refuses: ``status`` (400 undecodable, 401, 413, 422 invalid, 503 busy) and
+    the offending ``field`` (e.g. ``obs.depth/front``)."""
+
+    def __init__(self, message: str, status: int = 422, field: str | None = None) -> None:
+        super().__init__(message)
+        self.status, self.message, self.field = status, message, field
+
+    def to_wire(self) -> dict:
+        return {"error": {"status": self.status, "message": self.message, "field": self.field}}
+
+
+# ----------------------------------------------------------------------------- arrays and bodies
+def encode_array(a: np.ndarray, binary: bool = True) -> dict:
+    a = np.asarray(a)
+    if a.dtype.name not in DTYPES:
+        raise TypeError(f"dtype {a.dtype} cannot travel (allowed: {', '.join(DTYPES)})")
+    data = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).tobytes()
+    return {ARRAY_TAG: 1, "dtype": a.dtype.name, "shape": list(a.shape),
+            "data": data if binary else base64.b64encode(data).decode("ascii")}
+
+
+def decode_array(d: Mapping, where: str = "array") -> np.ndarray:
+    dtype, shape, data = d.get("dtype"), d.get("shape"), d.get("data")
+    if dtype not in DTYPES:
+        raise ProtocolError(f"{where}: dtype {dtype!r} is not one of {', '.join(DTYPES)}", 422, where)
+    if (not isinstance(shape, list) or len(shape) > MAX_NDIM
+            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
+        raise ProtocolError(f"{where}: shape must be a list of at most {MAX_NDIM} non-negative ints, got {shape!r}",
+                            400, where)
+    if isinstance(data, str):
+        try:
+            data = base64.b64decode(data, validate=True)
+        except ValueError:
+            raise ProtocolError(f"{where}: data is not valid base64", 400, where) from None
+    if not isinstance(data, (bytes, bytearray)):
+        raise ProtocolError(f"{where}: data must be bytes (msgpack bin) or base64 text (JSON)", 400, where)
+    dt = np.dtype(dtype).newbyteorder("<")
+    if len(data) != math.prod(shape) * dt.itemsize:
+        raise ProtocolError(f"{where}: {len(data)} data bytes do not match shape {shape} of {dtype} "
+                            f"({math.prod(shape) * dt.itemsize} bytes)", 400, where)
+    return np.frombuffer(data, dtype=dt).reshape(shape).astype(dt.newbyteorder("="), copy=True)
+
+
+def to_wire(tree: Any, binary: bool = True) -> Any:
+    """numpy arrays (and anything with ``.numpy()``, e.g. torch tensors) -> tagged maps; numpy scalars -> Python."""
+    if isinstance(tree, Mapping):
+        return {str(k): to_wire(v, binary) for k, v in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return [to_wire(v, binary) for v in tree]
+    if isinstance(tree, np.ndarray):
+        return encode_array(tree, binary)
+    if isinstance(tree, np.generic):
+        return tree.item()
+    if hasattr(tree, "detach") and hasattr(tree, "numpy"):
+        return encode_array(tree.detach().cpu().numpy(), binary)
+    return tree
+
+
+def from_wire(tree: Any, where: str = "") -> Any:
+    if isinstance(tree, dict):
+        if ARRAY_TAG in tree:
+            return decode_array(tree, where or "array")
+        return {k: from_wire(v, f"{where}/{k}" if where else str(k)) for k, v in tree.items()}
+    if isinstance(tree, list):
+        return [from_wire(v, f"{where}[{i}]") for i, v in enumerate(tree)]
+    return tree
+
+
+def _no_ext(code: int, data: bytes):
+    raise ValueError(f"msgpack extension type {code} is not part of the protocol")
+
+
+def pack(obj: Any, content_type: str = MSGPACK) -> bytes:
+    if content_type == JSON:
+        return json.dumps(to_wire(obj, binary=False), allow_nan=False).encode()
+    return msgpack.packb(to_wire(obj, binary=True), use_bin_type=True)
+
+
+def unpack(body: bytes, content_type: str = MSGPACK) -> Any:
+    """Decode a body; anything undecodable is a 400 ``ProtocolError``."""
+    try:
+        if content_type == JSON:
+            obj = json.loads(body)
+        else:
+            obj = msgpack.unpackb(body, raw=False, ext_hook=_no_ext, strict_map_key=True)
+    except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, RecursionError) as e:
+        kind = "JSON" if content_type == JSON else "msgpack"
+        raise ProtocolError(f"body is not valid {kind}: {e}", 400, "body") from None
+    return from_wire(obj)
+
+
+def content_type_of(header: str | None) -> str:
+    """The wire encoding named by a Content-Type / Accept header (msgpack when absent)."""
+    h = (header or MSGPACK).split(";")[0].strip().lower()
+    if h in (MSGPACK, "application/msgpack", "application/vnd.msgpack", "*/*", ""):
+        return MSGPACK
+    if h == JSON:
+        return JSON
+    raise ProtocolError(f"unsupported content type {h!r}: use {MSGPACK} or {JSON}", 415, "content-type")
+
+
+# ----------------------------------------------------------------------------- typed messages
+@dataclass(frozen=True)
+class PolicyMetadata:
+    """What a client needs to build observations (``GET /metadata``)."""
+
+    cameras: tuple[str, ...]
+    image_size: tuple[int, int]
+    with_depth: bool
+    depth_bounds_m: dict[str, tuple[float, float]]
+    action_dim: int
+    proprio_dim: int
+    action_horizon: int
+    n_exec: int
+    action_space: str
+    with_value: bool
+    num_steps: int
+    action_names: tuple[str, ...] = ()
+    action_units: str = "dataset units"
+    proprio_units: str = "dataset units"
+    depth_units: dict[str, str] = field(default_factory=lambda: dict(DEPTH_UNITS))
+    depth_mode: str = "log"
+    allow_resize: bool = False
+    max_batch: int = 16
+    max_body_bytes: int = 0
+    preset: str = ""
+    protocol_version: int = PROTOCOL_VERSION
+
+    def to_wire(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_wire(cls, d: Mapping) -> "PolicyMetadata":
+        names = {f.name for f in fields(cls)}
+        kw = {k: v for k, v in d.items() if k in names}
+        for k in ("cameras", "image_size", "action_names"):
+            if k in kw:
+                kw[k] = tuple(kw[k])
+        kw["depth_bounds_m"] = {c: tuple(b) for c, b in kw.get("depth_bounds_m", {}).items()}
+        return cls(**kw)
+
+
+def _opt_int(d: Mapping, key: str, lo: int, hi: int | None = None) -> int | None:
+    v = d.get(key)
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo or (hi is not None and v > hi):
+        raise ProtocolError(f"{key} must be an int in [{lo}, {hi if hi is not None else 'inf'}] or null, got {v!r}",
+                            422, key)
+    return v
+
+
+def request_session(d: Mapping, header: str | None = None) -> str | None:
+    s = d.get("session", None) or header
+    if s is not None and (not isinstance(s, str) or not SESSION_RE.match(s)):
+        raise ProtocolError(f"session must be 1-128 characters of [A-Za-z0-9_.:-], got {s!r}", 422, "session")
+    return s
+
+
+def check_version(d: Any) -> Mapping:
+    if not isinstance(d, dict):
+        raise ProtocolError(f"request body must be a map, got {type(d).__name__}", 400, "body")
+    v = d.get("v", PROTOCOL_VERSION)
+    if v != PROTOCOL_VERSION:
+        raise ProtocolError(f"protocol version {v!r} is not supported (server speaks {PROTOCOL_VERSION})", 400, "v")
+    return d
+
+
+@dataclass
+class ActRequest:
+    obs: dict
+    mode: str = "chunk"
+    session: str | None = None
+    seed: int | None = None
+    return_future: bool = False
+    num_steps: int | None = None
+    future_depth_unit: str = "m"
+
+    @classmethod
+    def from_wire(cls, d: Any, session_header: str | None = None, max_num_steps: int = 64) -> "ActRequest":
+        d = check_version(d)
+        unknown = sorted(set(d) - {"v", "obs", "mode", "session", "seed", "return_future", "num_steps",
+                                   "future_depth_unit"})
+        if unknown:
+            raise ProtocolError(f"unknown request fields {unknown}", 422, unknown[0])
+        if not isinstance(d.get("obs"), dict):
+            raise ProtocolError("request has no 'obs' map (the observation)", 422, "obs")
+        mode = d.get("mode", "chunk")
+        if mode not in ("chunk", "step"):
+            raise ProtocolError(f"mode must be 'chunk' or 'step', got {mode!r}", 422, "mode")
+        future = d.get("return_future", False)
+        if not isinstance(future, bool):
+            raise ProtocolError(f"return_future must be a bool, got {future!r}", 422, "return_future")
+        unit = d.get("future_depth_unit", "m")
+        if unit not in DEPTH_UNITS:
+            raise ProtocolError(f"future_depth_unit must be one of {list(DEPTH_UNITS)}, got {unit!r}", 422,
+                                "future_depth_unit")
+        req = cls(obs=d["obs"], mode=mode, session=request_session(d, session_header),
+                  seed=_opt_int(d, "seed", 0, 2**63 - 1), return_future=future,
+                  num_steps=_opt_int(d, "num_steps", 1, max_num_steps), future_depth_unit=unit)
+        if mode == "step" and (req.seed is not None or future or req.num_steps is not None):
+            raise ProtocolError("mode 'step' takes no seed/return_future/num_steps (it follows the session's "
+                                "stream, as select_action does; seed the stream with /reset)", 422, "mode")
+        return req
+
+
+# ----------------------------------------------------------------------------- observation validation
+def _array(x: Any, where: str) -> np.ndarray:
+    if not isinstance(x, np.ndarray):
+        raise ProtocolError(f"{where}: expected an array, got {type(x).__name__}", 422, where)
+    return x
+
+
+def _batch(where: str, b: int, seen: dict[str, int]) -> None:
+    seen[where] = b
+    if len(set(seen.values())) > 1:
+        raise ProtocolError(f"batch sizes disagree: {seen}", 422, where)
+
+
+def validate_observation(obs: Mapping, meta: PolicyMetadata) -> dict:
+    """Check an observation against ``meta``; returns numpy arrays the policy takes directly: RGB uint8,
+    depth float32 metres with every hole set to 0, proprio float32. Errors name the field and expectation."""
+    unknown = sorted(set(obs) - set(OBS_KEYS))
+    if unknown:
+        raise ProtocolError(f"unknown observation keys {unknown} (expected {list(OBS_KEYS)})", 422, f"obs.{unknown[0]}")
+    h, w = meta.image_size
+    seen: dict[str, int] = {}
+    out: dict[str, Any] = {"rgb": {}}
+    rgb = obs.get("rgb")
+    if not isinstance(rgb, dict):
+        raise ProtocolError(f"obs.rgb must map camera -> uint8 B,3,H,W (cameras {list(meta.cameras)})", 422, "obs.rgb")
+    sizes = {}
+    for cam in meta.cameras:
+        where = f"obs.rgb/{cam}"
+        if cam not in rgb:
+            raise ProtocolError(f"obs.rgb has no camera {cam!r} (given: {sorted(rgb)}; expected: {list(meta.cameras)})",
+                                422, where)
+        x = _array(rgb[cam], where)
+        if x.dtype != np.uint8:
+            raise ProtocolError(f"{where}: expected uint8 pixels, got {x.dtype}", 422, where)
+        if x.ndim != 4 or 3 not in (x.shape[1], x.shape[3]):
+            raise ProtocolError(f"{where}: expected shape B,3,H,W (or B,H,W,3), got {x.shape}", 422, where)
+        hw = x.shape[2:] if x.shape[1] == 3 else x.shape[1:3]
+        if not meta.allow_resize and hw != (h, w):
+            raise ProtocolError(f"{where}: expected {h}x{w} images (B,3,{h},{w}), got {x.shape}; resize on the "
+                                "client or start the server with --allow-resize", 422, where)
+        sizes[cam] = hw
+        _batch(where, x.shape[0], seen)
+        out["rgb"][cam] = x
+    if meta.with_depth:
+        out["depth"] = _depth(obs, meta, sizes, seen)
+    p = _array(obs.get("proprio"), "obs.proprio") if "proprio" in obs else None
+    if p is None:
+        raise ProtocolError(f"observation has no 'proprio' (expected float32 B,{meta.proprio_dim})", 422, "obs.proprio")
+    b = next(iter(seen.values()))
+    if not np.issubdtype(p.dtype, np.floating):
+        raise ProtocolError(f"obs.proprio: expected float32, got {p.dtype}", 422, "obs.proprio")
+    if p.shape != (b, meta.proprio_dim):
+        raise ProtocolError(f"obs.proprio: expected shape ({b}, {meta.proprio_dim}), got {p.shape}", 422, "obs.proprio")
+    if not np.isfinite(p).all():
+        bad = np.argwhere(~np.isfinite(p))[:3].tolist()
+        raise ProtocolError(f"obs.proprio: contains NaN or inf at [sample, dim] {bad}", 422, "obs.proprio")
+    out["proprio"] = p.astype(np.float32)
+    text = obs.get("instruction")
+    texts = [text] if isinstance(text, str) else text
+    if not isinstance(texts, list) or len(texts) not in (1, b) or not all(isinstance(t, str) and t for t in texts):
+        raise ProtocolError(f"obs.instruction: expected one non-empty string or a list of {b}, got {text!r}"[:300],
+                            422, "obs.instruction")
+    out["instruction"] = text if isinstance(text, str) else list(texts) * (b if len(texts) == 1 else 1)
+    if b < 1 or b > meta.max_batch:
+        raise ProtocolError(f"batch size {b} is outside [1, {meta.max_batch}]", 422, "obs")
+    return out
+
+
+def _depth(obs: Mapping, meta: PolicyMetadata, sizes: dict, seen: dict[str, int]) -> dict[str, np.ndarray]:
+    depth, unit = obs.get("depth"), obs.get("depth_unit")
+    if not isinstance(depth, dict):
+        raise ProtocolError(f"obs.depth must map camera -> B,H,W depth (this policy uses depth for "
+                            f"{list(meta.cameras)})", 422, "obs.depth")
+    if unit not in DEPTH_UNITS:
+        raise ProtocolError(f"obs.depth_unit must be declared: 'm' (float32 metres) or 'mm' (uint16 millimetres), "
+                            f"got {unit!r}", 422, "obs.depth_unit")
+    out = {}
+    for cam in meta.cameras:
+        where = f"obs.depth/{cam}"
+        if cam not in depth:
+            raise ProtocolError(f"obs.depth has no camera {cam!r} (given: {sorted(depth)}; expected: "
+                                f"{list(meta.cameras)})", 422, where)
+        x = _array(depth[cam], where)
+        if unit == "mm" and x.dtype != np.uint16:
+            raise ProtocolError(f"{where}: depth_unit 'mm' needs uint16 millimetres, got {x.dtype}", 422, where)
+        if unit == "m" and x.dtype not in (np.float32, np.float64):
+            hint = " (uint16 is millimetres: declare depth_unit='mm')" if x.dtype == np.uint16 else ""
+            raise ProtocolError(f"{where}: depth_unit 'm' needs float32 metres, got {x.dtype}{hint}", 422, where)
+        if x.ndim != 3 or x.shape[1:] != sizes[cam]:
+            hw = "x".join(map(str, sizes[cam]))
+            raise ProtocolError(f"{where}: expected shape B,H,W matching rgb/{cam} ({hw}), got {x.shape}", 422, where)
+        _batch(where, x.shape[0], seen)
+        m = x.astype(np.float32) * np.float32(0.001) if unit == "mm" else x.astype(np.float32)
+        ok = np.isfinite(m) & (m > 0)
+        m = np.where(ok, m, np.float32(0.0))
+        if ok.any():
+            med = float(np.median(m[ok]))
+            lo, hi = meta.depth_bounds_m.get(cam, (0.0, MAX_PLAUSIBLE_METRES))
+            if med > MAX_PLAUSIBLE_METRES or med > hi * UNIT_SLACK or med < lo / UNIT_SLACK:
+                raise ProtocolError(f"{where}: median depth {med:g} m (declared unit {unit!r}) is far outside the "
+                                    f"policy's range [{lo:g}, {hi:g}] m: wrong depth_unit?", 422, where)
+        out[cam] = m
+    return out

@@ -1,0 +1,1 @@
+"""Training: schedule, checkpoints that lose nothing, the loop (single process, DDP, FSDP)."""

@@ -1,0 +1,141 @@
+"""Key-step waypoint mode: quaternion post-processing, scoring, a tiny synthetic UR5 dataset trained with the
+``ur5-keystep`` preset (shrunk), and the trained policy served with real-sensor (uint16 mm) depth."""
+import numpy as np
+import pytest
+import torch
+from fastapi.testclient import TestClient
+
+from sawam import DepthCodec, Normalization, SAWAMPolicy, preset
+from sawam.client import PolicyClient
+from sawam.serve.keystep import (
+    MAX_KEY_STEPS,
+    MIN_KEY_STEPS,
+    WAYPOINT_NAMES,
+    WaypointPolicy,
+    canonicalize_quaternions,
+    keystep_batch,
+    partial_credit,
+    postprocess_waypoints,
+    synthetic_keystep_episodes,
+)
+from sawam.serve.server import create_app
+
+TINY_UR5 = {"dit.num_layers": 2, "dit.num_heads": 2, "dit.head_dim": 32, "dit.text_embed_dim": 64,
+            "dit.text_in_dim": 384, "dit.adaln_lora_dim": 16, "dit.learnable_pos_embed": True,
+            "policy.image_size": (32, 32), "tokenizer.vae.base_dim": 4, "text.kind": "minilm", "text.dim": 384,
+            "text.max_tokens": 16}
+
+
+def test_quaternions_are_renormalised_and_sign_canonical():
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(50, 4)) * rng.uniform(0.1, 3, (50, 1))
+    q[:5, 3] = -np.abs(q[:5, 3])
+    special = np.array([[0, 0, 0, 0], [np.nan, 0, 0, 1], [0, -1, 0, 0], [0, 0, 2, 0], [0.0, 0.0, 0.0, -2.0]])
+    out = canonicalize_quaternions(np.concatenate([q, special]))
+    assert np.allclose(np.linalg.norm(out, axis=-1), 1) and (out[:, 3] >= 0).all()
+    unit = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    assert np.allclose(np.abs((out[:50] * unit).sum(-1)), 1)  # the same rotation (q or -q)
+    assert out[50:].tolist() == [[0, 0, 0, 1], [0, 0, 0, 1], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
+    assert np.allclose(canonicalize_quaternions(-out), out)  # idempotent, sign-invariant
+    t = torch.from_numpy(q.astype(np.float32))
+    assert torch.allclose(canonicalize_quaternions(t), torch.from_numpy(out[:50].astype(np.float32)), atol=1e-6)
+    a = np.concatenate([rng.normal(size=(2, 3, 3)), -np.ones((2, 3, 4)), np.ones((2, 3, 1))], -1).astype(np.float32)
+    p = postprocess_waypoints(a)
+    assert p.dtype == np.float32 and np.array_equal(p[..., :3], a[..., :3]) and np.array_equal(p[..., 7], a[..., 7])
+    assert np.allclose(p[..., 3:7], 0.5)
+    with pytest.raises(ValueError, match="8"):
+        postprocess_waypoints(np.zeros((2, 7)))
+
+
+def test_partial_credit():
+    assert [partial_credit(k, 2) for k in range(3)] == [0.0, 0.5, 1.0]
+    assert [partial_credit(k, 4) for k in range(5)] == [0.0, 0.25, 0.5, 0.75, 1.0]
+    assert partial_credit([True, False, True, False], 4) == 0.5
+    for bad in ((3, 2), (-1, 4), ([True], 2), (1, 0)):
+        with pytest.raises(ValueError):
+            partial_credit(*bad)
+
+
+def test_synthetic_keystep_episodes():
+    eps = synthetic_keystep_episodes(24, (32, 32), seed=1)
+    lengths = [e.length for e in eps]
+    assert min(lengths) >= MIN_KEY_STEPS and max(lengths) <= MAX_KEY_STEPS and len(set(lengths)) > 3
+    for e in eps:
+        q = e.actions[:, 3:7]
+        assert e.actions.shape[1] == len(WAYPOINT_NAMES) and np.allclose(np.linalg.norm(q, axis=-1), 1, atol=1e-6)
+        assert (q[:, 3] > 0).all() and set(np.unique(e.actions[:, 7])) <= {0.0, 1.0}
+        assert np.array_equal(e.proprio[1:], e.actions[:-1])  # observation t is taken at waypoint t-1
+        assert e.meta["subgoals"][-1] == e.meta["n_subgoals"] and e.depth["front"][:, 0, 0].max() == 0  # holes
+        assert partial_credit(e.meta["subgoals"][-1], e.meta["n_subgoals"]) == 1.0
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """Intra-op threads spin-wait: on a shared 2-core runner one thread is several times faster."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    cfg = preset("ur5-keystep").replace(**TINY_UR5)
+    assert cfg.policy.action_space == "abs_eef_waypoint" and (cfg.policy.action_horizon, cfg.policy.n_exec) == (3, 2)
+    eps = synthetic_keystep_episodes(6, cfg.policy.image_size, seed=0)
+    norm = Normalization.fit(np.concatenate([e.actions for e in eps]), np.concatenate([e.proprio for e in eps]))
+    codec = DepthCodec.fit({"front": np.concatenate([e.depth["front"] for e in eps])}, mode=cfg.policy.depth_mode)
+    policy = SAWAMPolicy.build(cfg, normalization=norm, codec=codec)
+    assert keystep_batch(eps, cfg)["actions"].shape == (sum(e.length for e in eps), 3, 8)
+    batch = keystep_batch(eps, cfg, [(e, t) for e, ep in enumerate(eps) for t in range(ep.length)][::3])  # 16 samples
+    assert batch["actions"].shape[0] == 16 and batch["action_is_pad"].any()
+    batch = {**batch, "latents": policy.encode_latents(batch)}  # the tokenizer is frozen: encode once
+    opt = torch.optim.AdamW([p for p in policy.denoiser.parameters() if p.requires_grad], lr=1e-3)
+    losses = []
+    for _ in range(30):
+        loss, _ = policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    return policy, eps, losses
+
+
+def test_ur5_keystep_preset_trains(trained):
+    _, _, losses = trained
+    assert np.isfinite(losses).all()
+    assert np.mean(losses[-5:]) < 0.85 * np.mean(losses[:5]), losses
+
+
+def _obs(eps, t=1):
+    e = eps[1]
+    return {"rgb": {"front": e.rgb["front"][t:t + 2]}, "depth": {"front": e.depth["front"][t:t + 2]},
+            "proprio": e.proprio[t:t + 2], "instruction": e.instruction}
+
+
+def test_waypoint_outputs_are_unit_quaternions_locally_and_served(trained):
+    policy, eps, _ = trained
+    local = WaypointPolicy(policy)
+    obs = _obs(eps)
+    raw = policy.predict_chunk(obs, seed=3)["actions"]
+    out = local.predict_chunk(obs, seed=3)["actions"]
+    assert out.shape == (2, 3, 8) and torch.equal(out[..., :3], raw[..., :3])
+    q = out[..., 3:7]
+    assert torch.allclose(q.norm(dim=-1), torch.ones(2, 3), atol=1e-5) and (q[..., 3] >= 0).all()
+    mm = {"front": np.round(obs["depth"]["front"] * 1000).astype(np.uint16)}  # an Orbbec/RealSense-style frame
+    metres = {"front": mm["front"].astype(np.float32) * np.float32(0.001)}
+    with TestClient(create_app(policy)) as tc:
+        client = PolicyClient(http_client=tc)
+        meta = client.metadata()
+        assert meta.action_names == WAYPOINT_NAMES and meta.action_space == "abs_eef_waypoint"
+        assert (meta.action_horizon, meta.n_exec, meta.cameras) == (3, 2, ("front",))
+        got = client.predict_chunk({**obs, "depth": mm}, seed=3)["actions"]
+        assert np.array_equal(got, local.predict_chunk({**obs, "depth": metres}, seed=3)["actions"].numpy())
+        client.reset(seed=1)
+        steps = [client.select_action({**obs, "depth": mm}) for _ in range(3)]
+    local.reset(seed=1)
+    ref = [local.select_action({**obs, "depth": metres}).numpy() for _ in range(3)]
+    assert all(np.array_equal(s, r) for s, r in zip(steps, ref))
+    with pytest.raises(ValueError, match="not a waypoint policy"):
+        WaypointPolicy(SAWAMPolicy.build(preset("tiny").replace(**{"policy.with_depth": False, "dit.num_layers": 1,
+                                                                   "policy.image_size": (32, 32)})))
