@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from typing import Sequence
@@ -140,9 +141,10 @@ def build_parser() -> argparse.ArgumentParser:
     from .data import cache_cli
     from .data import cli as data_cli
     from .serve import cli as serve_cli
+    from .sim import cli as sim_cli
     from .train import cli as train_cli
 
-    for module in (data_cli, cache_cli, train_cli, serve_cli):  # each area registers its own subcommands; heavy imports stay inside them
+    for module in (data_cli, cache_cli, train_cli, sim_cli, serve_cli):  # each area registers its own subcommands; heavy imports stay inside them
         module.register(sub)
     return parser
 
@@ -151,8 +153,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)
-    except (KeyError, ValueError, FileNotFoundError, TypeError) as e:
-        print(f"sawam {args.command}: error: {e}", file=sys.stderr)
+    except (KeyError, ValueError, FileNotFoundError, TypeError, RuntimeError) as e:
+        if os.environ.get("SAWAM_DEBUG"):
+            raise
+        print(f"sawam {args.command}: error: {e}  (SAWAM_DEBUG=1 shows the traceback)", file=sys.stderr)
         return 2
 
 

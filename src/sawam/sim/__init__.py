@@ -1,0 +1,48 @@
+"""Simulation: robosuite RGB-D environments, scripted experts, collection, closed-loop evaluation,
+sensor perturbations, RGB-D regeneration from recorded states, and the LIBERO / RoboCasa harness.
+
+    from sawam.sim import SimEnv, make_expert, evaluate, collect
+
+Importing this package picks a headless GL back end before mujoco is imported: ``MUJOCO_GL`` if set,
+else ``egl`` when libEGL is present, else ``osmesa``. Everything heavy (robosuite, mujoco, torch)
+is imported lazily by the modules that need it.
+"""
+from __future__ import annotations
+
+import ctypes.util
+import os
+
+
+def _pick_gl_backend() -> str:
+    if "MUJOCO_GL" not in os.environ:
+        os.environ["MUJOCO_GL"] = "egl" if ctypes.util.find_library("EGL") else "osmesa"
+    backend = os.environ["MUJOCO_GL"].lower()
+    if backend in ("egl", "osmesa"):
+        os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+    return backend
+
+
+GL_BACKEND = _pick_gl_backend()
+
+_LAZY = {
+    "SimEnv": "env", "TASKS": "tasks", "TaskSpec": "tasks", "task_spec": "tasks", "Frame": "env",
+    "CameraRenderer": "render", "RenderSettings": "render", "RenderError": "render",
+    "make_expert": "experts", "ExpertPolicy": "experts", "RandomPolicy": "experts",
+    "collect": "collect", "EpisodeSink": "collect",
+    "evaluate": "evaluate", "EvalConfig": "evaluate", "episode_seed": "evaluate",
+    "Perturbation": "perturb", "parse_perturbations": "perturb",
+    "regenerate": "regenerate",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module 'sawam.sim' has no attribute {name!r}")
+
+
+__all__ = ["GL_BACKEND", "CameraRenderer", "EpisodeSink", "EvalConfig", "ExpertPolicy", "Frame", "Perturbation",
+           "RandomPolicy", "RenderError", "RenderSettings", "SimEnv", "TASKS", "TaskSpec", "collect", "episode_seed",
+           "evaluate", "make_expert", "parse_perturbations", "regenerate", "task_spec"]

@@ -1,0 +1,171 @@
+"""``sawam collect | eval | regenerate | libero-eval``: the simulation commands.
+
+Wire into the main parser with ``sawam.sim.cli.register(subparsers)``; each command sets ``fn``
+(returns an exit code). Heavy imports (robosuite, mujoco, torch) happen inside the commands.
+
+    sawam collect --task Lift --episodes 50 [--out data/Lift] [--cameras wrist,agentview,side] [--image-size 128]
+    sawam eval --policy DIR|expert|random|http://host:port --task Lift --episodes 50 --seeds 3 \
+               [--workers 4] [--perturb depth_holes=0.05,rgb_noise=0.02] [--videos 2] [--out results/]
+    sawam regenerate --source data/lift --out data/lift_224 --image-size 224 [--mode states|actions]
+    sawam libero-eval --suite libero_spatial --policy-url http://127.0.0.1:8777 --libero-python .venv-libero/bin/python
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+
+def _size(text: str) -> tuple[int, int]:
+    parts = [int(p) for p in text.lower().replace("x", ",").split(",") if p]
+    if len(parts) == 1:
+        parts *= 2
+    if len(parts) != 2 or min(parts) <= 0:
+        raise argparse.ArgumentTypeError(f"image size must be N or HxW, got {text!r}")
+    return parts[0], parts[1]
+
+
+def _cams(text: str | None):
+    return None if not text else tuple(c.strip() for c in text.split(",") if c.strip())
+
+
+def _seeds(text: str) -> tuple[int, ...]:
+    """``3`` -> seeds 0,1,2; ``195,196,197`` -> those seeds."""
+    if "," in text:
+        return tuple(int(s) for s in text.split(","))
+    return tuple(range(int(text)))
+
+
+def cmd_collect(args) -> int:
+    from .collect import collect
+
+    summary = collect(args.task, args.out or f"data/{args.task}", episodes=args.episodes, cameras=_cams(args.cameras),
+                      image_size=args.image_size, seed=args.seed, noise=args.noise, tail=args.tail,
+                      keep_failures=args.keep_failures, resume=args.resume, rgb_storage=args.rgb_storage,
+                      progress=not args.quiet)
+    print(json.dumps(summary))
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from .evaluate import EvalConfig, evaluate, format_report
+
+    out_dir = Path(args.out) if args.out else None
+    reports = []
+    for task in args.task.split(","):
+        cfg = EvalConfig(task=task, episodes=args.episodes, seeds=_seeds(args.seeds), cameras=_cams(args.cameras),
+                         image_size=args.image_size, horizon=args.horizon, n_exec=args.n_exec, workers=args.workers,
+                         threads=args.threads, perturb=args.perturb,
+                         video_dir=str(out_dir / "videos") if out_dir and args.videos else None, videos=args.videos,
+                         out=str(out_dir / f"eval_{task}.json") if out_dir else None, progress=not args.quiet)
+        report = evaluate(args.policy, cfg)
+        print(format_report(report))
+        reports.append(report)
+    if out_dir:
+        paths = [str(out_dir / ("eval_" + r["task"] + ".json")) for r in reports]
+        print("results: " + ", ".join(paths))
+    return 0
+
+
+def cmd_regenerate(args) -> int:
+    from .regenerate import regenerate
+
+    report = regenerate(args.source, args.out, cameras=_cams(args.cameras), image_size=args.image_size,
+                        mode=args.mode, drop_noops=not args.keep_noops, rgb_storage=args.rgb_storage,
+                        progress=not args.quiet)
+    print(f"{report['episodes_out']}/{report['episodes_in']} episodes written, {len(report['dropped'])} dropped, "
+          f"{report['noops_dropped']} no-op steps removed; report: {Path(args.out) / 'regenerate_report.json'}")
+    for d in report["dropped"][:20]:
+        print(f"  dropped episode {d['episode']}: {d['reason']}")
+    return 0
+
+
+def cmd_libero_eval(args) -> int:
+    """Run ``scripts/libero/libero_eval.py`` in the LIBERO environment as a client of a policy server."""
+    script = Path(__file__).resolve().parents[3] / "scripts" / "libero" / "libero_eval.py"
+    if not script.is_file():
+        raise FileNotFoundError(f"{script}: the LIBERO harness ships with the sawam source tree (scripts/libero)")
+    py = args.libero_python or os.environ.get("SAWAM_LIBERO_PYTHON")
+    if not py:
+        raise ValueError("--libero-python (or $SAWAM_LIBERO_PYTHON) must name the LIBERO environment's python "
+                         "(see scripts/libero/README.md)")
+    cmd = [py, str(script), "--suite", args.suite, "--policy-url", args.policy_url, "--out", args.out,
+           "--trials", str(args.trials), "--seeds", args.seeds]
+    if args.tasks:
+        cmd += ["--tasks", args.tasks]
+    return subprocess.call(cmd)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("collect", help="scripted-expert demonstrations -> a LeRobot v3 dataset (RGB-D)")
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--out", help="dataset folder (default: data/TASK)")
+    p.add_argument("--cameras", default="wrist,agentview,side")
+    p.add_argument("--image-size", type=_size, default=(128, 128), metavar="N|HxW")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", type=float, default=0.05, help="expert action noise std")
+    p.add_argument("--tail", type=int, default=10, help="steps recorded after the first success")
+    p.add_argument("--keep-failures", action="store_true")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted collection in --out")
+    p.add_argument("--rgb-storage", choices=("video", "image"), default="video")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(fn=cmd_collect)
+
+    p = subparsers.add_parser("eval", help="closed-loop evaluation in robosuite (success per seed, videos, JSON)")
+    p.add_argument("--policy", required=True, help="policy folder, http(s)://server, expert[:NOISE] or random")
+    p.add_argument("--task", required=True, help="task name (comma-separated for several)")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seeds", default="3", help="N (seeds 0..N-1) or a comma-separated list")
+    p.add_argument("--cameras", help="default: the policy's cameras")
+    p.add_argument("--image-size", type=_size, default=None, metavar="N|HxW", help="default: the policy's")
+    p.add_argument("--horizon", type=int, help="max steps (default: the task's)")
+    p.add_argument("--n-exec", type=int, help="actions executed per chunk (default: the policy's)")
+    p.add_argument("--workers", type=int, default=1, help="parallel episode processes")
+    p.add_argument("--threads", type=int, help="torch threads per worker (same value: identical results)")
+    p.add_argument("--perturb", help="e.g. depth_holes=0.05,rgb_noise=0.02,depth_noise=0.01,camera_pos=0.01,"
+                                     "camera_rot=2,light=0.5")
+    p.add_argument("--videos", type=int, default=0, help="rollout videos for the first N episodes of each seed")
+    p.add_argument("--out", help="folder for eval_TASK.json and videos/")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(fn=cmd_eval)
+
+    p = subparsers.add_parser("regenerate", help="re-render RGB-D from recorded simulator states")
+    p.add_argument("--source", required=True, help="dataset folder with states, or a rendered LIBERO HDF5")
+    p.add_argument("--out", required=True)
+    p.add_argument("--cameras", help="default: the source's cameras")
+    p.add_argument("--image-size", type=_size, default=(128, 128), metavar="N|HxW")
+    p.add_argument("--mode", choices=("states", "actions"), default="states")
+    p.add_argument("--keep-noops", action="store_true")
+    p.add_argument("--rgb-storage", choices=("video", "image"), default="video")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(fn=cmd_regenerate)
+
+    p = subparsers.add_parser("libero-eval", help="LIBERO protocol in its own environment, as a policy-server client")
+    p.add_argument("--suite", required=True, help="libero_spatial | libero_object | libero_goal | libero_10")
+    p.add_argument("--policy-url", default="http://127.0.0.1:8777")
+    p.add_argument("--libero-python", help="python of the LIBERO environment (default $SAWAM_LIBERO_PYTHON)")
+    p.add_argument("--trials", type=int, default=50)
+    p.add_argument("--seeds", default="195,196,197")
+    p.add_argument("--tasks", help="task indices, e.g. 0,1 (default: all 10)")
+    p.add_argument("--out", default="results/libero")
+    p.set_defaults(fn=cmd_libero_eval)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """A stand-alone parser with just these commands (tests; ``python -m sawam.sim.cli``)."""
+    parser = argparse.ArgumentParser(prog="sawam", description="sawam simulation commands")
+    register(parser.add_subparsers(dest="command", required=True))
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.fn(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

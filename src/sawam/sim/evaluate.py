@@ -1,0 +1,333 @@
+"""Closed-loop evaluation of a policy in a robosuite task: success per seed with 95% intervals.
+
+    from sawam.sim.evaluate import EvalConfig, evaluate
+    report = evaluate("runs/policy", EvalConfig("Lift", episodes=50, seeds=(0, 1, 2), workers=4))
+
+``policy``: a policy folder (:class:`~sawam.policy.SAWAMPolicy`), ``http(s)://...`` (a
+:class:`~sawam.client.PolicyClient`), ``expert`` / ``expert:NOISE`` (the scripted expert), ``random``,
+a picklable zero-argument factory, or (one worker only) a policy object. A policy has ``reset(seed)``
+and ``predict_chunk(obs, return_future=...)`` (chunks of ``n_exec`` actions are executed from its
+queue; the scene is rendered only when a new chunk is needed) and/or ``select_action(obs)``
+(rendered every step). ``needs_observation = False`` (experts, random) skips rendering;
+``attach(env)`` gives privileged access to the :class:`~sawam.sim.env.SimEnv`.
+
+Determinism: episode ``i`` of seed ``s`` resets the env, the policy and the perturbations with
+``episode_seed(s, i)``, so results do not depend on the worker count or order. Workers are spawned
+processes, each with its own env and GL context; a neural policy is bit-identical across worker
+counts when ``threads`` (torch threads per episode runner) is the same.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import pickle
+import sys
+import time
+from collections.abc import Callable, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .perturb import Perturbation, PerturbationSpec, parse_perturbations
+
+
+def episode_seed(seed: int, index: int) -> int:
+    """The seed of episode ``index`` under run seed ``seed`` (a 32-bit hash of both)."""
+    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score 95% interval of a success rate (well-behaved at 0% and 100%)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+@dataclass
+class EvalConfig:
+    """``cameras`` / ``image_size``: None -> the policy's (else wrist+agentview at 128 px).
+    ``videos``: rollout videos for the first ``videos`` episodes of each seed, into ``video_dir``."""
+
+    task: str
+    episodes: int = 50
+    seeds: Sequence[int] = (0, 1, 2)
+    cameras: Sequence[str] | None = None
+    image_size: tuple[int, int] | None = None
+    horizon: int | None = None
+    n_exec: int | None = None
+    workers: int = 1
+    threads: int | None = None
+    perturb: PerturbationSpec | str | None = None
+    video_dir: str | None = None
+    videos: int = 0
+    out: str | None = None
+    progress: bool = True
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.perturb, str) or self.perturb is None:
+            self.perturb = parse_perturbations(self.perturb)
+        self.seeds = tuple(int(s) for s in self.seeds)
+        if self.episodes < 1 or not self.seeds:
+            raise ValueError("need episodes >= 1 and at least one seed")
+
+
+def load_policy(spec: Any, task: str):
+    """A policy object from a spec (see the module docstring)."""
+    from .experts import ExpertPolicy, RandomPolicy
+
+    if not isinstance(spec, (str, os.PathLike)):
+        is_policy = hasattr(spec, "select_action") or hasattr(spec, "predict_chunk")
+        return spec if is_policy and not isinstance(spec, type) else spec()
+    spec = str(spec)
+    if spec == "random":
+        return RandomPolicy()
+    if spec == "expert" or spec.startswith("expert:"):
+        return ExpertPolicy(task, noise=float(spec.partition(":")[2] or 0.05))
+    if spec.startswith(("http://", "https://")):
+        from ..client import PolicyClient
+
+        return PolicyClient(spec)
+    from ..policy import SAWAMPolicy
+
+    return SAWAMPolicy.from_pretrained(spec)
+
+
+def policy_info(policy) -> dict[str, Any]:
+    """cameras, image_size, n_exec of a SAWAMPolicy (``cfg.policy``), a PolicyClient (``metadata()``), or None."""
+    pc = getattr(getattr(policy, "cfg", None), "policy", None)
+    if pc is None and hasattr(policy, "metadata"):
+        pc = policy.metadata()
+    if pc is None:
+        return {"cameras": None, "image_size": None, "n_exec": getattr(policy, "n_exec", None)}
+    return {"cameras": tuple(pc.cameras), "image_size": tuple(pc.image_size), "n_exec": int(pc.n_exec)}
+
+
+def _np(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+
+
+def _hwc(img: np.ndarray) -> np.ndarray:
+    return np.transpose(img, (1, 2, 0)) if img.ndim == 3 and img.shape[0] == 3 and img.shape[-1] != 3 else img
+
+
+@contextmanager
+def _torch_threads(n: int | None):
+    if n is None or "torch" not in sys.modules:
+        yield
+        return
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+class EpisodeRunner:
+    """One env + one policy; ``run(seed, index)`` plays one episode and returns its record."""
+
+    def __init__(self, cfg: EvalConfig, policy_spec: Any) -> None:
+        from .env import SimEnv
+
+        self.cfg = cfg
+        self.policy = load_policy(policy_spec, cfg.task)
+        info = policy_info(self.policy)
+        cams = cfg.cameras or info["cameras"] or ("wrist", "agentview")
+        size = tuple(cfg.image_size or info["image_size"] or (128, 128))
+        self.n_exec = cfg.n_exec or info["n_exec"]
+        self.needs_obs = getattr(self.policy, "needs_observation", True)
+        self.env = SimEnv(cfg.task, cameras=cams, image_size=size, horizon=cfg.horizon)
+
+    def _observe(self, pert: Perturbation | None):
+        if pert is None:
+            return self.env.observe()
+        frame = self.env.observe(scene_hook=pert.scene_hook if pert.needs_scene_hook else None)
+        return pert.apply(frame)
+
+    def run(self, seed: int, index: int) -> dict[str, Any]:
+        from .video import RolloutVideo
+
+        cfg, env, policy = self.cfg, self.env, self.policy
+        s = episode_seed(seed, index)
+        t0 = time.perf_counter()
+        env.reset(seed=s)
+        policy.reset(seed=s)
+        if hasattr(policy, "attach"):
+            policy.attach(env)
+        pert = Perturbation(cfg.perturb, s) if cfg.perturb.active else None
+        chunked = self.needs_obs and hasattr(policy, "predict_chunk")
+        video = None
+        if cfg.video_dir and index < cfg.videos:
+            video = RolloutVideo(Path(cfg.video_dir) / f"{cfg.task}_seed{seed}_ep{index:03d}.mp4",
+                                 with_future=chunked)
+        queue: list[np.ndarray] = []
+        futures: dict[int, tuple[dict, dict]] = {}
+        shown: tuple[dict, dict] = ({}, {})
+        success, renders, t = False, 0, -1
+        for t in range(env.horizon):
+            frame = None
+            if video is not None or (self.needs_obs and not (chunked and queue)):
+                frame = self._observe(pert)
+                renders += 1
+            obs = frame.policy_obs(env.instruction) if frame is not None else None
+            if chunked:
+                if not queue:
+                    out = policy.predict_chunk(obs, return_future=video is not None)
+                    acts = _np(out["actions"])[0]
+                    queue = list(acts[: self.n_exec or len(acts)])
+                    if video is not None and "future_rgb" in out:
+                        futures[t + len(acts)] = ({c: _hwc(_np(v)[0]) for c, v in out["future_rgb"].items()},
+                                                  {c: _np(v)[0] for c, v in out.get("future_depth", {}).items()})
+                action = queue.pop(0)
+            else:
+                action = _np(policy.select_action(obs)).reshape(-1)
+            if video is not None:
+                due = [k for k in futures if k <= t]
+                if due:
+                    shown = futures.pop(max(due))
+                    for k in due:
+                        futures.pop(k, None)
+                video.add(frame.rgb, frame.depth, *shown)
+            _, _, success = env.step(action)
+            if success:
+                break
+        path = video.write() if video is not None else None
+        final = hashlib.sha1(np.ascontiguousarray(env.get_state()).tobytes()).hexdigest()[:12]
+        return {"seed": int(seed), "index": int(index), "episode_seed": s, "success": bool(success),
+                "length": t + 1, "renders": renders, "final_state": final, "wall_s": time.perf_counter() - t0,
+                "video": str(path) if path else None}
+
+    def close(self) -> None:
+        self.env.close()
+        if hasattr(self.policy, "close"):
+            self.policy.close()
+
+
+_RUNNER: EpisodeRunner | None = None
+
+
+def _init_worker(cfg: EvalConfig, spec: Any, threads: int | None) -> None:
+    global _RUNNER
+    if threads is not None:
+        try:
+            import torch
+
+            torch.set_num_threads(int(threads))
+        except ImportError:
+            pass
+    _RUNNER = EpisodeRunner(cfg, spec)
+
+
+def _work(job: tuple[int, int]) -> dict[str, Any]:
+    return _RUNNER.run(*job)
+
+
+def summarize(records: list[dict], cfg: EvalConfig) -> dict[str, Any]:
+    per_seed = []
+    for seed in cfg.seeds:
+        rs = [r for r in records if r["seed"] == seed]
+        k, n = sum(r["success"] for r in rs), len(rs)
+        lo, hi = wilson_interval(k, n)
+        ok_lens = [r["length"] for r in rs if r["success"]]
+        per_seed.append({"seed": seed, "episodes": n, "successes": k, "success_rate": k / n, "ci95": [lo, hi],
+                         "mean_length": float(np.mean([r["length"] for r in rs])),
+                         "mean_length_success": float(np.mean(ok_lens)) if ok_lens else None})
+    k, n = sum(r["success"] for r in records), len(records)
+    rates = [p["success_rate"] for p in per_seed]
+    return {"success_rate": k / n, "ci95": list(wilson_interval(k, n)), "episodes": n,
+            "mean_over_seeds": float(np.mean(rates)), "std_over_seeds": float(np.std(rates)),
+            "mean_length": float(np.mean([r["length"] for r in records])), "per_seed": per_seed}
+
+
+def evaluate(policy: Any, cfg: EvalConfig) -> dict[str, Any]:
+    """Run ``cfg.episodes`` x ``len(cfg.seeds)`` episodes; returns (and with ``cfg.out`` writes) the report."""
+    jobs = [(seed, i) for seed in cfg.seeds for i in range(cfg.episodes)]
+    t0 = time.perf_counter()
+    bar = _progress(len(jobs), cfg)
+    records: list[dict] = []
+    if cfg.workers <= 1:
+        with _torch_threads(cfg.threads):
+            runner = EpisodeRunner(cfg, policy)
+            try:
+                for job in jobs:
+                    records.append(runner.run(*job))
+                    _tick(bar, records)
+            finally:
+                runner.close()
+    else:
+        import multiprocessing as mp
+
+        try:
+            pickle.dumps(policy)
+        except Exception as e:
+            raise TypeError(f"workers > 1 needs a picklable policy spec (a folder, 'expert', a factory); "
+                            f"got {type(policy).__name__} ({e})") from e
+        threads = cfg.threads if cfg.threads is not None else 1
+        with mp.get_context("spawn").Pool(cfg.workers, _init_worker, (cfg, policy, threads)) as pool:
+            for rec in pool.imap_unordered(_work, jobs):
+                records.append(rec)
+                _tick(bar, records)
+    if bar is not None:
+        bar.close()
+    order = {s: i for i, s in enumerate(cfg.seeds)}
+    records.sort(key=lambda r: (order[r["seed"]], r["index"]))
+    wall = time.perf_counter() - t0
+    cfg_d = {k: v for k, v in asdict(cfg).items() if k not in ("progress", "out", "perturb")}
+    report = {"task": cfg.task, "policy": policy if isinstance(policy, str) else type(policy).__name__,
+              "config": cfg_d, "perturbations": cfg.perturb.to_dict(), **summarize(records, cfg),
+              "wall_s": wall, "env_steps_per_s": sum(r["length"] for r in records) / max(wall, 1e-9),
+              "episodes_detail": records}
+    if cfg.out:
+        _write_json(cfg.out, report)
+    return report
+
+
+def _progress(total: int, cfg: EvalConfig):
+    if not cfg.progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=f"eval {cfg.task}", unit="ep", dynamic_ncols=True)
+
+
+def _tick(bar, records: list[dict]) -> None:
+    if bar is not None:
+        bar.update(1)
+        bar.set_postfix(success=f"{np.mean([r['success'] for r in records]):.0%}")
+
+
+def _write_json(path: str | os.PathLike, data: Any) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """Human-readable lines: one per seed, then the pooled rate."""
+    lines = [f"task {report['task']}  policy {report['policy']}  perturbations {report['perturbations'] or 'none'}"]
+    for p in report["per_seed"]:
+        lo, hi = p["ci95"]
+        lines.append(f"  seed {p['seed']}: {p['successes']}/{p['episodes']} = {p['success_rate']:.1%} "
+                     f"[95% CI {lo:.1%}, {hi:.1%}]  mean length {p['mean_length']:.1f}")
+    lo, hi = report["ci95"]
+    lines.append(f"  all: {report['success_rate']:.1%} [95% CI {lo:.1%}, {hi:.1%}]  "
+                 f"(mean over seeds {report['mean_over_seeds']:.1%} +- {report['std_over_seeds']:.1%})  "
+                 f"wall {report['wall_s']:.1f}s  {report['env_steps_per_s']:.1f} env steps/s")
+    return "\n".join(lines)
+
+
+PolicyFactory = Callable[[], Any]

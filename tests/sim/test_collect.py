@@ -1,0 +1,105 @@
+"""Collection writes a dataset the readers load (shapes, finite depth, states); regeneration re-renders it."""
+import json
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="module")
+def lift_dataset(tmp_path_factory):
+    from sawam.sim.collect import collect
+
+    root = tmp_path_factory.mktemp("sim") / "lift"
+    summary = collect("Lift", root, episodes=2, cameras=("wrist", "agentview"), image_size=(64, 64), tail=3,
+                      progress=False)
+    assert summary["episodes"] == 2
+    return root
+
+
+def test_collect_writes_a_readable_rgbd_dataset(lift_dataset):
+    from sawam.data.lerobot import LeRobotDataset
+
+    ds = LeRobotDataset(lift_dataset)
+    assert len(ds) == 2 and set(ds.cameras) == {"wrist", "agentview"}
+    ep = ds.episode(0)
+    t = ep.length
+    assert t == ds.lengths()[0] and 20 < t < 150
+    for cam in ("wrist", "agentview"):
+        assert ep.rgb[cam].shape == (t, 64, 64, 3) and ep.rgb[cam].dtype == np.uint8
+        assert ep.depth[cam].shape == (t, 64, 64) and np.isfinite(ep.depth[cam]).all()
+        assert 0.01 < np.median(ep.depth[cam]) < 5.0  # metres
+        assert ep.extrinsics[cam].shape == (t, 4, 4) and ep.intrinsics[cam].shape == (3, 3)
+    assert ep.proprio.shape == (t, 9) and ep.actions.shape == (t, 7)
+    assert np.abs(ep.actions).max() <= 1.0
+    assert ep.states.shape[0] == t and ep.success and ep.instruction == "lift the red cube"
+    assert ep.meta["task"] == "Lift" and ep.meta["cameras"]["wrist"] == "robot0_eye_in_hand"
+    ep.validate()
+
+
+def test_collect_resumes(lift_dataset, tmp_path):
+    import shutil
+
+    from sawam.data.lerobot import LeRobotDataset
+    from sawam.sim.collect import collect
+
+    root = tmp_path / "lift"
+    shutil.copytree(lift_dataset, root)
+    with pytest.raises(ValueError, match="other settings"):
+        collect("Lift", root, episodes=3, cameras=("wrist",), image_size=(64, 64), tail=3, resume=True,
+                progress=False)
+    summary = collect("Lift", root, episodes=3, cameras=("wrist", "agentview"), image_size=(64, 64), tail=3,
+                      resume=True, progress=False)
+    assert summary["attempts"] == 3
+    ds = LeRobotDataset(root)
+    assert len(ds) == 3
+    assert ds.episode(2).meta["attempt"] == 2
+    # resumed episodes are the ones a single run would have written
+    np.testing.assert_array_equal(ds.episode(1).states, LeRobotDataset(lift_dataset).episode(1).states)
+
+
+def test_regenerate_rerenders_from_states(lift_dataset, tmp_path):
+    from sawam.data.lerobot import LeRobotDataset
+    from sawam.sim.regenerate import regenerate
+
+    out = tmp_path / "regen"
+    report = regenerate(lift_dataset, out, cameras=("agentview", "side"), image_size=(32, 48), progress=False)
+    assert report["episodes_out"] == 2 and not report["dropped"]
+    assert json.loads((out / "regenerate_report.json").read_text())["episodes_in"] == 2
+    src, ds = LeRobotDataset(lift_dataset).episode(0), LeRobotDataset(out).episode(0)
+    assert set(ds.cameras) == {"agentview", "side"}
+    assert ds.depth["side"].shape == (src.length, 32, 48)
+    np.testing.assert_allclose(ds.actions, src.actions)
+    # collection observes robosuite's kinematics of the last physics substep (2 ms before the recorded
+    # state); a re-render from the state is exact, so the two differ by at most one substep of motion
+    np.testing.assert_allclose(ds.proprio, src.proprio, atol=2e-3)
+    np.testing.assert_allclose(ds.extrinsics["agentview"], src.extrinsics["agentview"], atol=1e-9)
+
+
+def test_regenerate_drops_noops_and_failed_replays(lift_dataset, tmp_path):
+    from sawam.data.episode import Episode
+    from sawam.data.lerobot import LeRobotDataset
+    from sawam.sim.regenerate import _Episodes, noop_mask, regenerate
+
+    acts = np.array([[0.1] * 6 + [-1], [0] * 6 + [-1], [0] * 6 + [1], [0] * 6 + [1]], np.float32)
+    np.testing.assert_array_equal(noop_mask(acts), [False, True, False, True])
+    src = LeRobotDataset(lift_dataset)
+    good = src.episode(0)
+    a = good.actions.copy()
+    a[5:8] = 0.0
+    a[5:8, 6] = a[4, 6]  # three no-ops after step 4
+    padded = Episode(good.rgb, good.proprio, a, good.instruction, good.depth, True, good.intrinsics,
+                     good.extrinsics, good.states, good.meta)
+    bad = Episode(good.rgb, good.proprio, good.actions, good.instruction, good.depth, True, good.intrinsics,
+                  good.extrinsics, np.repeat(good.states[:1], good.length, 0), good.meta)  # never lifts the cube
+    report = regenerate(_Episodes("mem", [padded, bad]), tmp_path / "r", image_size=(32, 32), progress=False)
+    assert report["episodes_out"] == 1 and report["noops_dropped"] == 3
+    assert report["dropped"] == [{"episode": 1, "reason": "final recorded state does not satisfy the task"}]
+    assert LeRobotDataset(tmp_path / "r").episode(0).length == good.length - 3
+
+
+def test_regenerate_action_replay(lift_dataset, tmp_path):
+    from sawam.sim.regenerate import regenerate
+
+    report = regenerate(lift_dataset, tmp_path / "a", image_size=(32, 32), mode="actions", episodes=[0],
+                        progress=False)
+    assert report["episodes_out"] == 1, report

@@ -1,0 +1,114 @@
+"""Closed-loop evaluator: expert ~100%, random ~0%, worker count does not change results, chunk queue,
+videos with the predicted future, and a real SAWAMPolicy driven through the batch contract."""
+import json
+
+import numpy as np
+import pytest
+
+from sawam.sim.evaluate import EvalConfig, evaluate, wilson_interval
+
+
+def _outcomes(report):
+    return [(r["seed"], r["index"], r["episode_seed"], r["success"], r["length"], r["final_state"])
+            for r in report["episodes_detail"]]
+
+
+def test_wilson_interval():
+    lo, hi = wilson_interval(50, 50)
+    assert hi == 1.0 and 0.92 < lo < 0.94
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and 0.27 < hi < 0.29
+
+
+def test_expert_succeeds_random_fails(tmp_path):
+    out = tmp_path / "expert.json"
+    rep = evaluate("expert", EvalConfig("Lift", episodes=2, seeds=(0, 1), out=str(out), progress=False))
+    assert rep["success_rate"] == 1.0 and [p["success_rate"] for p in rep["per_seed"]] == [1.0, 1.0]
+    saved = json.loads(out.read_text())
+    assert saved["per_seed"][0]["ci95"][1] == 1.0 and len(saved["episodes_detail"]) == 4
+    assert all(r["renders"] == 0 for r in rep["episodes_detail"])  # privileged expert: nothing rendered
+    rnd = evaluate("random", EvalConfig("Lift", episodes=2, seeds=(0,), horizon=40, progress=False))
+    assert rnd["success_rate"] == 0.0 and rnd["mean_length"] == 40
+
+
+def test_worker_count_does_not_change_results():
+    cfg = dict(episodes=3, seeds=(5, 6), progress=False)
+    one = evaluate("expert:0.2", EvalConfig("Lift", workers=1, **cfg))
+    two = evaluate("expert:0.2", EvalConfig("Lift", workers=2, **cfg))
+    assert _outcomes(one) == _outcomes(two)
+    assert len({r[4] for r in _outcomes(one)}) > 1  # noisy episodes differ from each other
+
+
+class ChunkPolicy:
+    """Chunks of H small random actions; 'predicts' the current frame as the future (a stand-in world model)."""
+
+    H = 6
+    n_exec = 3
+
+    def reset(self, seed=None):
+        self.rng = np.random.default_rng(seed)
+        self.holes = []
+
+    def predict_chunk(self, obs, return_future=False):
+        self.holes.append(float(np.mean(obs["depth"]["agentview"] == 0)))
+        assert obs["rgb"]["wrist"].shape == (1, 32, 32, 3) and obs["depth"]["wrist"].shape == (1, 32, 32)
+        assert obs["proprio"].shape == (1, 9) and obs["instruction"] == "lift the red cube"
+        out = {"actions": self.rng.uniform(-0.2, 0.2, (1, self.H, 7))}
+        if return_future:
+            out["future_rgb"] = {c: np.transpose(v, (0, 3, 1, 2)) for c, v in obs["rgb"].items()}
+            out["future_depth"] = dict(obs["depth"])
+        return out
+
+
+def test_chunk_queue_renders_only_when_observing_and_writes_videos(tmp_path):
+    import av
+
+    cfg = EvalConfig("Lift", episodes=2, seeds=(0,), horizon=10, cameras=("wrist", "agentview"), image_size=(32, 32),
+                     video_dir=str(tmp_path / "videos"), videos=1, perturb="depth_holes=0.2", progress=False)
+    policy = ChunkPolicy()
+    rep = evaluate(policy, cfg)
+    assert 0.1 < np.mean(policy.holes) < 0.3  # the policy saw the perturbed depth
+    with_video, without = rep["episodes_detail"]
+    assert without["renders"] == 4 and without["video"] is None  # ceil(10 / n_exec=3) observations
+    assert with_video["renders"] == 10
+    with av.open(with_video["video"]) as f:
+        frames = [fr.to_ndarray(format="rgb24") for fr in f.decode(video=0)]
+    assert len(frames) == 10
+    assert frames[0].shape == (64, 128, 3)  # 2 cameras x [rgb | depth | future rgb | future depth]
+    assert frames[0][:32, 64:].max() < 30 and frames[-1][:32, 64:].max() > 30  # future shown once it is due
+
+
+def test_sawam_policy_in_the_loop(tmp_path):
+    pytest.importorskip("diffusers")
+    from sawam import DepthCodec, SAWAMPolicy
+    from tests.helpers import micro_config
+
+    cfg = micro_config()
+    rng = np.random.default_rng(0)
+    codec = DepthCodec.fit({c: rng.uniform(0.05, 3.0, (2, 32, 32)).astype(np.float32) for c in cfg.policy.cameras},
+                           mode=cfg.policy.depth_mode)
+    policy = SAWAMPolicy.build(cfg, codec=codec)
+    folder = policy.save_pretrained(tmp_path / "policy")
+    rep = evaluate(str(folder), EvalConfig("Lift", episodes=1, seeds=(0,), horizon=6, videos=1,
+                                           video_dir=str(tmp_path / "v"), progress=False))
+    ep = rep["episodes_detail"][0]
+    assert ep["length"] == 6 and ep["video"] and rep["config"]["image_size"] is None
+
+
+class StepPolicy:
+    """select_action only: observed at every step."""
+
+    def reset(self, seed=None):
+        self.seen = 0
+
+    def select_action(self, obs):
+        self.seen += 1
+        assert obs["depth"]["wrist"].shape == (1, 32, 32) and obs["proprio"].shape == (1, 9)
+        return np.zeros((1, 7), np.float32)
+
+
+def test_select_action_policy_is_observed_every_step():
+    policy = StepPolicy()
+    rep = evaluate(policy, EvalConfig("Lift", episodes=1, seeds=(0,), horizon=5, cameras=("wrist",),
+                                      image_size=(32, 32), progress=False))
+    assert rep["episodes_detail"][0]["renders"] == 5 and policy.seen == 5
