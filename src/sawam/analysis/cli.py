@@ -1,0 +1,209 @@
+"""``sawam roundtrip | worldmodel | failure``: the paper's analyses, added to the CLI by :func:`register`.
+
+    sawam roundtrip --data DATASET --tokenizer POLICY_DIR|VAE_DIR|WAN.pth|identity --out DIR [--frames 64]
+                    [--modes linear,inverse,log] [--size HxW] [--reference clipped|input]
+    sawam worldmodel --policy DIR [--policy DIR2 ...] --data DATASET --out DIR [--samples 64]
+                     [--episodes 3,7] [--lpips-backbone alexnet-owt-*.pth --lpips-linear alex.pth]
+    sawam failure --rollouts DIR_OR_FILE [...] --out DIR [--fpr 0.13] [--method pixel|chamfer|centroid]
+
+Each writes a report folder: ``summary.md``, PNG figures, ``results.json``. HDF5 datasets take the
+reading options of ``sawam stats`` (--mapping, --camera, ...). Heavy imports happen inside the commands.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+
+def _size(text: str | None) -> tuple[int, int] | None:
+    if not text:
+        return None
+    h, sep, w = text.lower().partition("x")
+    try:
+        return (int(h), int(w)) if sep else (int(h), int(h))
+    except ValueError:
+        raise ValueError(f"--size expects HxW (e.g. 224x224), got {text!r}") from None
+
+
+def _ints(text: str | None) -> list[int] | None:
+    return None if not text else [int(x) for x in text.split(",") if x.strip()]
+
+
+# ---------------------------------------------------------------------------------------------- roundtrip
+def cmd_roundtrip(args) -> int:
+    import torch
+
+    from ..data.cli import _open
+    from ..data.stats import load_or_compute_stats
+    from . import plots
+    from .report import Report
+    from .roundtrip import depth_roundtrip, load_tokenizer, markdown_tables, roundtrip_frames, sample_depth_frames
+
+    modes = tuple(m for m in args.modes.split(",") if m)
+    tok, info = load_tokenizer(args.tokenizer, args.vae_config)
+    if hasattr(tok, "to"):
+        tok = tok.to(args.device)
+    source = _open(args, args.data)
+    codec = load_or_compute_stats(source).depth_codec()
+    size = _size(args.size) or info.get("image_size")
+    depths, picks = sample_depth_frames(source, args.frames, seed=args.seed, size=size)
+    dtype = torch.float64 if args.dtype == "float64" else torch.float32
+    res = depth_roundtrip(depths, tok, modes, codec, reference=args.reference, dtype=dtype, batch_size=args.batch_size)
+    res.tokenizer = f"{info['kind']}: {info.get('path', '')}".rstrip(": ")
+    rep = Report(args.out, "Tokenizer depth round trip (paper Table I a)")
+    shape = next(iter(depths.values())).shape
+    rep.text(f"Dataset `{source.path}`, tokenizer {res.tokenizer}; {len(picks)} frames per camera at "
+             f"{shape[1]}x{shape[2]}; codec bounds (P2/P98 of the dataset): "
+             + ", ".join(f"{c} {a:.3f}-{b:.3f} m" for c, (a, b) in res.bounds.items()) + ".")
+    rep.section("Depth reconstruction", markdown_tables(res))
+    rep.image(plots.plot_error_vs_depth(res, rep.path("error_vs_depth.png")), "AbsRel vs true depth per normalisation")
+    from ..depth import DepthCodec
+
+    rows = []
+    for cam, d in depths.items():
+        for mode in modes:
+            c = DepthCodec(bounds=codec.bounds, mode=mode, fill=codec.fill)
+            rec = roundtrip_frames(d[:1], c, cam, tok, dtype=dtype)[0]
+            rows.append({"label": f"{cam} {mode}", "true_depth": d[0], "pred_depth": rec, "bounds": codec.bounds[cam]})
+    rep.image(plots.save_prediction_grid(rows, rep.path("examples.png"), "input vs round trip (first frame)"),
+              "colour-mapped depth: input, round trip, |error|")
+    out = rep.write({**res.to_dict(), "dataset": str(source.path), "frames_used": picks})
+    print(markdown_tables(res))
+    print(f"report: {out}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- worldmodel
+def cmd_worldmodel(args) -> int:
+    from ..data.cli import _open
+    from ..policy import SAWAMPolicy
+    from .lpips import UNAVAILABLE_WHY, load_lpips
+    from .report import Report
+    from .worldmodel import evaluate_world_model, held_out_episodes, markdown_comparison, sample_steps, save_examples
+
+    names = args.name or []
+    if names and len(names) != len(args.policy):
+        raise ValueError(f"--name given {len(names)} times for {len(args.policy)} --policy")
+    source = _open(args, args.data)
+    lpips = load_lpips(args.lpips_backbone, args.lpips_linear, device=args.device)
+    if lpips is None:
+        print(UNAVAILABLE_WHY, file=sys.stderr)
+    rep = Report(args.out, "World-model prediction quality (paper Table II)")
+    results, steps = [], None
+    for i, path in enumerate(args.policy):
+        policy = SAWAMPolicy.from_pretrained(path, device=args.device)
+        if steps is None:  # one set of samples for every policy: the first policy's held-out episodes
+            episodes = _ints(args.episodes) or held_out_episodes(source, policy.cfg)
+            steps = sample_steps(source, episodes, args.samples, args.seed)
+        name = names[i] if names else f"{policy.cfg.name}{'-rgbd' if policy.cfg.policy.with_depth else '-rgb'}:{path}"
+        res = evaluate_world_model(policy, source, steps=steps, seed=args.seed, batch_size=args.batch_size,
+                                   num_steps=args.num_steps, lpips=lpips, examples=args.examples, name=name)
+        results.append(res)
+        if res.examples:
+            rep.image(save_examples(res, rep.path(f"examples_{i}.png")), f"{name}: truth vs prediction")
+        del policy
+    table = markdown_comparison(results)
+    rep.parts.insert(0, f"## Prediction quality\n\nDataset `{source.path}`, {len(steps)} held-out steps from "
+                        f"episodes {sorted({e for e, _ in steps})}.\n\n{table}")
+    out = rep.write({"dataset": str(source.path), "steps": steps, "lpips": lpips is not None,
+                     "policies": [r.to_dict() for r in results]})
+    print(table)
+    print(f"report: {out}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- failure
+def cmd_failure(args) -> int:
+    from . import plots
+    from .failure import markdown_roc, roc_report
+    from .records import iter_records
+    from .report import Report
+
+    records = list(iter_records(*args.rollouts))
+    if not records:
+        raise ValueError(f"no rollout records (*.npz, *.json) in {args.rollouts}")
+    errors = [r.error(args.method, args.reduce, args.min_pixels) for r in records]
+    success = [r.success for r in records]
+    roc = roc_report(errors, success, fpr=args.fpr)
+    rep = Report(args.out, "Object-region 3D prediction error vs rollout success (paper Fig. 5)")
+    rep.text(f"{len(records)} rollouts; error method `{args.method}` (metres), frames reduced by `{args.reduce}`; "
+             "failures are the positive class, flagged when error >= threshold.")
+    rep.section("Failure detection", markdown_roc(roc))
+    rep.image(plots.plot_error_box(errors, success, rep.path("box.png")), "object-region 3D error: success vs failure")
+    rep.image(plots.plot_roc(roc, rep.path("roc.png")), "ROC of failure detection")
+    with_arrays = [i for i, r in enumerate(records) if r.frames and math.isfinite(errors[i])]
+    if with_arrays and args.examples > 0:
+        order = sorted(with_arrays, key=lambda i: errors[i])
+        pick = list(dict.fromkeys(order[: args.examples // 2] + order[::-1][: args.examples - args.examples // 2]))
+        rows = []
+        for i in pick:
+            r = records[i]
+            row = {"label": f"{'success' if r.success else 'failure'} {errors[i]:.3f} m", "true_depth": r.real_depth[0],
+                   "pred_depth": r.pred_depth[0], "mask": r.mask[0]}
+            if r.pred_rgb is not None and r.real_rgb is not None:
+                row.update(true_rgb=r.real_rgb[0], pred_rgb=r.pred_rgb[0])
+            rows.append(row)
+        rep.image(plots.save_prediction_grid(rows, rep.path("examples.png"), "lowest / highest error rollouts"),
+                  "realised vs predicted depth (object mask outlined)")
+    per = [{"path": r.path, "success": r.success, "error": e, **{k: v for k, v in r.meta.items() if k != "format"}}
+           for r, e in zip(records, errors)]
+    out = rep.write({"method": args.method, "reduce": args.reduce, "roc": roc, "rollouts": per})
+    print(markdown_roc(roc))
+    op = roc["operating_point"]
+    print(json.dumps({"auc": roc["auc"], "detection_at_fpr": op["tpr"], "fpr": op["fpr"],
+                      "threshold": op["threshold"]}))
+    print(f"report: {out}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- register
+def register(subparsers) -> None:
+    """Add ``roundtrip``, ``worldmodel`` and ``failure`` to an ``argparse`` subparsers object."""
+    from ..data.cli import _add_read_options
+
+    p = subparsers.add_parser("roundtrip", help="depth -> codec -> frozen tokenizer -> codec inverse (Table I a)")
+    p.add_argument("--data", required=True, help="LeRobot v3 folder or .hdf5/.h5 file with depth")
+    p.add_argument("--tokenizer", required=True,
+                   help="a policy folder, a diffusers Wan VAE (or pipeline) folder, a Wan2.1 .pth, or 'identity'")
+    p.add_argument("--vae-config", help="diffusers AutoencoderKLWan kwargs JSON for a .pth (default: Wan2.1 release)")
+    p.add_argument("--out", required=True, help="report folder")
+    p.add_argument("--frames", type=int, default=64, help="frames per camera, drawn uniformly over all steps")
+    p.add_argument("--modes", default="linear,inverse,log")
+    p.add_argument("--size", help="resize depth to HxW (nearest) first; default the policy's size, else native")
+    p.add_argument("--reference", choices=("clipped", "input"), default="clipped",
+                   help="compare with the depth clipped to the codec bounds (default) or with the raw input")
+    p.add_argument("--dtype", choices=("float32", "float64"), default="float32", help="codec image dtype")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    _add_read_options(p)
+    p.set_defaults(fn=cmd_roundtrip)
+
+    p = subparsers.add_parser("worldmodel", help="predicted future RGB-D vs the true frame at t+H (Table II)")
+    p.add_argument("--policy", action="append", required=True, help="policy folder (repeat to compare)")
+    p.add_argument("--name", action="append", help="display name per --policy (same order)")
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True, help="report folder")
+    p.add_argument("--samples", type=int, default=64, help="held-out steps to evaluate")
+    p.add_argument("--episodes", help="comma-separated episodes (default: the first policy's held-out split)")
+    p.add_argument("--lpips-backbone", help="torchvision AlexNet weights (alexnet-owt-*.pth)")
+    p.add_argument("--lpips-linear", help="LPIPS v0.1 linear weights (alex.pth)")
+    p.add_argument("--num-steps", type=int, help="sampler steps (default: the policy's)")
+    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--examples", type=int, default=4, help="samples shown in the example figures")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    _add_read_options(p)
+    p.set_defaults(fn=cmd_worldmodel)
+
+    p = subparsers.add_parser("failure", help="object-region 3D error vs rollout success: ROC, AUC (Fig. 5)")
+    p.add_argument("--rollouts", action="append", required=True,
+                   help="folder of rollout records (*.npz / *.json, format sawam-rollout-v1) or one file; repeatable")
+    p.add_argument("--out", required=True, help="report folder")
+    p.add_argument("--fpr", type=float, default=0.13, help="false-positive rate of the operating point")
+    p.add_argument("--method", choices=("pixel", "chamfer", "centroid"), default="pixel")
+    p.add_argument("--reduce", choices=("mean", "max"), default="mean", help="over a record's frames")
+    p.add_argument("--min-pixels", type=int, default=1, help="fewer valid object pixels: NaN error, left out")
+    p.add_argument("--examples", type=int, default=4)
+    p.set_defaults(fn=cmd_failure)

@@ -1,0 +1,84 @@
+"""Depth round trip through the codec and a tokenizer (identity: exactly the codec's own error)."""
+import numpy as np
+import pytest
+import torch
+
+from sawam.analysis.plots import plot_error_vs_depth
+from sawam.analysis.roundtrip import (IdentityTokenizer, depth_roundtrip, markdown_tables, sample_depth_frames,
+                                      wrist_camera)
+from sawam.depth import DepthCodec, valid_mask
+from sawam.models.tokenizer import WanTokenizer
+
+
+def _depths(n=3, size=16, seed=0):
+    rng = np.random.default_rng(seed)
+    yy = np.mgrid[0:size, 0:size][0] / size
+    wrist = 0.12 + 1.6 * yy[None] + rng.uniform(0, 0.05, (n, size, size))
+    agent = 0.8 + 1.5 * yy[None] + rng.uniform(0, 0.1, (n, size, size))
+    wrist[:, 0, :2] = 0.0  # holes are never scored
+    return {"wrist": wrist.astype(np.float64), "agentview": agent.astype(np.float64)}
+
+
+def test_identity_tokenizer_gives_exactly_the_codec_error():
+    d = _depths()
+    res64 = depth_roundtrip(d, IdentityTokenizer(), dtype=torch.float64)
+    for mode in ("linear", "inverse", "log"):
+        assert res64.overall[mode]["all"]["abs_rel"] < 1e-12  # float64: zero up to rounding
+        assert res64.overall[mode]["all"]["delta1"] == 1.0
+    res32 = depth_roundtrip(d, IdentityTokenizer(), modes=("log",), dtype=torch.float32)
+    codec = DepthCodec.fit(d, mode="log")
+    for cam, x in d.items():
+        a, b = codec.bounds[cam]
+        rec = codec.decode(codec.encode(x.astype(np.float32), cam, dtype=torch.float32).astype(np.float64), cam)
+        ref = np.clip(x, a, b)
+        ok = valid_mask(x)
+        want = np.mean(np.abs(rec[ok] - ref[ok]) / ref[ok])
+        assert res32.overall["log"][cam]["abs_rel"] == pytest.approx(want, rel=1e-12)
+        assert 0 < want < 1e-6  # float32 quantisation of the code
+    assert res32.overall["log"]["wrist"]["n"] == valid_mask(d["wrist"]).sum()
+
+
+def test_input_reference_counts_clipping():
+    d = _depths()
+    clipped = depth_roundtrip(d, IdentityTokenizer(), modes=("linear",), dtype=torch.float64)
+    raw = depth_roundtrip(d, IdentityTokenizer(), modes=("linear",), dtype=torch.float64, reference="input")
+    assert raw.overall["linear"]["all"]["abs_rel"] > 1e-4 > clipped.overall["linear"]["all"]["abs_rel"]
+
+
+def test_tiny_wan_tokenizer_tables_and_plot(tmp_path):
+    tok = WanTokenizer.from_config({"base_dim": 4, "z_dim": 16}, seed=0)
+    res = depth_roundtrip(_depths(n=2), tok, bounds={"wrist": (0.1, 1.8), "agentview": (0.8, 2.4)}, batch_size=1)
+    assert res.wrist == "wrist" and res.tokenizer == "WanTokenizer"
+    for mode in res.modes:
+        all_n = res.overall[mode]["all"]["n"]
+        assert all_n == sum(res.overall[mode][c]["n"] for c in res.cameras)
+        assert sum(r["n"] for r in res.ranges[mode]["wrist"]) == res.overall[mode]["wrist"]["n"]
+        assert sum(res.curves[mode]["wrist"]["n"]) == res.overall[mode]["wrist"]["n"]
+        assert np.isfinite(res.overall[mode]["all"]["abs_rel"])
+    md = markdown_tables(res)
+    assert "| Normalization | Overall | <0.3 m | 0.3-1 m | >1 m |" in md and "| log |" in md
+    png = plot_error_vs_depth(res, tmp_path / "curve.png")
+    assert png.stat().st_size > 1000
+
+
+def test_wrist_camera_and_sample_frames():
+    assert wrist_camera(("agentview", "robot0_eye_in_hand")) == "robot0_eye_in_hand"
+    assert wrist_camera(("left", "right")) is None
+
+    class Source:
+        path = "memory"
+
+        def __init__(self):
+            self.eps = [_depths(n=5, seed=s) for s in range(3)]
+
+        def lengths(self):
+            return [5, 5, 5]
+
+        def episode(self, i, rgb=True):
+            return type("Ep", (), {"depth": self.eps[i]})()
+
+    src = Source()
+    frames, picks = sample_depth_frames(src, 7, seed=1, size=(8, 8))
+    assert len(picks) == 7 and len(set(picks)) == 7 and frames["wrist"].shape == (7, 8, 8)
+    e, t = picks[0]
+    np.testing.assert_array_equal(frames["agentview"][0], src.eps[e]["agentview"][t][::2, ::2].astype(np.float32))
