@@ -138,6 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--future", action="store_true", help="also decode the predicted future RGB-D")
     p.add_argument("--save", help="save the policy folder here")
     p.set_defaults(fn=cmd_predict)
+    from . import demo
     from .analysis import cli as analysis_cli
     from .data import cache_cli
     from .data import cli as data_cli
@@ -145,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .sim import cli as sim_cli
     from .train import cli as train_cli
 
-    for module in (data_cli, cache_cli, train_cli, sim_cli, serve_cli, analysis_cli):  # each area registers its own subcommands; heavy imports stay inside them
+    for module in (demo, data_cli, cache_cli, train_cli, sim_cli, serve_cli, analysis_cli):  # each area registers its own subcommands; heavy imports stay inside them
         module.register(sub)
     return parser
 

@@ -24,7 +24,7 @@ from .images import as_tensor, model_to_rgb, resize_depth, rgb_channels_first, r
 from .io import atomic_dir, read_json, read_safetensors, write_json, write_safetensors
 from .layout import SlotKind, tile
 from .normalize import Normalization
-from .models.text import InstructionEmbedder
+from .models.text_cache import InstructionEmbedder
 
 FORMAT_VERSION = 1
 

@@ -10,7 +10,7 @@ from sawam import DepthCodec, SAWAMPolicy
 from sawam import batch as K
 from sawam.data.latent_cache import LatentCache
 from sawam.data.samples import TrainingDataset, collate
-from sawam.models.text import InstructionEmbedder, TextEmbeddingCache
+from sawam.models.text_cache import InstructionEmbedder, TextEmbeddingCache
 from sawam.models.tokenizer import build_tokenizer
 from tests.data.test_samples import MemorySource, synthetic_episode
 from tests.helpers import micro_config

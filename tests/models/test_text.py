@@ -23,10 +23,10 @@ from sawam.models.text import (
     TEXT_ENCODER_KINDS,
     MiniLMTextEncoder,
     T5TextEncoder,
-    TextEmbeddingCache,
     TextTruncationWarning,
     build_text_encoder,
 )
+from sawam.models.text_cache import TextEmbeddingCache
 
 SENTENCES = [
     "pick up the red block",

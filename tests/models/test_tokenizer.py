@@ -190,3 +190,24 @@ def test_bad_inputs_name_the_problem(tok):
         tok.decode_images(torch.zeros(1, 4, 2, 2))
     with pytest.raises(TypeError, match="floating"):
         tok.encode_images(torch.zeros(1, 3, 16, 16, dtype=torch.uint8))
+
+
+def test_first_frame_fast_path_matches_the_stock_causal_convs():
+    """The 2-D shortcut for lone first frames gives the stock diffusers numbers (encode and decode)."""
+    from diffusers import AutoencoderKLWan
+
+    from sawam.config import VAEConfig
+
+    torch.manual_seed(0)
+    stock = AutoencoderKLWan(**VAEConfig(base_dim=4).to_diffusers_kwargs()).eval()
+    tok = WanTokenizer.from_config(VAEConfig(base_dim=4).to_diffusers_kwargs())
+    tok.vae.load_state_dict(stock.state_dict())
+    x = torch.rand(3, 3, 1, 32, 32) * 2 - 1
+    with torch.no_grad():
+        mu = stock.encode(x).latent_dist.mean
+        rec = stock.decode(mu).sample
+        video = torch.rand(1, 3, 5, 32, 32) * 2 - 1  # multi-frame clips still take the stock path after frame 0
+        mu5 = stock.encode(video).latent_dist.mean
+    assert (tok.denormalize(tok.encode_images(x[:, :, 0]))[:, :, None] - mu).abs().max() < 1e-5
+    assert (tok.decode_images(tok.normalize(mu[:, :, 0])) - rec[:, :, 0]).abs().max() < 1e-5
+    assert (tok.denormalize(tok.encode_clip(video)) - mu5).abs().max() < 1e-5

@@ -29,8 +29,9 @@ def test_collect_and_regenerate_commands(tmp_path, capsys):
     from sawam.data.lerobot import LeRobotDataset
 
     assert main(["collect", "--task", "Lift", "--episodes", "1", "--out", str(tmp_path / "d"), "--cameras", "wrist",
-                 "--image-size", "32", "--tail", "2", "--quiet"]) == 0
+                 "--image-size", "32", "--tail", "2", "--quiet", "--masks"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["episodes"] == 1
+    assert (tmp_path / "d" / "masks" / "episode_000000.npz").is_file()
     assert main(["regenerate", "--source", str(tmp_path / "d"), "--out", str(tmp_path / "r"), "--image-size", "48x32",
                  "--cameras", "agentview", "--quiet"]) == 0
     ep = LeRobotDataset(tmp_path / "r").episode(0)

@@ -11,7 +11,7 @@ def lift_dataset(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("sim") / "lift"
     summary = collect("Lift", root, episodes=2, cameras=("wrist", "agentview"), image_size=(64, 64), tail=3,
-                      progress=False)
+                      progress=False, masks=True)
     assert summary["episodes"] == 2
     return root
 
@@ -36,6 +36,28 @@ def test_collect_writes_a_readable_rgbd_dataset(lift_dataset):
     ep.validate()
 
 
+def test_collect_masks_beside_the_dataset(lift_dataset):
+    from sawam.analysis.masks import attach_masks, read_episode_masks
+    from sawam.analysis.worldmodel import episode_masks
+    from sawam.data.lerobot import LeRobotDataset
+    from sawam.sim.env import MASK_LABELS
+
+    ds = LeRobotDataset(lift_dataset)
+    ep = ds.episode(1)
+    assert ep.meta["masks_file"] == "masks/episode_000001.npz" and ep.meta["mask_classes"] == MASK_LABELS
+    assert (lift_dataset / ep.meta["masks_file"]).is_file()
+    attach_masks(ds, 1, ep)
+    t = ep.length
+    for cam in ("wrist", "agentview"):
+        union, target = ep.meta["masks"][cam], ep.meta["target_masks"][cam]
+        assert union.shape == target.shape == (t, 64, 64) and union.dtype == np.uint8
+        assert (union >= target).all() and target.any(axis=(1, 2)).mean() > 0.5  # the cube is seen most of the time
+        assert not (union.astype(bool) & (ep.depth[cam] == 0)).any()
+    assert (ep.meta["mask_labels"]["wrist"] == MASK_LABELS["gripper"]).any()
+    assert episode_masks(1, ep, 3)["agentview"].dtype == bool  # what sawam worldmodel reads (Table II masks)
+    assert read_episode_masks(lift_dataset, 5) is None
+
+
 def test_collect_resumes(lift_dataset, tmp_path):
     import shutil
 
@@ -47,9 +69,12 @@ def test_collect_resumes(lift_dataset, tmp_path):
     with pytest.raises(ValueError, match="other settings"):
         collect("Lift", root, episodes=3, cameras=("wrist",), image_size=(64, 64), tail=3, resume=True,
                 progress=False)
+    with pytest.raises(ValueError, match="other settings"):  # masks are part of the settings
+        collect("Lift", root, episodes=3, cameras=("wrist", "agentview"), image_size=(64, 64), tail=3, resume=True,
+                progress=False)
     summary = collect("Lift", root, episodes=3, cameras=("wrist", "agentview"), image_size=(64, 64), tail=3,
-                      resume=True, progress=False)
-    assert summary["attempts"] == 3
+                      resume=True, progress=False, masks=True)
+    assert summary["attempts"] == 3 and (root / "masks" / "episode_000002.npz").is_file()
     ds = LeRobotDataset(root)
     assert len(ds) == 3
     assert ds.episode(2).meta["attempt"] == 2

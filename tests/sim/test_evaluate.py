@@ -31,12 +31,25 @@ def test_expert_succeeds_random_fails(tmp_path):
     assert rnd["success_rate"] == 0.0 and rnd["mean_length"] == 40
 
 
-def test_worker_count_does_not_change_results():
-    cfg = dict(episodes=3, seeds=(5, 6), progress=False)
-    one = evaluate("expert:0.2", EvalConfig("Lift", workers=1, **cfg))
-    two = evaluate("expert:0.2", EvalConfig("Lift", workers=2, **cfg))
-    assert _outcomes(one) == _outcomes(two)
+def test_worker_count_does_not_change_results(tmp_path):
+    """Also with failure records (the expert gets the static predictor; a horizon of 30 steps after the grasp
+    runs past its success, so records need steps after the episode ended): they change no outcome either."""
+    from sawam.analysis.records import iter_records
+
+    cfg = dict(episodes=2, seeds=(5, 6), progress=False, image_size=(32, 32), failure_horizon=30)
+    plain = evaluate("expert:0.2", EvalConfig("Lift", workers=1, **cfg))
+    one = evaluate("expert:0.2", EvalConfig("Lift", workers=1, failure_records=str(tmp_path / "w1"), **cfg))
+    two = evaluate("expert:0.2", EvalConfig("Lift", workers=2, failure_records=str(tmp_path / "w2"), **cfg))
+    assert _outcomes(plain) == _outcomes(one) == _outcomes(two)
     assert len({r[4] for r in _outcomes(one)}) > 1  # noisy episodes differ from each other
+    r1, r2 = list(iter_records(tmp_path / "w1")), list(iter_records(tmp_path / "w2"))
+    assert len(r1) == len(r2) == 4 and [r.success for r in r1] == [r[3] for r in _outcomes(one)]
+    for a, b in zip(r1, r2):
+        assert a.meta == b.meta and a.meta["predictor"] == "static" and a.meta["steps"][1] - a.meta["steps"][0] == 30
+        for k in ("pred_depth", "real_depth", "mask", "K", "cam_to_world"):
+            np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+    assert any(r.meta["due_after_end"] for r in r1)
+    assert [e["object_error"] for e in one["episodes_detail"]] == [e["object_error"] for e in two["episodes_detail"]]
 
 
 class ChunkPolicy:

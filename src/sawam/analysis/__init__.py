@@ -10,6 +10,7 @@ Modules (each imports its heavy dependencies lazily where it can):
     worldmodel  predicted future RGB-D of a policy vs the true frame at t' = min(t + H, T - 1)
     failure     back-projection, object-region 3D error, ROC / AUC, the FailureMonitor
     records     the on-disk rollout record (npz / json) the closed-loop evaluator writes
+    masks       per-step segmentation masks kept beside a dataset (``sawam collect --masks``), read for Table II
     plots       matplotlib PNGs: error vs depth, ROC, box plot, colour-mapped depth grids
     report      a report folder: summary.md + PNGs + results.json
     cli         ``sawam roundtrip | worldmodel | failure`` (``register(subparsers)``)

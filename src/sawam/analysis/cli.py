@@ -125,13 +125,22 @@ def cmd_failure(args) -> int:
         raise ValueError(f"no rollout records (*.npz, *.json) in {args.rollouts}")
     errors = [r.error(args.method, args.reduce, args.min_pixels) for r in records]
     success = [r.success for r in records]
-    roc = roc_report(errors, success, fpr=args.fpr)
+    finite = [s for s, e in zip(success, errors) if math.isfinite(e)]
     rep = Report(args.out, "Object-region 3D prediction error vs rollout success (paper Fig. 5)")
     rep.text(f"{len(records)} rollouts; error method `{args.method}` (metres), frames reduced by `{args.reduce}`; "
              "failures are the positive class, flagged when error >= threshold.")
-    rep.section("Failure detection", markdown_roc(roc))
+    roc, why = None, None
+    if any(finite) and not all(finite):
+        roc = roc_report(errors, success, fpr=args.fpr)
+        rep.section("Failure detection", markdown_roc(roc))
+    else:
+        why = (f"AUC cannot be computed: the {len(finite)} rollouts with a finite error are all "
+               f"{'successes' if finite and all(finite) else 'failures'} (ROC needs both outcomes); "
+               f"{len(records) - len(finite)} rollouts have no valid object pixels or no grasp attempt.")
+        rep.section("Failure detection", why + "\n")
     rep.image(plots.plot_error_box(errors, success, rep.path("box.png")), "object-region 3D error: success vs failure")
-    rep.image(plots.plot_roc(roc, rep.path("roc.png")), "ROC of failure detection")
+    if roc is not None:
+        rep.image(plots.plot_roc(roc, rep.path("roc.png")), "ROC of failure detection")
     with_arrays = [i for i, r in enumerate(records) if r.frames and math.isfinite(errors[i])]
     if with_arrays and args.examples > 0:
         order = sorted(with_arrays, key=lambda i: errors[i])
@@ -148,11 +157,17 @@ def cmd_failure(args) -> int:
                   "realised vs predicted depth (object mask outlined)")
     per = [{"path": r.path, "success": r.success, "error": e, **{k: v for k, v in r.meta.items() if k != "format"}}
            for r, e in zip(records, errors)]
-    out = rep.write({"method": args.method, "reduce": args.reduce, "roc": roc, "rollouts": per})
-    print(markdown_roc(roc))
-    op = roc["operating_point"]
-    print(json.dumps({"auc": roc["auc"], "detection_at_fpr": op["tpr"], "fpr": op["fpr"],
-                      "threshold": op["threshold"]}))
+    out = rep.write({"method": args.method, "reduce": args.reduce, "roc": roc, "auc": roc and roc["auc"],
+                     "auc_unavailable": why, "n": len(records), "n_success": sum(success),
+                     "n_finite": len(finite), "rollouts": per})
+    if roc is None:
+        print(why)
+        print(json.dumps({"auc": None, "reason": why}))
+    else:
+        print(markdown_roc(roc))
+        op = roc["operating_point"]
+        print(json.dumps({"auc": roc["auc"], "detection_at_fpr": op["tpr"], "fpr": op["fpr"],
+                          "threshold": op["threshold"]}))
     print(f"report: {out}")
     return 0
 

@@ -14,7 +14,8 @@ over the mask. Groups: ``F`` = mean over the fixed (non-wrist) cameras, ``W`` = 
 
 Masks: ``mask_fn(episode_index, episode, step) -> {camera: H,W bool} | None`` at the episode's resolution;
 the default :func:`episode_masks` reads ``episode.meta["masks"][camera]`` (``T,H,W``, nonzero = inside;
-for Table II the union of robot, gripper and target-object segmentation).
+for Table II the union of robot, gripper and target-object segmentation), which
+:func:`sawam.analysis.masks.attach_masks` fills from the dataset's ``masks/`` files (``sawam collect --masks``).
 """
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ import numpy as np
 import torch
 
 from .lpips import UNAVAILABLE
+from .masks import attach_masks
 from .metrics import DepthErrors, crop, mask_bbox, masked_ssim, psnr, ssim
 from .roundtrip import wrist_camera
 
@@ -157,6 +159,8 @@ def evaluate_world_model(policy, source, episodes: Sequence[int] | None = None, 
 
     for e, ts in by_ep.items():
         ep = source.episode(e)
+        if mask_fn is episode_masks:
+            attach_masks(source, e, ep)
         for i in range(0, len(ts), batch_size):
             tb = ts[i:i + batch_size]
             tf = [future_index(t, ep.length, pc.action_horizon) for t in tb]

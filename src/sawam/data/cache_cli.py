@@ -94,7 +94,7 @@ def _fit_codec(source, cfg):
 def cmd_cache(args) -> int:
     import torch
 
-    from ..models.text import InstructionEmbedder
+    from ..models.text_cache import InstructionEmbedder
     from .latent_cache import LatentCache
 
     t0 = time.perf_counter()

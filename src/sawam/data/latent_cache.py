@@ -8,7 +8,7 @@ low-dim arrays from the cache instead of decoding and encoding pixels. Folder la
                       rgb/c [, depth/c] for each camera c); "sample" kind: D,N,C,T,h,w (whole sequences)
     blank.npy         C,h,w the blank-frame latent ("frame" kind)
     actions.npy N,A   proprio.npy N,P   (float32, dataset units; N = total steps, episodes back to back)
-    text_embeddings.safetensors   optional: a sawam.models.text.TextEmbeddingCache of the instructions
+    text_embeddings.safetensors   optional: a sawam.models.text_cache.TextEmbeddingCache of the instructions
 
 D draws: with augmentation draw ``d`` of episode ``e`` uses ``draw_params(seeded_generator(seed, e, d))`` for
 every frame of the episode, so a sample's current and future images (and all cameras) share one draw, as

@@ -25,11 +25,14 @@ import hashlib
 import json
 import math
 import os
+import types
 from pathlib import Path
 from typing import Any, Mapping
 
 import torch
+import torch.nn.functional as F
 from diffusers import AutoencoderKLWan
+from diffusers.models.autoencoders.autoencoder_kl_wan import WanCausalConv3d
 from diffusers.loaders.single_file_utils import convert_wan_vae_to_diffusers
 
 from sawam.io import read_json, write_json
@@ -39,6 +42,30 @@ from sawam.models.backbone import (cast_floats, load_strict, read_config_kwargs,
 PathLike = str | os.PathLike
 MODES = ("independent", "sequence")
 META_FILE = "sawam_tokenizer.json"  # written next to the VAE's config.json by save_pretrained (sigma_data)
+
+
+def _first_frame_conv(self, x: torch.Tensor, cache_x: torch.Tensor | None = None) -> torch.Tensor:
+    """``WanCausalConv3d.forward`` with an exact 2-D shortcut for a lone first frame.
+
+    A causal 3-D conv pads time with ``k_t - 1`` zero frames before the first one, so on a 1-frame clip
+    without a feature cache only the last temporal slice of the kernel meets data: the output is a 2-D
+    conv with ``weight[:, :, -1]``. Same numbers (to float rounding), a third of the work, and 2-D kernels
+    (measured here, base_dim 8 at 64x64, batch 16: forward+backward 11.7 s -> 5.7 s on 2 loaded cores).
+    """
+    kt = self.kernel_size[0]
+    if x.shape[2] == 1 and cache_x is None and self._padding[4] == kt - 1:
+        y = F.conv2d(F.pad(x[:, :, 0], self._padding[:4]), self.weight[:, :, -1], self.bias,
+                     stride=self.stride[1:], dilation=self.dilation[1:])
+        return y.unsqueeze(2)
+    return WanCausalConv3d.forward(self, x, cache_x)
+
+
+def enable_first_frame_fast_path(vae: AutoencoderKLWan) -> AutoencoderKLWan:
+    """Route every causal conv of ``vae`` through :func:`_first_frame_conv` (idempotent; weights untouched)."""
+    for module in vae.modules():
+        if isinstance(module, WanCausalConv3d):
+            module.forward = types.MethodType(_first_frame_conv, module)
+    return vae
 
 
 class WanTokenizer(torch.nn.Module):
@@ -60,7 +87,7 @@ class WanTokenizer(torch.nn.Module):
         std = torch.tensor(cfg.latents_std, dtype=torch.float32)
         if mean.shape != (cfg.z_dim,) or std.shape != (cfg.z_dim,) or not bool((std > 0).all()):
             raise ValueError(f"latents_mean/latents_std must be {cfg.z_dim} values each (std > 0)")
-        self.vae = vae
+        self.vae = enable_first_frame_fast_path(vae)
         self.z_dim = int(cfg.z_dim)
         self.spatial_factor = 2 ** (len(cfg.dim_mult) - 1)
         self.temporal_factor = 4

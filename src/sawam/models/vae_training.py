@@ -23,7 +23,7 @@ import torch
 
 from ..config import VAEConfig
 from ..io import write_json
-from .tokenizer import WanTokenizer
+from .tokenizer import WanTokenizer, enable_first_frame_fast_path
 
 
 @dataclass(frozen=True)
@@ -78,7 +78,7 @@ def train_tokenizer(pool: FramePool, vae: VAEConfig, cfg: TokenizerTraining, out
     g = torch.Generator().manual_seed(cfg.seed)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
-        model = AutoencoderKLWan(**vae.to_diffusers_kwargs())
+        model = enable_first_frame_fast_path(AutoencoderKLWan(**vae.to_diffusers_kwargs()))
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=0.0, betas=(0.9, 0.99))
     sched = torch.optim.lr_scheduler.LambdaLR(

@@ -1,5 +1,6 @@
-"""Simulation: robosuite RGB-D environments, scripted experts, collection, closed-loop evaluation,
-sensor perturbations, RGB-D regeneration from recorded states, and the LIBERO / RoboCasa harness.
+"""Simulation: robosuite RGB-D environments (with segmentation masks), scripted experts, collection,
+closed-loop evaluation (with failure records and an early-failure monitor), sensor perturbations, RGB-D
+regeneration from recorded states, and the LIBERO / RoboCasa harness.
 
     from sawam.sim import SimEnv, make_expert, evaluate, collect
 
@@ -31,7 +32,7 @@ _LAZY = {
     "collect": "collect", "EpisodeSink": "collect",
     "evaluate": "evaluate", "EvalConfig": "evaluate", "episode_seed": "evaluate",
     "Perturbation": "perturb", "parse_perturbations": "perturb",
-    "regenerate": "regenerate",
+    "regenerate": "regenerate", "FailureProbe": "probe", "MASK_LABELS": "env",
 }
 
 
@@ -43,6 +44,6 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'sawam.sim' has no attribute {name!r}")
 
 
-__all__ = ["GL_BACKEND", "CameraRenderer", "EpisodeSink", "EvalConfig", "ExpertPolicy", "Frame", "Perturbation",
-           "RandomPolicy", "RenderError", "RenderSettings", "SimEnv", "TASKS", "TaskSpec", "collect", "episode_seed",
+__all__ = ["GL_BACKEND", "CameraRenderer", "EpisodeSink", "EvalConfig", "ExpertPolicy", "FailureProbe", "Frame",
+           "MASK_LABELS", "Perturbation", "RandomPolicy", "RenderError", "RenderSettings", "SimEnv", "TASKS", "TaskSpec", "collect", "episode_seed",
            "evaluate", "make_expert", "parse_perturbations", "regenerate", "task_spec"]

@@ -3,9 +3,10 @@
 Wire into the main parser with ``sawam.sim.cli.register(subparsers)``; each command sets ``fn``
 (returns an exit code). Heavy imports (robosuite, mujoco, torch) happen inside the commands.
 
-    sawam collect --task Lift --episodes 50 [--out data/Lift] [--cameras wrist,agentview,side] [--image-size 128]
+    sawam collect --task Lift --episodes 50 [--out data/Lift] [--cameras wrist,agentview,side] [--image-size 128] [--masks]
     sawam eval --policy DIR|expert|random|http://host:port --task Lift --episodes 50 --seeds 3 \
-               [--workers 4] [--perturb depth_holes=0.05,rgb_noise=0.02] [--videos 2] [--out results/]
+               [--workers 4] [--perturb depth_holes=0.05,rgb_noise=0.02] [--videos 2] [--out results/] \
+               [--failure-records DIR [--failure-camera wrist]] [--monitor 0.02]
     sawam regenerate --source data/lift --out data/lift_224 --image-size 224 [--mode states|actions]
     sawam libero-eval --suite libero_spatial --policy-url http://127.0.0.1:8777 --libero-python .venv-libero/bin/python
 """
@@ -45,7 +46,7 @@ def cmd_collect(args) -> int:
     summary = collect(args.task, args.out or f"data/{args.task}", episodes=args.episodes, cameras=_cams(args.cameras),
                       image_size=args.image_size, seed=args.seed, noise=args.noise, tail=args.tail,
                       keep_failures=args.keep_failures, resume=args.resume, rgb_storage=args.rgb_storage,
-                      progress=not args.quiet)
+                      progress=not args.quiet, masks=args.masks)
     print(json.dumps(summary))
     return 0
 
@@ -60,7 +61,9 @@ def cmd_eval(args) -> int:
                          image_size=args.image_size, horizon=args.horizon, n_exec=args.n_exec, workers=args.workers,
                          threads=args.threads, perturb=args.perturb,
                          video_dir=str(out_dir / "videos") if out_dir and args.videos else None, videos=args.videos,
-                         out=str(out_dir / f"eval_{task}.json") if out_dir else None, progress=not args.quiet)
+                         out=str(out_dir / f"eval_{task}.json") if out_dir else None, progress=not args.quiet,
+                         failure_records=args.failure_records, failure_camera=args.failure_camera,
+                         failure_horizon=args.failure_horizon, monitor=args.monitor)
         report = evaluate(args.policy, cfg)
         print(format_report(report))
         reports.append(report)
@@ -112,6 +115,8 @@ def register(subparsers) -> None:
     p.add_argument("--keep-failures", action="store_true")
     p.add_argument("--resume", action="store_true", help="continue an interrupted collection in --out")
     p.add_argument("--rgb-storage", choices=("video", "image"), default="video")
+    p.add_argument("--masks", action="store_true",
+                   help="also store per-step segmentation (robot, gripper, target object) in OUT/masks/")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(fn=cmd_collect)
 
@@ -130,6 +135,13 @@ def register(subparsers) -> None:
                                      "camera_rot=2,light=0.5")
     p.add_argument("--videos", type=int, default=0, help="rollout videos for the first N episodes of each seed")
     p.add_argument("--out", help="folder for eval_TASK.json and videos/")
+    p.add_argument("--failure-records", metavar="DIR",
+                   help="write one sawam-rollout-v1 record per rollout (grasp-time object error) for sawam failure")
+    p.add_argument("--failure-camera", default="wrist", help="camera of the failure records / monitor")
+    p.add_argument("--failure-horizon", type=int,
+                   help="steps from the evaluated chunk to the compared frame (default: the policy's action_horizon)")
+    p.add_argument("--monitor", type=float, metavar="THRESHOLD",
+                   help="online early-failure monitor: flag a chunk whose object error exceeds THRESHOLD metres")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(fn=cmd_eval)
 

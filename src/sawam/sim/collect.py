@@ -11,6 +11,14 @@ metres, proprio ``T,9``, actions ``T,7`` (the noisy actions executed), intrinsic
 ``T,4,4`` camera-to-world (OpenCV), states ``T,S`` (time, qpos, qvel) for :mod:`sawam.sim.regenerate`,
 and meta (task, seeds, camera map, model fingerprint, fps).
 
+Masks (``masks=True``, ``sawam collect --masks``): every step is also rendered with segmentation
+(:meth:`SimEnv.observe`), and the episode's label maps (``T,H,W`` uint8 per camera: 0 background, 1 arm,
+2 gripper, 3 target object) go to ``<out>/masks/episode_<index:06d>.npz`` (:mod:`sawam.analysis.masks`),
+written before the episode itself, so a resumed run rewrites it identically. The dataset writers keep
+``Episode.meta`` as JSON, not arrays, so the masks live beside the data; the episode's meta names the
+file (``masks_file``) and the classes (``mask_classes``), and ``sawam worldmodel`` reads it
+(``episode.meta["masks"][camera]`` = the union of robot, gripper and target).
+
 Resuming: ``collect_progress.json`` beside the data records the next attempt after each durable
 write; an interrupted run continues where it stopped (an attempt written but not yet recorded is
 recognised by replaying without rendering, since rendering never changes the simulation).
@@ -42,9 +50,10 @@ class EpisodeSink(Protocol):
     def finalize(self) -> None: ...
 
 
-def run_expert_episode(env, expert, seed: int, render: bool = True, tail: int = 10, horizon: int | None = None):
+def run_expert_episode(env, expert, seed: int, render: bool = True, tail: int = 10, horizon: int | None = None,
+                       masks: bool = False):
     """Play one seeded expert episode. Returns ``(success, steps, record)``; with ``render`` the record holds
-    per-step frames, actions and states (lists), else None."""
+    per-step frames (with segmentation labels when ``masks``), actions and states (lists), else None."""
     env.reset(seed=seed)
     expert.reset(seed=seed)
     expert.attach(env)
@@ -52,7 +61,7 @@ def run_expert_episode(env, expert, seed: int, render: bool = True, tail: int = 
     success_at, t = None, 0
     for t in range(horizon or env.horizon):
         if render:
-            frames.append(env.observe())
+            frames.append(env.observe(masks=masks))
         action = expert.select_action()
         actions.append(np.asarray(action, dtype=np.float32))
         _, _, ok = env.step(action)
@@ -88,6 +97,16 @@ def episode_meta(env, **extra) -> dict:
             "action_names": ACTION_NAMES, **extra}
 
 
+def _write_masks(root: Path, index: int, env, record: dict, **info) -> dict:
+    """Write episode ``index``'s segmentation labels beside the dataset; returns the meta that names them."""
+    from ..analysis.masks import masks_root, write_episode_masks
+    from .env import MASK_LABELS
+
+    labels = {c: np.stack([f.masks[c] for f in record["frames"]]) for c in env.cameras}
+    path = write_episode_masks(root, index, labels, MASK_LABELS, task=env.spec.name, **info)
+    return {"masks_file": str(path.relative_to(masks_root(root).parent)), "mask_classes": dict(MASK_LABELS)}
+
+
 def _read_progress(root: Path) -> dict:
     p = root / PROGRESS_FILE
     return json.loads(p.read_text()) if p.is_file() else {}
@@ -103,7 +122,8 @@ def _write_progress(root: Path, data: dict) -> None:
 def collect(task: str, out: str | os.PathLike, episodes: int = 50, *, cameras: Sequence[str] = ("wrist", "agentview", "side"),
             image_size: tuple[int, int] = (128, 128), seed: int = 0, noise: float = 0.05, tail: int = 10,
             keep_failures: bool = False, max_attempts: int | None = None, resume: bool = False,
-            rgb_storage: str = "video", sink: EpisodeSink | None = None, progress: bool = True) -> dict:
+            rgb_storage: str = "video", sink: EpisodeSink | None = None, progress: bool = True,
+            masks: bool = False) -> dict:
     """Write ``episodes`` expert episodes of ``task`` to ``out``; returns a summary dict."""
     from .env import SimEnv
     from .evaluate import episode_seed
@@ -120,6 +140,8 @@ def collect(task: str, out: str | os.PathLike, episodes: int = 50, *, cameras: S
     root.mkdir(parents=True, exist_ok=True)
     settings = {"task": task, "seed": seed, "noise": noise, "tail": tail, "cameras": dict(env.cameras),
                 "image_size": list(image_size), "keep_failures": keep_failures}
+    if masks:  # only when on, so progress files of earlier runs still match
+        settings["masks"] = True
     state = _read_progress(root) if resume else {}
     if state and state.get("settings") != settings:
         raise ValueError(f"{root}: resuming with other settings than the first run: {state.get('settings')} "
@@ -139,13 +161,16 @@ def collect(task: str, out: str | os.PathLike, episodes: int = 50, *, cameras: S
         while sink.num_episodes < episodes and attempt < max_attempts:
             s = episode_seed(seed, attempt)
             render = unrecorded == 0
-            ok, _, record = run_expert_episode(env, expert, s, render=render, tail=tail)
+            ok, _, record = run_expert_episode(env, expert, s, render=render, tail=tail, masks=masks)
             if ok or keep_failures:
                 if unrecorded > 0:
                     unrecorded -= 1
                     written += 1
                 else:
                     meta = episode_meta(env, seed=seed, attempt=attempt, episode_seed=s, noise=noise)
+                    if masks:
+                        meta.update(_write_masks(root, sink.num_episodes, env, record, attempt=attempt,
+                                                 episode_seed=s))
                     sink.add_episode(to_episode(env, record, ok, meta))
                     written += 1
                     if bar is not None:

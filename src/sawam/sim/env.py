@@ -3,6 +3,7 @@
     env = SimEnv("Lift", cameras=("wrist", "agentview"), image_size=(64, 64))
     env.reset(seed=3)                      # low-dim robosuite observation dict
     frame = env.observe()                  # Frame: rgb/depth/extrinsics per camera, proprio, state
+    frame = env.observe(masks=True)        # + frame.masks[c]: H,W uint8 labels (MASK_LABELS), one more pass
     obs, reward, success = env.step(a)     # a: 7 floats in [-1, 1] (clipped)
 
 Actions (7-D, robosuite units after scaling): ``[dx, dy, dz]`` end-effector position deltas (1.0 =
@@ -14,6 +15,12 @@ Determinism: the model (object sizes, textures) is built from ``model_seed`` so 
 the same one, and ``reset(seed)`` reseeds robosuite's generator in place, so the same seed gives the
 same initial state in any process. Rendering never touches the simulation: an episode is the same
 whether it is rendered at every step or never.
+
+Segmentation (``observe(masks=True)``): per camera an ``H,W`` uint8 label map from MuJoCo's segmentation
+pass over the same GL scene (so it matches the depth pixel for pixel): 0 background, 1 arm (bodies named
+with the robot's prefix, ``robot0_``), 2 gripper (``gripper0_``), 3 the task's target object (the body
+subtree of :attr:`TaskSpec.target`: Lift's cube, Stack's cubeA, PickPlace's object; its visual-only
+placeholder in the bin is not included). :func:`union_mask` / :func:`target_mask` turn it into masks.
 """
 from __future__ import annotations
 
@@ -34,12 +41,28 @@ from .tasks import TaskSpec, task_spec
 PROPRIO_KEYS = ("robot0_gripper_qpos", "robot0_eef_pos", "robot0_eef_quat")
 PROPRIO_DIM = 9
 ACTION_DIM = 7
+MASK_LABELS = {"background": 0, "arm": 1, "gripper": 2, "target": 3}
+
+
+def union_mask(labels: np.ndarray) -> np.ndarray:
+    """Robot (arm + gripper) or target object: the Table II mask."""
+    return np.asarray(labels) > 0
+
+
+def robot_mask(labels: np.ndarray) -> np.ndarray:
+    labels = np.asarray(labels)
+    return (labels == MASK_LABELS["arm"]) | (labels == MASK_LABELS["gripper"])
+
+
+def target_mask(labels: np.ndarray) -> np.ndarray:
+    return np.asarray(labels) == MASK_LABELS["target"]
 
 
 @dataclass
 class Frame:
     """One observation. ``rgb[c]`` H,W,3 uint8 top-down; ``depth[c]`` H,W float32 metres (0 = hole);
-    ``extrinsics[c]`` 4,4 camera-to-world (OpenCV); ``proprio`` 9 float32; ``state`` S float64."""
+    ``extrinsics[c]`` 4,4 camera-to-world (OpenCV); ``proprio`` 9 float32; ``state`` S float64;
+    ``masks[c]`` H,W uint8 segmentation labels (:data:`MASK_LABELS`), only when observed with ``masks=True``."""
 
     rgb: dict[str, np.ndarray]
     depth: dict[str, np.ndarray]
@@ -47,6 +70,7 @@ class Frame:
     proprio: np.ndarray
     state: np.ndarray
     meta: dict[str, Any] = field(default_factory=dict)
+    masks: dict[str, np.ndarray] = field(default_factory=dict)
 
     def policy_obs(self, instruction: str) -> dict[str, Any]:
         """A batch of one in the :mod:`sawam.batch` contract: rgb ``1,H,W,3`` uint8, depth ``1,H,W``
@@ -98,6 +122,7 @@ class SimEnv:
         self.settings = settings or RenderSettings()
         self._renderer: CameraRenderer | None = None
         self._obs: dict[str, np.ndarray] | None = None
+        self._labels: np.ndarray | None = None
         self.steps = 0
 
     # ------------------------------------------------------------------ simulation
@@ -180,16 +205,71 @@ class SimEnv:
         size = size or self.image_size
         return {c: self.renderer.intrinsics(rc, size) for c, rc in self.cameras.items()}
 
-    def observe(self, scene_hook: SceneHook | None = None, size: tuple[int, int] | None = None) -> Frame:
-        """Render every camera now (validated frames) and read proprio and the simulator state."""
+    def observe(self, scene_hook: SceneHook | None = None, size: tuple[int, int] | None = None,
+                masks: bool = False) -> Frame:
+        """Render every camera now (validated frames) and read proprio and the simulator state; ``masks``:
+        also the segmentation labels (one more render pass per camera; RGB-D are the same either way)."""
         size = size or self.image_size
         names = {rc: c for c, rc in self.cameras.items()}
         hook = None if scene_hook is None else (lambda scene, rc: scene_hook(scene, names[rc]))
-        frames = self.renderer.render(self.data, list(self.cameras.values()), size, scene_hook=hook)
+        frames = self.renderer.render(self.data, list(self.cameras.values()), size, scene_hook=hook,
+                                      segmentation=masks)
         rgb = {c: frames[rc][0] for c, rc in self.cameras.items()}
         depth = {c: frames[rc][1] for c, rc in self.cameras.items()}
         ext = {c: self.renderer.extrinsics(self.data, rc) for c, rc in self.cameras.items()}
-        return Frame(rgb, depth, ext, self.proprio(), self.get_state())
+        labels = {}
+        if masks:
+            lut = self.geom_labels()
+            labels = {c: np.where(frames[rc][2] >= 0, lut[np.maximum(frames[rc][2], 0)], 0).astype(np.uint8)
+                      for c, rc in self.cameras.items()}
+        return Frame(rgb, depth, ext, self.proprio(), self.get_state(), masks=labels)
+
+    # ------------------------------------------------------------------ segmentation
+    def target_body(self) -> str:
+        """Root body name of the task's target object (:attr:`TaskSpec.target`)."""
+        name, env = self.spec.target, self.env
+        if not name:
+            raise ValueError(f"task {self.spec.name!r} names no target object (TaskSpec.target)")
+        obj = getattr(env, name, None)
+        if obj is None or not hasattr(obj, "root_body"):
+            found = [o for o in getattr(env, "objects", ()) if getattr(o, "name", None) == name]
+            if not found:
+                raise KeyError(f"{self.spec.name}: no target object {name!r} in the robosuite env")
+            obj = found[0]
+        return obj.root_body
+
+    def target_position(self) -> np.ndarray:
+        """World position (m) of the target object's root body now."""
+        m = self.model
+        import mujoco
+
+        return np.array(self.data.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, self.target_body())])
+
+    def geom_labels(self) -> np.ndarray:
+        """``ngeom`` uint8: the :data:`MASK_LABELS` class of every model geom (the model never changes)."""
+        if self._labels is None:
+            import mujoco
+
+            m = self.model
+            robot = self.env.robots[0]
+            grippers = robot.gripper.values() if isinstance(robot.gripper, dict) else [robot.gripper]
+            g_prefixes = tuple(g.naming_prefix for g in grippers)
+            target = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, self.target_body()) if self.spec.target else -1
+            body_label = np.zeros(m.nbody, np.uint8)
+            for b in range(m.nbody):
+                name = m.body(b).name
+                if name.startswith(g_prefixes):
+                    body_label[b] = MASK_LABELS["gripper"]
+                elif name.startswith(robot.robot_model.naming_prefix):
+                    body_label[b] = MASK_LABELS["arm"]
+            if target >= 0:  # the target's whole body subtree (parents come before children in MuJoCo)
+                inside = np.zeros(m.nbody, bool)
+                inside[target] = True
+                for b in range(target + 1, m.nbody):
+                    inside[b] = inside[m.body_parentid[b]]
+                body_label[inside] = MASK_LABELS["target"]
+            self._labels = body_label[m.geom_bodyid]
+        return self._labels
 
     def close(self) -> None:
         if self._renderer is not None:

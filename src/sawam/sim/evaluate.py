@@ -11,6 +11,11 @@ queue; the scene is rendered only when a new chunk is needed) and/or ``select_ac
 (rendered every step). ``needs_observation = False`` (experts, random) skips rendering;
 ``attach(env)`` gives privileged access to the :class:`~sawam.sim.env.SimEnv`.
 
+Failure analysis (:mod:`sawam.sim.probe`): ``failure_records=DIR`` writes one ``sawam-rollout-v1`` record
+per rollout (predicted vs realised depth of ``failure_camera`` inside the target object's mask, at the
+chunk predicted at / right after the grasp attempt) for ``sawam failure``; ``monitor=THRESHOLD`` runs
+:class:`~sawam.analysis.failure.FailureMonitor` online on every chunk and reports flagged rollouts.
+
 Determinism: episode ``i`` of seed ``s`` resets the env, the policy and the perturbations with
 ``episode_seed(s, i)``, so results do not depend on the worker count or order. Workers are spawned
 processes, each with its own env and GL context; a neural policy is bit-identical across worker
@@ -55,7 +60,11 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 @dataclass
 class EvalConfig:
     """``cameras`` / ``image_size``: None -> the policy's (else wrist+agentview at 128 px).
-    ``videos``: rollout videos for the first ``videos`` episodes of each seed, into ``video_dir``."""
+    ``videos``: rollout videos for the first ``videos`` episodes of each seed, into ``video_dir``.
+    ``failure_records``: folder for one failure record per rollout; ``failure_camera``: its camera;
+    ``failure_horizon``: steps from the evaluated chunk to the compared frame (None: the policy's
+    ``action_horizon``; only policies without a world model may set another); ``monitor``: threshold (m)
+    of the online early-failure monitor (None: off)."""
 
     task: str
     episodes: int = 50
@@ -71,6 +80,10 @@ class EvalConfig:
     videos: int = 0
     out: str | None = None
     progress: bool = True
+    failure_records: str | None = None
+    failure_camera: str = "wrist"
+    failure_horizon: int | None = None
+    monitor: float | None = None
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -148,13 +161,23 @@ class EpisodeRunner:
         size = tuple(cfg.image_size or info["image_size"] or (128, 128))
         self.n_exec = cfg.n_exec or info["n_exec"]
         self.needs_obs = getattr(self.policy, "needs_observation", True)
+        self.chunked = self.needs_obs and hasattr(self.policy, "predict_chunk")
         self.env = SimEnv(cfg.task, cameras=cams, image_size=size, horizon=cfg.horizon)
+        self.probe = None
+        if cfg.failure_records or cfg.monitor is not None:
+            from .probe import FailureProbe
 
-    def _observe(self, pert: Perturbation | None):
-        if pert is None:
-            return self.env.observe()
-        frame = self.env.observe(scene_hook=pert.scene_hook if pert.needs_scene_hook else None)
-        return pert.apply(frame)
+            name = str(policy_spec) if isinstance(policy_spec, (str, os.PathLike)) else type(self.policy).__name__
+            self.probe = FailureProbe(cfg, self.env, self.policy, {"spec": name}, self.chunked)
+
+    def _observe(self, pert: Perturbation | None, masks: bool = False, for_policy: bool = True):
+        """``(clean frame, policy frame)``: the render, and (``for_policy``) the render with pixel perturbations
+        applied (their random stream advances only for frames the policy or the video gets)."""
+        hook = pert.scene_hook if pert is not None and pert.needs_scene_hook else None
+        frame = self.env.observe(scene_hook=hook, masks=masks)
+        if not for_policy:
+            return frame, None
+        return frame, (frame if pert is None else pert.apply(frame))
 
     def run(self, seed: int, index: int) -> dict[str, Any]:
         from .video import RolloutVideo
@@ -167,7 +190,9 @@ class EpisodeRunner:
         if hasattr(policy, "attach"):
             policy.attach(env)
         pert = Perturbation(cfg.perturb, s) if cfg.perturb.active else None
-        chunked = self.needs_obs and hasattr(policy, "predict_chunk")
+        chunked, probe = self.chunked, self.probe
+        if probe is not None:
+            probe.reset(seed, index, s)
         video = None
         if cfg.video_dir and index < cfg.videos:
             video = RolloutVideo(Path(cfg.video_dir) / f"{cfg.task}_seed{seed}_ep{index:03d}.mp4",
@@ -175,39 +200,58 @@ class EpisodeRunner:
         queue: list[np.ndarray] = []
         futures: dict[int, tuple[dict, dict]] = {}
         shown: tuple[dict, dict] = ({}, {})
-        success, renders, t = False, 0, -1
-        for t in range(env.horizon):
+        success, renders, length, final, t = False, 0, None, None, -1
+        limit = env.horizon + 256  # after the episode ends, a pending failure record may need a few more steps
+        while t + 1 < limit:
+            t += 1
+            if length is not None and not (probe is not None and probe.record_pending):
+                break
+            live = length is None
             frame = None
-            if video is not None or (self.needs_obs and not (chunked and queue)):
-                frame = self._observe(pert)
-                renders += 1
+            probe_due = probe is not None and probe.due(t)
+            wants = (video is not None and live) or (self.needs_obs and not (chunked and queue))
+            if wants or probe_due:
+                clean, frame = self._observe(pert, masks=probe_due, for_policy=wants)
+                renders += int(wants and live)
+                if probe_due:
+                    probe.on_frame(t, clean)
             obs = frame.policy_obs(env.instruction) if frame is not None else None
             if chunked:
                 if not queue:
-                    out = policy.predict_chunk(obs, return_future=video is not None)
+                    out = policy.predict_chunk(obs, return_future=video is not None or (probe is not None
+                                                                                        and probe.wants_future))
                     acts = _np(out["actions"])[0]
                     queue = list(acts[: self.n_exec or len(acts)])
                     if video is not None and "future_rgb" in out:
                         futures[t + len(acts)] = ({c: _hwc(_np(v)[0]) for c, v in out["future_rgb"].items()},
                                                   {c: _np(v)[0] for c, v in out.get("future_depth", {}).items()})
+                    if probe is not None:
+                        probe.on_chunk(t, out)
                 action = queue.pop(0)
             else:
                 action = _np(policy.select_action(obs)).reshape(-1)
-            if video is not None:
+            if probe is not None and probe.on_action(t, action):  # static predictor: the frame at the grasp
+                probe.on_frame(t, clean if probe_due else self._observe(pert, masks=True, for_policy=False)[0])
+            if video is not None and live:
                 due = [k for k in futures if k <= t]
                 if due:
                     shown = futures.pop(max(due))
                     for k in due:
                         futures.pop(k, None)
                 video.add(frame.rgb, frame.depth, *shown)
-            _, _, success = env.step(action)
-            if success:
-                break
+            _, _, ok = env.step(action)
+            if live and (ok or t + 1 >= env.horizon):
+                success, length = bool(ok), t + 1
+                final = hashlib.sha1(np.ascontiguousarray(env.get_state()).tobytes()).hexdigest()[:12]
+                if probe is not None:
+                    probe.ended = True
         path = video.write() if video is not None else None
-        final = hashlib.sha1(np.ascontiguousarray(env.get_state()).tobytes()).hexdigest()[:12]
-        return {"seed": int(seed), "index": int(index), "episode_seed": s, "success": bool(success),
-                "length": t + 1, "renders": renders, "final_state": final, "wall_s": time.perf_counter() - t0,
-                "video": str(path) if path else None}
+        rec = {"seed": int(seed), "index": int(index), "episode_seed": s, "success": bool(success),
+               "length": length, "renders": renders, "final_state": final, "wall_s": time.perf_counter() - t0,
+               "video": str(path) if path else None}
+        if probe is not None:
+            rec.update(probe.finish(success, length))
+        return rec
 
     def close(self) -> None:
         self.env.close()
@@ -289,6 +333,10 @@ def evaluate(policy: Any, cfg: EvalConfig) -> dict[str, Any]:
               "config": cfg_d, "perturbations": cfg.perturb.to_dict(), **summarize(records, cfg),
               "wall_s": wall, "env_steps_per_s": sum(r["length"] for r in records) / max(wall, 1e-9),
               "episodes_detail": records}
+    if cfg.failure_records or cfg.monitor is not None:
+        from .probe import probe_summary
+
+        report.update(probe_summary(records, cfg))
     if cfg.out:
         _write_json(cfg.out, report)
     return report
@@ -327,6 +375,18 @@ def format_report(report: dict[str, Any]) -> str:
     lines.append(f"  all: {report['success_rate']:.1%} [95% CI {lo:.1%}, {hi:.1%}]  "
                  f"(mean over seeds {report['mean_over_seeds']:.1%} +- {report['std_over_seeds']:.1%})  "
                  f"wall {report['wall_s']:.1f}s  {report['env_steps_per_s']:.1f} env steps/s")
+    m = report.get("monitor")
+    if m:
+        def pct(x):
+            return "n/a" if x is None else f"{x:.1%}"
+
+        lines.append(f"  monitor (threshold {m['threshold']:g} m, {m['camera']}): {m['flagged']}/{m['rollouts']} "
+                     f"rollouts flagged, success {pct(m['flagged_success_rate'])} flagged vs "
+                     f"{pct(m['unflagged_success_rate'])} not flagged ({m['comparisons']} comparisons)")
+    f = report.get("failure_records")
+    if f:
+        lines.append(f"  failure records: {f['written']} in {f['dir']} ({f['with_error']} with an object error, "
+                     f"{f['no_grasp']} without a grasp attempt)")
     return "\n".join(lines)
 
 

@@ -133,4 +133,4 @@ class Perturbation:
                 d = np.where(rng.random(d.shape) < s.depth_holes, np.float32(0.0), d).astype(np.float32)
             depth[cam] = d
         return Frame(rgb, depth, frame.extrinsics, frame.proprio, frame.state,
-                     {**frame.meta, "perturbations": s.to_dict()})
+                     {**frame.meta, "perturbations": s.to_dict()}, masks=frame.masks)

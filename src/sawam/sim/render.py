@@ -13,6 +13,9 @@ Per camera and frame::
     rgb     H,W,3 uint8, top-down (row 0 is the top of the image; OpenGL's bottom-up rows are flipped)
     depth   H,W float32 metres along the optical axis (z-depth, not ray length); 0 = no return
             (the ray reached the far plane: sky / nothing)
+    seg     H,W int32 model geom id per pixel, -1 = nothing, -2 = a non-geom element such as a visible site
+            (only with ``segmentation=True``: a second
+            pass over the same GL scene with MuJoCo's segment / id-colour flags, so it costs one render)
 
 Camera model (OpenCV pinhole, pixel (0,0)'s centre at u=v=0, so the principal point is (W-1)/2, (H-1)/2)::
 
@@ -138,13 +141,28 @@ def validate_frame(rgb: np.ndarray, depth: np.ndarray, far: float, where: str) -
         raise RenderError(f"{where}: blank image (every pixel = {int(rgb.flat[0])}); the GL context is broken?")
 
 
+def validate_segmentation(seg: np.ndarray, depth: np.ndarray, invalid: int, where: str,
+                          tolerance: float = 0.01) -> None:
+    """Raise :class:`RenderError` when the segmentation pass decoded ids outside the scene (``invalid``
+    pixels: a broken id-colour pass) or disagrees with the depth pass about where something was hit on more
+    than ``tolerance`` of the pixels (both passes draw the same scene; multisampled edges may differ)."""
+    if invalid:
+        raise RenderError(f"{where}: segmentation decoded {invalid} pixels to ids outside the scene")
+    if seg.shape != depth.shape:
+        raise RenderError(f"{where}: segmentation {seg.shape} does not match depth {depth.shape}")
+    off = float(np.mean((seg != -1) != (depth > 0)))
+    if off > tolerance:
+        raise RenderError(f"{where}: segmentation and depth disagree on {off:.1%} of the pixels (> {tolerance:.0%})")
+
+
 SceneHook = Callable[[object, str], None]  # hook(mjvScene, camera_name): edit the GL scene before drawing
 
 
 class CameraRenderer:
     """Offscreen renderer of one model's fixed cameras.
 
-    ``render(data, cameras, (H, W))`` -> ``{camera: (rgb H,W,3 uint8, depth H,W float32 metres)}``.
+    ``render(data, cameras, (H, W))`` -> ``{camera: (rgb H,W,3 uint8, depth H,W float32 metres)}``;
+    ``segmentation=True`` adds a third item, ``seg H,W int32`` geom ids (-1: nothing, -2: not a geom).
     Only the GL scene is touched: the model's visual options (offscreen size, multisampling) are set
     once on creation; ``data`` is only read. ``scene_hook(scene, camera)`` may edit the GL camera or
     lights after the scene is built (sensor perturbations) and never changes the simulation.
@@ -208,7 +226,7 @@ class CameraRenderer:
         return camera_to_world(data, self.camera_id(name))
 
     def render(self, data, cameras: Sequence[str], size: tuple[int, int], scene_hook: SceneHook | None = None,
-               validate: bool = True) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+               validate: bool = True, segmentation: bool = False) -> dict[str, tuple[np.ndarray, ...]]:
         h, w = int(size[0]), int(size[1])
         if h > self.max_size[0] or w > self.max_size[1]:
             raise ValueError(f"image size {(h, w)} exceeds this renderer's maximum {self.max_size}")
@@ -228,8 +246,48 @@ class CameraRenderer:
             depth = zbuffer_to_metres(np.flipud(z_buf), self.near, self.far, self._reversed_z)
             if validate:
                 validate_frame(rgb, depth, self.far, f"camera {name!r}")
-            out[name] = (rgb, depth)
+            if segmentation:
+                seg, invalid = self._segment(rect, rgb_buf)
+                if validate:
+                    validate_segmentation(seg, depth, invalid, f"camera {name!r}")
+                out[name] = (rgb, depth, seg)
+            else:
+                out[name] = (rgb, depth)
         return out
+
+    def _segment(self, rect, buf: np.ndarray) -> tuple[np.ndarray, int]:
+        """Re-draw the current scene with segment + id colours; ``(ids H,W int32, invalid pixel count)``.
+
+        Colour ``r + 256 g + 65536 b`` is the scene geom's ``segid + 1`` (0: background). Ids: the model geom
+        id; -1 nothing drawn; -2 a drawn non-geom element (a visible site). Elements the colour pass does not
+        draw (alpha <= 0, e.g. robosuite's hidden grip sites) are hidden here too, else they would cover geoms.
+        """
+        mj, scene = self._mj, self._scene
+        flags = mj.mjtRndFlag
+        n = int(scene.ngeom)
+        lut = np.full(n + 1, -1, np.int32)  # lut[segid + 1] = model geom id
+        geom_type, hidden = int(mj.mjtObj.mjOBJ_GEOM), []
+        for i in range(n):
+            g = scene.geoms[i]
+            if g.rgba[3] <= 0:
+                hidden.append((g, int(g.type)))
+                g.type = mj.mjtGeom.mjGEOM_NONE
+            elif 0 <= g.segid < n:
+                lut[g.segid + 1] = g.objid if g.objtype == geom_type else -2
+        old = (scene.flags[flags.mjRND_SEGMENT], scene.flags[flags.mjRND_IDCOLOR])
+        scene.flags[flags.mjRND_SEGMENT] = 1
+        scene.flags[flags.mjRND_IDCOLOR] = 1
+        try:
+            mj.mjr_render(rect, scene, self._con)
+            mj.mjr_readPixels(buf, None, rect, self._con)
+        finally:
+            scene.flags[flags.mjRND_SEGMENT], scene.flags[flags.mjRND_IDCOLOR] = old
+            for g, t in hidden:
+                g.type = t
+        code = np.flipud(buf).astype(np.int64)
+        code = code[..., 0] + (code[..., 1] << 8) + (code[..., 2] << 16)
+        invalid = int((code > n).sum())
+        return lut[np.minimum(code, n)], invalid
 
     def close(self) -> None:
         if getattr(self, "_con", None) is not None:

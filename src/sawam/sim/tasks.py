@@ -14,13 +14,16 @@ DEFAULT_CAMERAS: dict[str, str] = {"wrist": "robot0_eye_in_hand", "agentview": "
 
 @dataclass(frozen=True)
 class TaskSpec:
-    """``horizon``: evaluation step budget at ``control_freq`` Hz (the experts need about half of it)."""
+    """``horizon``: evaluation step budget at ``control_freq`` Hz (the experts need about half of it).
+    ``target``: the object the task picks (segmentation masks): an attribute of the robosuite env holding a
+    MujocoObject (``cube``, ``cubeA``) or the name of one of ``env.objects`` (``Can``)."""
 
     name: str
     env_name: str
     instruction: str
     horizon: int
     side_camera: str = "sideview"
+    target: str = ""
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
 
     def camera_map(self, cameras: Sequence[str] | Mapping[str, str] | None = None) -> dict[str, str]:
@@ -44,16 +47,16 @@ class TaskSpec:
 
 
 TASKS: dict[str, TaskSpec] = {
-    "Lift": TaskSpec("Lift", "Lift", "lift the red cube", horizon=150),
-    "Stack": TaskSpec("Stack", "Stack", "stack the red cube on top of the green cube", horizon=250),
+    "Lift": TaskSpec("Lift", "Lift", "lift the red cube", horizon=150, target="cube"),
+    "Stack": TaskSpec("Stack", "Stack", "stack the red cube on top of the green cube", horizon=250, target="cubeA"),
     "PickPlaceCan": TaskSpec("PickPlaceCan", "PickPlaceCan", "pick up the can and put it in its bin",
-                             horizon=300, side_camera="frontview"),
+                             horizon=300, side_camera="frontview", target="Can"),
     "PickPlaceMilk": TaskSpec("PickPlaceMilk", "PickPlaceMilk", "pick up the milk carton and put it in its bin",
-                              horizon=300, side_camera="frontview"),
+                              horizon=300, side_camera="frontview", target="Milk"),
     "PickPlaceBread": TaskSpec("PickPlaceBread", "PickPlaceBread", "pick up the bread and put it in its bin",
-                               horizon=300, side_camera="frontview"),
+                               horizon=300, side_camera="frontview", target="Bread"),
     "PickPlaceCereal": TaskSpec("PickPlaceCereal", "PickPlaceCereal", "pick up the cereal box and put it in its bin",
-                                horizon=300, side_camera="frontview"),
+                                horizon=300, side_camera="frontview", target="Cereal"),
 }
 
 
