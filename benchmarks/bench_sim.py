@@ -40,7 +40,7 @@ def bench_experts(args) -> list[dict]:
             expert.reset(seed=s)
             expert.attach(env)
             ok = False
-            for step in range(env.horizon):
+            for step in range(env.horizon):  # noqa: B007 (used after the loop)
                 _, _, ok = env.step(expert.select_action())
                 if ok:
                     break

@@ -1,14 +1,18 @@
-"""A shortened `sawam demo` end to end: every artifact exists and parses (the full demo is not a unit test)."""
+"""A shortened `sawam demo` end to end: every artifact exists and parses (the full demo is not a unit test).
+
+The from-scratch path trains for 2 steps; the ablation reuses the demo's runs and trains one more variant.
+"""
 import json
 import os
 
+from sawam.analysis.ablate import ablation_table, run_ablation, write_ablation
 from sawam.demo import DemoConfig, run_demo
 
 
 def test_short_demo_end_to_end(tmp_path):
     os.environ.setdefault("MUJOCO_GL", "egl")
     cfg = DemoConfig(out=tmp_path / "demo", episodes=3, steps=2, batch_size=4, draws=1, eval_episodes=2, workers=1,
-                     videos=1, horizon=20, baseline=True, progress=False)
+                     videos=1, horizon=20, baseline=True, from_scratch=True, progress=False)
     report = run_demo(cfg)
     text = report.read_text()
     assert "| sawam |" in text and "| rgb_only |" in text
@@ -20,5 +24,38 @@ def test_short_demo_end_to_end(tmp_path):
         assert (cfg.out / run / "policy" / "model.safetensors").is_file()
         assert any((cfg.out / "videos" / run).glob("*.mp4"))
     # a second run reuses data, caches and finished runs
+    mtime = (cfg.out / "sawam" / "eval.json").stat().st_mtime_ns
     again = run_demo(cfg)
     assert again == report
+    assert (cfg.out / "sawam" / "eval.json").stat().st_mtime_ns == mtime  # finished evaluation reused
+
+    # the ablation: same protocol; the log and RGB-only variants are the demo's runs, linear is trained
+    rows = run_ablation(cfg, ["rgb_only", "log", "linear"], data=cfg.out / "data" / "lift_64px")
+    assert rows["log"]["eval"] == json.loads((cfg.out / "sawam" / "eval.json").read_text())
+    assert (cfg.out / "sawam_linear" / "policy" / "depth_codec.json").is_file()
+    codec = json.loads((cfg.out / "sawam_linear" / "policy" / "depth_codec.json").read_text())
+    assert codec["mode"] == "linear"
+    assert rows["linear"]["metrics"]["step"] == 2 and rows["linear"]["eval"]["episodes"] == 2
+    table = write_ablation(cfg, rows).read_text()
+    assert table.count("\n| ") == 4 and "| linear | linear |" in table and "| rgb_only | none (RGB only) |" in table
+    assert ablation_table(rows) in table
+
+
+def test_demo_evaluates_the_shipped_checkpoints(tmp_path):
+    """The default demo path: the shipped SA-WAM and RGB-only checkpoints are installed and evaluated, not trained."""
+    from sawam.demo import CHECKPOINT_ASSET
+    from sawam.policy import SAWAMPolicy
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    assert "sawam demo --from-scratch" in (CHECKPOINT_ASSET / "README.md").read_text()
+    cfg = DemoConfig(out=tmp_path / "demo", episodes=2, eval_episodes=1, workers=1, videos=0, horizon=10,
+                     baseline=True, progress=False)
+    text = run_demo(cfg).read_text()
+    for name, depth in (("sawam", True), ("rgb_only", False)):
+        assert f"| {name} |" in text
+        run = cfg.out / name
+        assert not (run / "checkpoints").exists()  # installed, not trained
+        assert (run / "metrics.jsonl").read_text() == (CHECKPOINT_ASSET / name / "metrics.jsonl").read_text()
+        policy = SAWAMPolicy.from_pretrained(run / "policy")
+        assert policy.cfg.policy.with_depth is depth and policy.cfg.policy.cameras == ("wrist", "agentview")
+        assert json.loads((run / "eval.json").read_text())["config"]["seeds"] == [cfg.eval_seed]

@@ -5,8 +5,14 @@ import pytest
 import torch
 
 from sawam.config import DiffusionConfig
-from sawam.diffusion import (karras_sigmas, loss_weight, precondition, sample_2ab, sample_training_sigma,
-                             weighted_x0_loss)
+from sawam.diffusion import (
+    karras_sigmas,
+    loss_weight,
+    precondition,
+    sample_2ab,
+    sample_training_sigma,
+    weighted_x0_loss,
+)
 
 SIGMAS = torch.tensor([0.01, 0.5, 1.0, 4.0, 80.0, 300.0])
 

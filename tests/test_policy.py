@@ -5,9 +5,9 @@ import math
 import pytest
 import torch
 
-from tests.helpers import codec_for, micro_config, synthetic_batch
 from sawam import SAWAMPolicy
 from sawam.normalize import MinMaxNormalizer, Normalization
+from tests.helpers import codec_for, micro_config, synthetic_batch
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ import json
 import os
 import sys
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -139,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save", help="save the policy folder here")
     p.set_defaults(fn=cmd_predict)
     from . import demo
+    from .analysis import ablate
     from .analysis import cli as analysis_cli
     from .data import cache_cli
     from .data import cli as data_cli
@@ -146,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .sim import cli as sim_cli
     from .train import cli as train_cli
 
-    for module in (demo, data_cli, cache_cli, train_cli, sim_cli, serve_cli, analysis_cli):  # each area registers its own subcommands; heavy imports stay inside them
+    for module in (demo, data_cli, cache_cli, train_cli, sim_cli, serve_cli, analysis_cli, ablate):  # each area registers its own subcommands; heavy imports stay inside them
         module.register(sub)
     return parser
 

@@ -1,18 +1,22 @@
-"""``sawam demo``: the main job on the embedded default — SA-WAM learns robosuite Lift and acts.
+"""``sawam demo``: the main job on the embedded default — SA-WAM acts in robosuite Lift.
 
     1. collect scripted RGB-D demonstrations (wrist + agentview, 64 px), cached in ``<out>/data``
-    2. pre-encode them with the shipped frozen tokenizer (latent cache, ``<out>/cache``)
-    3. train the ``tiny`` SA-WAM (log depth codec) from the cache, ``<out>/sawam``
-    4. evaluate it in closed loop (parallel workers), with rollout videos
-    5. write ``<out>/report.md``: success rate with its 95% interval, the training curve, a rollout
-       video, predicted vs real future RGB and depth.
+    2. the policy: by default the shipped checkpoint (``sawam/assets/demo_lift``, trained by the command in
+       its ``README.md``: this very pipeline with ``--from-scratch``); with ``--from-scratch``, pre-encode the
+       demonstrations with the shipped frozen tokenizer (latent cache, ``<out>/cache``) and train the
+       ``tiny`` SA-WAM (log depth codec) from the cache, ``<out>/sawam``
+    3. evaluate it in closed loop (parallel workers, evaluation seeds disjoint from the collection seeds),
+       with rollout videos
+    4. write ``<out>/report.md``: success rate with its 95% interval, the training curve, a rollout
+       video, predicted vs real future RGB and depth on the freshly collected (held-out) demonstrations.
 
-``--baseline`` trains and evaluates the RGB-only model (Cosmos-Policy's layout) the same way and puts
-both side by side. Everything is resumable: a second run reuses the data, the cache and finished runs.
+``--baseline`` does the same for the RGB-only model (Cosmos-Policy's layout) and puts both side by side.
+Everything is resumable: a second run reuses the data, the cache, finished runs and finished evaluations.
 """
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +24,7 @@ from pathlib import Path
 from .config import SAWAMConfig, preset
 
 TOKENIZER_ASSET = Path(__file__).parent / "assets" / "tiny_wan_vae"
+CHECKPOINT_ASSET = Path(__file__).parent / "assets" / "demo_lift"  # <variant>/{policy/, metrics.jsonl}
 
 
 @dataclass(frozen=True)
@@ -33,18 +38,21 @@ class DemoConfig:
     batch_size: int = 32
     draws: int = 2  # augmented draws per frame in the latent cache
     eval_episodes: int = 20
-    eval_seed: int = 0
+    eval_seed: int = 100  # evaluation episodes: episode_seed(100, i), disjoint from the collection seeds
+    collect_seed: int = 1000
     workers: int = 2
     videos: int = 2
     horizon: int | None = None  # evaluation episode limit (None: the task's)
     baseline: bool = False
+    from_scratch: bool = False  # train instead of evaluating the shipped checkpoint
     progress: bool = True
 
-    def policy_config(self, with_depth: bool) -> SAWAMConfig:
+    def policy_config(self, with_depth: bool, depth_mode: str = "log") -> SAWAMConfig:
         s = self.image_size
         return preset("tiny").replace(**{
             "tokenizer.weights": str(TOKENIZER_ASSET) if TOKENIZER_ASSET.is_dir() else None,
             "policy.cameras": list(self.cameras), "policy.image_size": [s, s], "policy.with_depth": with_depth,
+            "policy.depth_mode": depth_mode,
             "train.max_steps": self.steps, "train.batch_size": self.batch_size,
             "train.checkpoint_every": max(1, min(500, self.steps)), "train.val_every": max(1, min(500, self.steps)),
         })
@@ -68,11 +76,34 @@ def ensure_data(cfg: DemoConfig) -> Path:
         pass
     _log(cfg, f"collecting {cfg.episodes} scripted {cfg.task} demonstrations into {root}")
     collect(cfg.task, root, cfg.episodes, cameras=cfg.cameras, image_size=(cfg.image_size, cfg.image_size),
-            seed=1000, resume=root.exists(), progress=cfg.progress)
+            seed=cfg.collect_seed, resume=root.exists(), progress=cfg.progress)
     return root
 
 
-def train_policy(cfg: DemoConfig, data: Path, with_depth: bool) -> tuple[Path, dict]:
+def variant_name(with_depth: bool, depth_mode: str = "log") -> str:
+    """Run-directory name of a model variant: ``sawam`` (log codec, the paper's), ``sawam_<mode>``, ``rgb_only``."""
+    if not with_depth:
+        return "rgb_only"
+    return "sawam" if depth_mode == "log" else f"sawam_{depth_mode}"
+
+
+def shipped_policy(cfg: DemoConfig, with_depth: bool) -> Path | None:
+    """Install the shipped checkpoint of a variant into ``<out>/<variant>``; None when none is shipped."""
+    name = variant_name(with_depth)
+    src = CHECKPOINT_ASSET / name
+    if not (src / "policy" / "model.safetensors").is_file():
+        return None
+    run = cfg.out / name
+    if not (run / "policy" / "model.safetensors").is_file():
+        tmp = cfg.out / f".{name}.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(src, tmp)
+        shutil.rmtree(run, ignore_errors=True)
+        tmp.rename(run)
+    return run
+
+
+def train_policy(cfg: DemoConfig, data: Path, with_depth: bool, depth_mode: str = "log") -> tuple[Path, dict]:
     """Train (or finish training) one variant; returns its run directory and last metrics."""
     from .data.latent_cache import LatentCache
     from .data.samples import TrainingDataset, collate
@@ -81,8 +112,8 @@ def train_policy(cfg: DemoConfig, data: Path, with_depth: bool) -> tuple[Path, d
     from .train.distributed import DistInfo
     from .train.loop import Trainer, prepare_run
 
-    pcfg = cfg.policy_config(with_depth)
-    name = "sawam" if with_depth else "rgb_only"
+    pcfg = cfg.policy_config(with_depth, depth_mode)
+    name = variant_name(with_depth, depth_mode)
     run = cfg.out / name
     source = open_dataset(data)
     stats = load_or_compute_stats(source, depth_mode=pcfg.policy.depth_mode)
@@ -110,9 +141,18 @@ def train_policy(cfg: DemoConfig, data: Path, with_depth: bool) -> tuple[Path, d
 
 
 def evaluate_policy(cfg: DemoConfig, run: Path) -> dict:
+    """Closed-loop evaluation of ``run/policy``; a finished evaluation with the same protocol is reused."""
     from .sim.evaluate import EvalConfig, evaluate, format_report
 
     name = run.name
+    done = run / "eval.json"
+    if done.is_file():
+        rep = json.loads(done.read_text())
+        c = rep.get("config", {})
+        if (rep.get("task"), c.get("episodes"), c.get("seeds"), c.get("horizon")) == \
+                (cfg.task, cfg.eval_episodes, [cfg.eval_seed], cfg.horizon):
+            _log(cfg, f"{name}: reusing {done}")
+            return rep
     ecfg = EvalConfig(cfg.task, episodes=cfg.eval_episodes, seeds=(cfg.eval_seed,), workers=cfg.workers, threads=1,
                       horizon=cfg.horizon,
                       videos=cfg.videos, video_dir=str(cfg.out / "videos" / name), out=str(run / "eval.json"),
@@ -194,7 +234,12 @@ def run_demo(cfg: DemoConfig) -> Path:
     data = ensure_data(cfg)
     runs, results = {}, {}
     for with_depth in ((True, False) if cfg.baseline else (True,)):
-        run, _ = train_policy(cfg, data, with_depth)
+        run = None if cfg.from_scratch else shipped_policy(cfg, with_depth)
+        if run is None:
+            run, _ = train_policy(cfg, data, with_depth)
+        else:
+            _log(cfg, f"{run.name}: evaluating the shipped checkpoint ({CHECKPOINT_ASSET / run.name}); "
+                      "--from-scratch trains it instead")
         runs[run.name] = run
         results[run.name] = evaluate_policy(cfg, run)
     report = write_report(cfg, results, runs, data, time.perf_counter() - t0)
@@ -203,7 +248,7 @@ def run_demo(cfg: DemoConfig) -> Path:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("demo", help="collect Lift demos, train the tiny SA-WAM, evaluate it, write a report")
+    p = sub.add_parser("demo", help="collect Lift demos, evaluate the shipped tiny SA-WAM (or train it: --from-scratch), write a report")
     d = DemoConfig()
     p.add_argument("--out", default=str(d.out))
     p.add_argument("--task", default=d.task)
@@ -214,7 +259,11 @@ def register(sub) -> None:
     p.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
     p.add_argument("--workers", type=int, default=d.workers)
     p.add_argument("--videos", type=int, default=d.videos)
-    p.add_argument("--baseline", action="store_true", help="also train/evaluate the RGB-only model")
+    p.add_argument("--eval-seed", type=int, default=d.eval_seed)
+    p.add_argument("--collect-seed", type=int, default=d.collect_seed)
+    p.add_argument("--baseline", action="store_true", help="also evaluate (or train) the RGB-only model")
+    p.add_argument("--from-scratch", action="store_true",
+                   help="train the policies on the collected demonstrations instead of using the shipped checkpoints")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(fn=cmd_demo)
 
@@ -222,6 +271,7 @@ def register(sub) -> None:
 def cmd_demo(a) -> int:
     cfg = DemoConfig(out=Path(a.out), task=a.task, episodes=a.episodes, steps=a.steps, batch_size=a.batch_size,
                      draws=a.draws, eval_episodes=a.eval_episodes, workers=a.workers, videos=a.videos,
-                     baseline=a.baseline, progress=not a.quiet)
+                     eval_seed=a.eval_seed, collect_seed=a.collect_seed, baseline=a.baseline,
+                     from_scratch=a.from_scratch, progress=not a.quiet)
     run_demo(cfg)
     return 0

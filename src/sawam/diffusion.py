@@ -30,8 +30,8 @@ form b1 = phi1(-h) - b2, b2 = phi2(-h) / c2 of RES multistep samplers).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 

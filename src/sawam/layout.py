@@ -17,9 +17,9 @@ Shapes: the packed sequence is ``B,C,T,h,w`` (T = number of slots), as the DiT c
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Mapping
 
 import torch
 

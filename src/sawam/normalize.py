@@ -6,8 +6,8 @@ is zero (a constant joint, an unused gripper channel) maps to 0 and back to its 
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import numpy as np
 import torch

@@ -7,11 +7,21 @@ Shape contracts of observations and batches are in :mod:`sawam.batch`.
 Saved as a folder (``save_pretrained``), safetensors + JSON only::
 
     config.json  model.safetensors  normalization.json  depth_codec.json  tokenizer/  [text_embeddings.safetensors]
+
+Inference (``predict_chunk``) encodes only the conditioning prefix of the latent sequence (the current
+images; in ``sequence`` tokenizer mode only the causal prefix), decodes the future frames only when asked,
+and keeps its per-policy constants (condition mask, schedules, blank latent, instruction embeddings,
+the conditioning buffer) in an :class:`_InferenceBuffers` built on first use and dropped whenever the
+policy moves, changes dtype or loads weights. Optional: ``set_inference_dtype(torch.bfloat16)`` (autocast
+of the DiT) and ``compile()`` (``torch.compile`` in place). Measurements: BENCHMARKS.md.
 """
 from __future__ import annotations
 
+import contextlib
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import nn
@@ -23,8 +33,8 @@ from .diffusion import karras_sigmas, sample_2ab, sample_training_sigma, weighte
 from .images import as_tensor, model_to_rgb, resize_depth, rgb_channels_first, rgb_to_model
 from .io import atomic_dir, read_json, read_safetensors, write_json, write_safetensors
 from .layout import SlotKind, tile
-from .normalize import Normalization
 from .models.text_cache import InstructionEmbedder
+from .normalize import Normalization
 
 FORMAT_VERSION = 1
 
@@ -52,6 +62,9 @@ class SAWAMPolicy(nn.Module):
         self._queue: torch.Tensor | None = None
         self._generator_seed = cfg.seed
         self._generator: torch.Generator | None = None
+        self._inference: _InferenceBuffers | None = None  # built by predict_chunk; never saved
+        self._inference_dtype: torch.dtype = torch.float32
+        self._vae_channels_last: bool | None = None  # None: channels-last VAE input on CPU only (measured there)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -246,30 +259,121 @@ class SAWAMPolicy(nn.Module):
         Returns ``actions: B,H,D`` (dataset units), ``value: B`` (in [-1,1], with ``with_value``) and,
         when ``return_future``: ``future_rgb {camera: B,3,H,W uint8}``, ``future_depth {camera: B,H,W
         metres}`` and ``future_proprio: B,P``. Same observation and ``seed``, same chunk.
+
+        Only the conditioning prefix is encoded (the denoised slots start from noise, so encoding
+        placeholders for them would change nothing), and the future frames are decoded only with
+        ``return_future``. Not thread-safe: calls share the noise stream and the conditioning buffer.
         """
-        self.eval()
+        if self.training or self.denoiser.training or self.denoiser.dit.training:
+            self.eval()  # a walk over every submodule: skipped when already in eval mode (the tokenizer always is)
         pc, lay, cfg = self.cfg.policy, self.layout, self.cfg.diffusion
         pix = self._pixels(obs, future=False, crop=self.cfg.train.augment if crop is None else crop)
         b = next(iter(pix.values())).shape[0]
         proprio = self.normalization.proprio.normalize(self._vector(obs, K.PROPRIO, pc.proprio_dim, b))
-        text = self.text(self._instructions(obs, b), self.device)
-        raw = self._encode(pix, lay.num_conditioning)
-        cond = self._pack(raw, {"proprio": proprio})
-        cond_frames = ~lay.target_frames(self.device)
-        noise = torch.randn(cond.shape, generator=self._rng(seed)).to(self.device)
-        x = torch.where(cond_frames.view(1, 1, -1, 1, 1), cond, cfg.sigma_max * noise)
+        texts = self._instructions(obs, b)
+        bufs = self._inference_buffers()
+        text = bufs.text(self, texts)
+        cond, raw = self._conditioning(pix, proprio, bufs)
+        cond_frames = bufs.cond_frames
+        noise = bufs.noise(cond.shape)
+        torch.randn(noise.shape, generator=self._rng(seed), out=noise)
+        x = torch.where(cond_frames.view(1, 1, -1, 1, 1), cond, cfg.sigma_max * noise.to(self.device))
+        sigmas, sigma_batch = bufs.schedule(num_steps or cfg.num_steps, b)
 
         def denoise(x_t: torch.Tensor, sigma: float) -> torch.Tensor:
-            return self.denoiser(x_t, torch.full((b,), sigma, device=self.device), cond, cond_frames, text)
+            return self.denoiser(x_t, sigma_batch[sigma], cond, cond_frames, text)
 
-        sigmas = karras_sigmas(num_steps or cfg.num_steps, cfg.sigma_min, cfg.sigma_max, cfg.rho)
-        x0 = sample_2ab(denoise, x, sigmas)
+        with self._autocast():
+            x0 = sample_2ab(denoise, x, sigmas)
         out: dict[str, Any] = {K.ACTIONS: self.normalization.action.unnormalize(lay.extract(x0, "action"))}
         if pc.with_value:
             out[K.VALUE] = lay.extract(x0, "value").clamp(-1.0, 1.0)
         if return_future:
             out.update(self._decode_future(x0, raw))
         return out
+
+    def _conditioning(self, pix: Mapping[str, torch.Tensor], proprio: torch.Tensor,
+                      bufs: "_InferenceBuffers") -> tuple[torch.Tensor, torch.Tensor]:
+        """The ``B,C,T,h,w`` conditioning sequence (the prefix written into a reused buffer, the denoised
+        slots zero): what ``_pack(_encode(pix, n), {"proprio": ...})`` computes, without encoding the blank
+        frame again or building a new sequence every call. Also returns the raw prefix latents
+        ``B,C,n,h,w`` that ``_decode_future`` reads in ``sequence`` mode (otherwise a view of the buffer)."""
+        lay, n, blank_value = self.layout, self.layout.num_conditioning, self.cfg.tokenizer.blank_value
+        b = proprio.shape[0]
+        cond = bufs.cond(b)
+        if self.cfg.tokenizer.mode == "sequence":
+            black = bufs.black(b)
+            frames = torch.stack([pix.get(s.name, black) for s in lay.slots[1:n]], dim=1)
+            raw = self.tokenizer.encode_sequence(frames, blank_value=blank_value)
+            cond[:, :, :n] = raw
+        else:  # all conditioning images in one VAE call; the other prefix slots hold the blank latent
+            names = [s.name for s in lay.slots[:n] if s.name in pix]
+            lat = self._encode_images(torch.cat([pix[name] for name in names]))
+            by_name = dict(zip(names, lat.view(len(names), b, *lat.shape[1:])))
+            blank = bufs.blank_latent(self)
+            for s in lay.slots[:n]:
+                cond[:, :, s.index] = by_name.get(s.name, blank)
+            raw = cond[:, :, :n]
+        cond[:, :, lay.index("proprio")] = tile(proprio, self._frame_shape())
+        return cond, raw
+
+    def _encode_images(self, images: torch.Tensor) -> torch.Tensor:
+        """``tokenizer.encode_images`` at inference, with channels-last input where that is faster (CPU:
+        oneDNN's convolutions and the VAE's RMS norm over channels; latents agree to ~3e-7)."""
+        channels_last = self._vae_channels_last
+        if channels_last is None:
+            channels_last = images.device.type == "cpu"
+        if channels_last:
+            images = images.contiguous(memory_format=torch.channels_last)
+        return self.tokenizer.encode_images(images)
+
+    def _inference_buffers(self) -> "_InferenceBuffers":
+        bufs = self._inference
+        if bufs is None or bufs.device != self.device:
+            bufs = self._inference = _InferenceBuffers(self, self.device)
+        return bufs
+
+    def clear_inference_cache(self) -> None:
+        """Drop the inference constants (rebuilt on the next ``predict_chunk``). Done automatically on
+        ``.to()``/dtype changes and ``load_state_dict``; call it after changing tokenizer weights in place."""
+        self._inference = None
+
+    def set_inference_dtype(self, dtype: torch.dtype | None) -> "SAWAMPolicy":
+        """Run the DiT of ``predict_chunk`` under autocast to ``dtype`` (``torch.bfloat16``; ``float16`` on
+        GPU); ``None`` or ``torch.float32``: full precision (the default). The weights stay as they are;
+        the tokenizer and the sampler's arithmetic stay in float32."""
+        dtype = torch.float32 if dtype is None else dtype
+        if dtype not in (torch.float32, torch.bfloat16, torch.float16):
+            raise ValueError(f"inference dtype must be float32, bfloat16 or float16, got {dtype}")
+        self._inference_dtype = dtype
+        return self
+
+    @property
+    def inference_dtype(self) -> torch.dtype:
+        return self._inference_dtype
+
+    def _autocast(self):
+        if self._inference_dtype == torch.float32:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=self._inference_dtype)
+
+    def compile(self, *, tokenizer: bool = False, **kwargs: Any) -> "SAWAMPolicy":
+        """``torch.compile`` the DiT in place (``nn.Module.compile``: same module, same state dict, same
+        checkpoints); ``tokenizer=True`` also compiles the VAE encoder and decoder. ``kwargs`` go to
+        ``torch.compile``. The first call per input shape compiles (tens of seconds on a CPU)."""
+        self.denoiser.dit.compile(**kwargs)
+        if tokenizer:
+            self.tokenizer.vae.encoder.compile(**kwargs)
+            self.tokenizer.vae.decoder.compile(**kwargs)
+        return self
+
+    def _apply(self, fn, recurse: bool = True):
+        self._inference = None  # device / dtype change: the cached constants would be stale
+        return super()._apply(fn, recurse)
+
+    def load_state_dict(self, *args, **kwargs):
+        self._inference = None
+        return super().load_state_dict(*args, **kwargs)
 
     def _decode_future(self, x0: torch.Tensor, raw: torch.Tensor) -> dict[str, Any]:
         lay = self.layout
@@ -347,6 +451,89 @@ class SAWAMPolicy(nn.Module):
         policy = cls(cfg, WanTokenizer.from_pretrained(path / "tokenizer"), Denoiser(dit, cfg.diffusion), norm,
                      codec, text)
         return policy.to(device)
+
+
+class _InferenceBuffers:
+    """What ``predict_chunk`` would otherwise rebuild every call, for one device: the condition mask,
+    the sampling schedules and per-batch sigma tensors, the placeholder image and blank latent, the
+    instruction embeddings and the conditioning / noise buffers (per batch size). Plain attributes, not
+    module buffers: never in a state dict or a checkpoint. The policy drops the whole object on ``.to()``,
+    dtype changes and ``load_state_dict``."""
+
+    MAX_ENTRIES = 32  # per dict: batch sizes, instruction tuples, step counts
+
+    def __init__(self, policy: SAWAMPolicy, device: torch.device) -> None:
+        self.device = device
+        self.cfg = policy.cfg
+        self.frame_shape = policy._frame_shape()
+        self.num_slots = len(policy.layout)
+        self.cond_frames = ~policy.layout.target_frames(device)
+        self._blank: dict[bool | None, torch.Tensor] = {}
+        self._cond: dict[int, torch.Tensor] = {}
+        self._noise: dict[tuple[int, ...], torch.Tensor] = {}
+        self._black: dict[int, torch.Tensor] = {}
+        self._schedules: dict[tuple[int, int], tuple[torch.Tensor, dict[float, torch.Tensor]]] = {}
+        self._text: OrderedDict[tuple, torch.Tensor] = OrderedDict()
+
+    @classmethod
+    def _put(cls, table: dict, key, value):
+        if len(table) >= cls.MAX_ENTRIES:
+            table.pop(next(iter(table)))
+        table[key] = value
+        return value
+
+    def cond(self, batch: int) -> torch.Tensor:
+        """``B,C,T,h,w`` zeros; the caller rewrites the conditioning prefix, the denoised slots stay zero."""
+        buf = self._cond.get(batch)
+        if buf is None:
+            c, h, w = self.frame_shape
+            buf = self._put(self._cond, batch, torch.zeros(batch, c, self.num_slots, h, w, device=self.device))
+        return buf
+
+    def noise(self, shape: torch.Size) -> torch.Tensor:
+        """A CPU buffer for the sampling noise (the policy's generators are CPU generators)."""
+        key = tuple(shape)
+        buf = self._noise.get(key)
+        return buf if buf is not None else self._put(self._noise, key, torch.empty(key))
+
+    def black(self, batch: int) -> torch.Tensor:
+        """``B,3,H,W`` placeholder image (the vector slots' frames in ``sequence`` mode)."""
+        img = self._black.get(batch)
+        if img is None:
+            img = self._put(self._black, batch, torch.full((batch, 3, *self.cfg.policy.image_size),
+                                                           self.cfg.tokenizer.blank_value, device=self.device))
+        return img
+
+    def blank_latent(self, policy: SAWAMPolicy) -> torch.Tensor:
+        """``1,C,h,w``: the latent of the blank frame, encoded once. Encoded as a batch of two because the
+        VAE's batch-of-one kernels round differently (~3e-7) from the batched ones that encode it next to
+        other images everywhere else (``encode_latents``, the full-sequence reference in sawam.perf)."""
+        key = policy._vae_channels_last  # the VAE input layout changes the rounding too
+        if key not in self._blank:
+            self._blank[key] = policy._encode_images(self.black(2))[:1]
+        return self._blank[key]
+
+    def schedule(self, steps: int, batch: int) -> tuple[torch.Tensor, dict[float, torch.Tensor]]:
+        """The Karras noise levels and, per level, the ``B`` sigma tensor the denoiser takes."""
+        key = (steps, batch)
+        hit = self._schedules.get(key)
+        if hit is None:
+            d = self.cfg.diffusion
+            sigmas = karras_sigmas(steps, d.sigma_min, d.sigma_max, d.rho)
+            per = {float(s): torch.full((batch,), float(s), device=self.device) for s in sigmas}
+            hit = self._put(self._schedules, key, (sigmas, per))
+        return hit
+
+    def text(self, policy: SAWAMPolicy, texts: list[str]) -> torch.Tensor:
+        """``B,L,D`` instruction embeddings on the device, looked up and stacked once per instruction tuple
+        (keyed by the embedding cache object too, so loading another cache is never served stale rows)."""
+        key = (policy.text.cache, tuple(texts))
+        emb = self._text.get(key)
+        if emb is None:
+            emb = self._put(self._text, key, policy.text(texts, self.device))
+        else:
+            self._text.move_to_end(key)
+        return emb
 
 
 def _initial_dit(cfg: SAWAMConfig) -> nn.Module:

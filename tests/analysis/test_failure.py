@@ -8,8 +8,7 @@ import pytest
 import torch
 from sklearn.metrics import roc_auc_score
 
-from sawam.analysis.failure import (FailureMonitor, backproject, object_error, pixel_rays, roc_report,
-                                    view_intrinsics)
+from sawam.analysis.failure import FailureMonitor, backproject, object_error, pixel_rays, roc_report, view_intrinsics
 from sawam.analysis.records import iter_records, read_record, write_record
 from sawam.data.augment import center_crop
 

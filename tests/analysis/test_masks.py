@@ -41,9 +41,9 @@ def test_write_read_attach(tmp_path):
 
 def test_worldmodel_reads_masks_beside_the_dataset(tmp_path):
     """The Table II masked metrics come from the mask files when the episodes carry none themselves."""
+    from sawam.analysis.worldmodel import evaluate_world_model
     from tests.analysis.test_worldmodel import MemorySource, Oracle, _episodes
     from tests.helpers import micro_config
-    from sawam.analysis.worldmodel import evaluate_world_model
 
     cfg = micro_config()
     eps = _episodes(n=2, size=32)

@@ -6,8 +6,17 @@ import pytest
 import torch
 from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 
-from sawam.analysis.metrics import (WRIST_RANGES, DepthErrors, crop, depth_metrics, mask_bbox, masked_ssim, psnr,
-                                    ssim, to_hwc)
+from sawam.analysis.metrics import (
+    WRIST_RANGES,
+    DepthErrors,
+    crop,
+    depth_metrics,
+    mask_bbox,
+    masked_ssim,
+    psnr,
+    ssim,
+    to_hwc,
+)
 
 
 def _images(seed=0, shape=(40, 52, 3)):

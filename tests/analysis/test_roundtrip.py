@@ -4,8 +4,13 @@ import pytest
 import torch
 
 from sawam.analysis.plots import plot_error_vs_depth
-from sawam.analysis.roundtrip import (IdentityTokenizer, depth_roundtrip, markdown_tables, sample_depth_frames,
-                                      wrist_camera)
+from sawam.analysis.roundtrip import (
+    IdentityTokenizer,
+    depth_roundtrip,
+    markdown_tables,
+    sample_depth_frames,
+    wrist_camera,
+)
 from sawam.depth import DepthCodec, valid_mask
 from sawam.models.tokenizer import WanTokenizer
 

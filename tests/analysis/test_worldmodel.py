@@ -8,13 +8,19 @@ import numpy as np
 import pytest
 import torch
 
-from tests.data.rgbd_episodes import make_episode, write_robomimic
-from tests.helpers import micro_config
 from sawam import SAWAMPolicy
-from sawam.analysis.worldmodel import (evaluate_world_model, held_out_episodes, markdown_comparison, policy_view,
-                                       sample_steps, save_examples)
+from sawam.analysis.worldmodel import (
+    evaluate_world_model,
+    held_out_episodes,
+    markdown_comparison,
+    policy_view,
+    sample_steps,
+    save_examples,
+)
 from sawam.data.samples import future_index
 from sawam.depth import DepthCodec
+from tests.data.rgbd_episodes import make_episode, write_robomimic
+from tests.helpers import micro_config
 
 
 class MemorySource:

@@ -6,8 +6,17 @@ import numpy as np
 import pytest
 import torch
 
-from sawam.data.augment import (AugmentParams, _hsv_to_rgb, _rgb_to_hsv, apply_depth, apply_rgb, center_crop,
-                                color_jitter, draw_params, seeded_generator)
+from sawam.data.augment import (
+    AugmentParams,
+    _hsv_to_rgb,
+    _rgb_to_hsv,
+    apply_depth,
+    apply_rgb,
+    center_crop,
+    color_jitter,
+    draw_params,
+    seeded_generator,
+)
 
 
 def box_scene(h=60, w=72, box=(18, 40, 20, 46)):

@@ -9,8 +9,15 @@ import torch.nn.functional as F
 from diffusers.models.transformers import transformer_cosmos
 
 from sawam.io import read_safetensors
-from sawam.models.backbone import (DiTConfig, build_dit, count_parameters, dit_forward, drop_padding_mask_columns,
-                                   load_dit_original, load_dit_pretrained)
+from sawam.models.backbone import (
+    DiTConfig,
+    build_dit,
+    count_parameters,
+    dit_forward,
+    drop_padding_mask_columns,
+    load_dit_original,
+    load_dit_pretrained,
+)
 
 TINY = DiTConfig(num_layers=2, num_heads=2, head_dim=16, text_embed_dim=32, adaln_lora_dim=8)
 P = math.prod(TINY.patch_size)  # 4 padding-mask columns

@@ -110,7 +110,7 @@ def test_metadata_round_trips_and_plausibility_bound_matches_the_codec():
 
 
 def test_client_side_modules_never_import_torch():
-    allowed = {"__future__", "base64", "json", "math", "re", "dataclasses", "typing", "os", "uuid",
+    allowed = {"__future__", "base64", "collections", "json", "math", "re", "dataclasses", "typing", "os", "uuid",
                "msgpack", "numpy", "httpx"}
     for name in ("protocol.py", "client.py"):
         tree = ast.parse((SERVE / name).read_text())

@@ -10,6 +10,9 @@ def test_parser_and_helpers():
     args = build_parser().parse_args(["eval", "--policy", "expert", "--task", "Lift", "--perturb", "depth_holes=0.1"])
     assert args.fn.__name__ == "cmd_eval" and args.workers == 1
     assert _seeds("3") == (0, 1, 2) and _seeds("195,196,197") == (195, 196, 197)
+    assert _seeds("100,") == (100,)
+    with pytest.raises(ValueError, match="--seeds expects"):
+        _seeds("x")
     assert _size("128") == (128, 128) and _size("96x128") == (96, 128)
     assert build_parser().parse_args(["collect", "--task", "Lift"]).out is None  # -> data/Lift
     for cmd in ("collect", "regenerate", "libero-eval"):

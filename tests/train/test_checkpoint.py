@@ -5,8 +5,16 @@ import numpy as np
 import pytest
 import torch
 
-from sawam.train.checkpoint import (CheckpointError, latest_checkpoint, list_checkpoints, load_checkpoint, rng_state,
-                                    save_checkpoint, set_rng_state, verify_checkpoint)
+from sawam.train.checkpoint import (
+    CheckpointError,
+    latest_checkpoint,
+    list_checkpoints,
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+    verify_checkpoint,
+)
 
 
 def _trained():

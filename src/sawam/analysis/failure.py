@@ -24,7 +24,8 @@ rollout when error >= threshold"; scikit-learn's ``roc_curve`` / ``roc_auc_score
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 

@@ -23,7 +23,7 @@ Images (uint8-range by default, ``data_range`` 255), ``H,W,C`` channel-last or `
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch

@@ -166,7 +166,7 @@ def column_numpy(col: pa.ChunkedArray | pa.Array, inner_shape: tuple[int, ...], 
     n = len(arr)
     if arr.null_count:
         raise ValueError(f"{where}: {arr.null_count} null rows")
-    for dim in inner_shape:
+    for _dim in inner_shape:
         if not any(f(arr.type) for f in (pa.types.is_list, pa.types.is_large_list, pa.types.is_fixed_size_list)):
             raise ValueError(f"{where}: expected a nested list of shape {inner_shape}, got type {arr.type}")
         if arr.null_count:

@@ -27,7 +27,8 @@ without augmentation), so a collated batch is already at the model's size and th
 """
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch

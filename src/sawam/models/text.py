@@ -26,11 +26,11 @@ import hashlib
 import json
 import os
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Protocol, Sequence
+from typing import Any, Protocol
 
 import torch
-
 
 __all__ = [
     "TEXT_ENCODER_KINDS",

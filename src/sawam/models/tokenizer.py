@@ -26,18 +26,24 @@ import json
 import math
 import os
 import types
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from diffusers import AutoencoderKLWan
-from diffusers.models.autoencoders.autoencoder_kl_wan import WanCausalConv3d
 from diffusers.loaders.single_file_utils import convert_wan_vae_to_diffusers
+from diffusers.models.autoencoders.autoencoder_kl_wan import WanCausalConv3d
 
 from sawam.io import read_json, write_json
-from sawam.models.backbone import (cast_floats, load_strict, read_config_kwargs, read_torch_checkpoint,
-                                   resolve_diffusers_folder)
+from sawam.models.backbone import (
+    cast_floats,
+    load_strict,
+    read_config_kwargs,
+    read_torch_checkpoint,
+    resolve_diffusers_folder,
+)
 
 PathLike = str | os.PathLike
 MODES = ("independent", "sequence")

@@ -18,7 +18,8 @@ Numpy only at import; torch tensors are handled when given (torch is imported la
 """
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 

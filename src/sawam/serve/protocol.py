@@ -27,8 +27,9 @@ import base64
 import json
 import math
 import re
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, Mapping
+from typing import Any
 
 import msgpack
 import numpy as np

@@ -34,10 +34,14 @@ def _cams(text: str | None):
 
 
 def _seeds(text: str) -> tuple[int, ...]:
-    """``3`` -> seeds 0,1,2; ``195,196,197`` -> those seeds."""
-    if "," in text:
-        return tuple(int(s) for s in text.split(","))
-    return tuple(range(int(text)))
+    """``3`` -> seeds 0,1,2; ``195,196,197`` -> those seeds; ``100,`` -> seed 100 alone."""
+    try:
+        if "," in text:
+            return tuple(int(s) for s in text.split(",") if s.strip())
+        return tuple(range(int(text)))
+    except ValueError:
+        raise ValueError(f"--seeds expects N (seeds 0..N-1) or a comma-separated list such as 100, or 0,1,2; "
+                         f"got {text!r}") from None
 
 
 def cmd_collect(args) -> int:
@@ -124,7 +128,7 @@ def register(subparsers) -> None:
     p.add_argument("--policy", required=True, help="policy folder, http(s)://server, expert[:NOISE] or random")
     p.add_argument("--task", required=True, help="task name (comma-separated for several)")
     p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--seeds", default="3", help="N (seeds 0..N-1) or a comma-separated list")
+    p.add_argument("--seeds", default="3", help="N (seeds 0..N-1) or a comma-separated list (one seed: '100,')")
     p.add_argument("--cameras", help="default: the policy's cameras")
     p.add_argument("--image-size", type=_size, default=None, metavar="N|HxW", help="default: the policy's")
     p.add_argument("--horizon", type=int, help="max steps (default: the task's)")

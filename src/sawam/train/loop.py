@@ -16,9 +16,10 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,8 +27,17 @@ import torch
 from ..config import SAWAMConfig
 from ..io import write_json
 from . import checkpoint as ckpt
-from .distributed import (DistInfo, all_mean, barrier, full_state, init_distributed, load_full_state, no_sync,
-                          shutdown, wrap_model)
+from .distributed import (
+    DistInfo,
+    all_mean,
+    barrier,
+    full_state,
+    init_distributed,
+    load_full_state,
+    no_sync,
+    shutdown,
+    wrap_model,
+)
 from .schedule import lr_factor
 
 _MIX = 0x9E3779B97F4A7C15
