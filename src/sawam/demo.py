@@ -109,12 +109,17 @@ def train_policy(cfg: DemoConfig, data: Path, with_depth: bool, depth_mode: str 
     from .data.samples import TrainingDataset, collate
     from .data.stats import load_or_compute_stats, open_dataset
     from .policy import SAWAMPolicy
+    from .train.checkpoint import latest_checkpoint
     from .train.distributed import DistInfo
     from .train.loop import Trainer, prepare_run
 
     pcfg = cfg.policy_config(with_depth, depth_mode)
     name = variant_name(with_depth, depth_mode)
     run = cfg.out / name
+    found = latest_checkpoint(run)
+    if found is not None and found[1]["trainer"]["step"] >= pcfg.train.max_steps and (run / "policy").is_dir():
+        _log(cfg, f"{name}: finished at step {found[1]['trainer']['step']} ({run})")
+        return run, {}
     source = open_dataset(data)
     stats = load_or_compute_stats(source, depth_mode=pcfg.policy.depth_mode)
     codec = stats.depth_codec(pcfg.policy.depth_mode, pcfg.policy.depth_fill) if with_depth else None
@@ -202,10 +207,15 @@ def future_examples(run: Path, data: Path, path: Path) -> Path:
 def write_report(cfg: DemoConfig, results: dict[str, dict], runs: dict[str, Path], data: Path, wall: float) -> Path:
     out = cfg.out
     curve = plot_curves(runs, out / "training_loss.png")
+    shipped = [n for n, r in runs.items() if not (r / "checkpoints").exists()]
+    how = (f"Models {', '.join(shipped)}: the shipped checkpoints ({CHECKPOINT_ASSET}, trained by the command in its "
+           f"README.md), evaluated here; `--from-scratch` trains them instead." if shipped else
+           f"Trained here: {cfg.steps} steps (batch {cfg.batch_size}) from a latent cache of {cfg.draws} augmented "
+           f"draws per frame.")
     lines = [f"# sawam demo: {cfg.task}", "",
-             f"{cfg.episodes} scripted demonstrations, cameras {', '.join(cfg.cameras)} at {cfg.image_size} px, "
-             f"{cfg.steps} training steps (batch {cfg.batch_size}), {cfg.eval_episodes} evaluation episodes "
-             f"(seed {cfg.eval_seed}). Wall time {wall / 60:.1f} min.", "",
+             f"{cfg.episodes} scripted demonstrations (collection seed {cfg.collect_seed}), cameras "
+             f"{', '.join(cfg.cameras)} at {cfg.image_size} px; {cfg.eval_episodes} closed-loop evaluation episodes "
+             f"(seed {cfg.eval_seed}). {how} Wall time {wall / 60:.1f} min.", "",
              "| model | success | 95% interval | mean episode length |", "|---|---|---|---|"]
     for name, rep in results.items():
         lo, hi = rep["ci95"]

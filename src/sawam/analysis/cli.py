@@ -213,8 +213,8 @@ def register(subparsers) -> None:
     p.set_defaults(fn=cmd_worldmodel)
 
     p = subparsers.add_parser("failure", help="object-region 3D error vs rollout success: ROC, AUC (Fig. 5)")
-    p.add_argument("--rollouts", action="append", required=True,
-                   help="folder of rollout records (*.npz / *.json, format sawam-rollout-v1) or one file; repeatable")
+    p.add_argument("--rollouts", action="extend", nargs="+", required=True,
+                   help="folders of rollout records (*.npz / *.json, format sawam-rollout-v1) or files; one or more, repeatable")
     p.add_argument("--out", required=True, help="report folder")
     p.add_argument("--fpr", type=float, default=0.13, help="false-positive rate of the operating point")
     p.add_argument("--method", choices=("pixel", "chamfer", "centroid"), default="pixel")
