@@ -257,31 +257,42 @@ def run_demo(cfg: DemoConfig) -> Path:
     return report
 
 
+PROTOCOL_FIELDS = ("task", "episodes", "steps", "batch_size", "draws", "eval_episodes", "eval_seed", "workers")
+
+
+def add_protocol_arguments(p, steps: int | None = None) -> None:
+    """The data / training / evaluation protocol options shared by ``sawam demo`` and ``sawam ablate``."""
+    d = DemoConfig()
+    p.add_argument("--task", default=d.task)
+    p.add_argument("--episodes", type=int, default=d.episodes, help="scripted demonstrations to collect")
+    p.add_argument("--steps", type=int, default=d.steps if steps is None else steps)
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--draws", type=int, default=d.draws)
+    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
+    p.add_argument("--eval-seed", type=int, default=d.eval_seed)
+    p.add_argument("--workers", type=int, default=d.workers)
+    p.add_argument("--quiet", action="store_true")
+
+
+def protocol_config(a, **kw) -> DemoConfig:
+    """A :class:`DemoConfig` from :func:`add_protocol_arguments`' options (plus ``kw``)."""
+    return DemoConfig(out=Path(a.out), progress=not a.quiet, **{f: getattr(a, f) for f in PROTOCOL_FIELDS}, **kw)
+
+
 def register(sub) -> None:
     p = sub.add_parser("demo", help="collect Lift demos, evaluate the shipped tiny SA-WAM (or train it: --from-scratch), write a report")
     d = DemoConfig()
     p.add_argument("--out", default=str(d.out))
-    p.add_argument("--task", default=d.task)
-    p.add_argument("--episodes", type=int, default=d.episodes)
-    p.add_argument("--steps", type=int, default=d.steps)
-    p.add_argument("--batch-size", type=int, default=d.batch_size)
-    p.add_argument("--draws", type=int, default=d.draws)
-    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
-    p.add_argument("--workers", type=int, default=d.workers)
+    add_protocol_arguments(p)
     p.add_argument("--videos", type=int, default=d.videos)
-    p.add_argument("--eval-seed", type=int, default=d.eval_seed)
     p.add_argument("--collect-seed", type=int, default=d.collect_seed)
     p.add_argument("--baseline", action="store_true", help="also evaluate (or train) the RGB-only model")
     p.add_argument("--from-scratch", action="store_true",
                    help="train the policies on the collected demonstrations instead of using the shipped checkpoints")
-    p.add_argument("--quiet", action="store_true")
     p.set_defaults(fn=cmd_demo)
 
 
 def cmd_demo(a) -> int:
-    cfg = DemoConfig(out=Path(a.out), task=a.task, episodes=a.episodes, steps=a.steps, batch_size=a.batch_size,
-                     draws=a.draws, eval_episodes=a.eval_episodes, workers=a.workers, videos=a.videos,
-                     eval_seed=a.eval_seed, collect_seed=a.collect_seed, baseline=a.baseline,
-                     from_scratch=a.from_scratch, progress=not a.quiet)
-    run_demo(cfg)
+    run_demo(protocol_config(a, videos=a.videos, collect_seed=a.collect_seed, baseline=a.baseline,
+                             from_scratch=a.from_scratch))
     return 0

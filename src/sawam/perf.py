@@ -288,12 +288,7 @@ def _straightforward_predict_chunk(policy, obs: Mapping[str, Any], *, seed: int 
     sigmas = karras_sigmas(num_steps or cfg.num_steps, cfg.sigma_min, cfg.sigma_max, cfg.rho)
     with policy._autocast():
         x0 = sample_2ab(denoise, x, sigmas)
-    out: dict[str, Any] = {K.ACTIONS: policy.normalization.action.unnormalize(lay.extract(x0, "action"))}
-    if pc.with_value:
-        out[K.VALUE] = lay.extract(x0, "value").clamp(-1.0, 1.0)
-    if return_future:
-        out.update(policy._decode_future(x0, raw))
-    return out
+    return policy._chunk_outputs(x0, raw, return_future)
 
 
 __all__ = ["DiTFlops", "ModuleTimer", "count_flops", "dit_forward_flops", "dit_tokens", "interleaved",

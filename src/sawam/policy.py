@@ -266,7 +266,7 @@ class SAWAMPolicy(nn.Module):
         """
         if self.training or self.denoiser.training or self.denoiser.dit.training:
             self.eval()  # a walk over every submodule: skipped when already in eval mode (the tokenizer always is)
-        pc, lay, cfg = self.cfg.policy, self.layout, self.cfg.diffusion
+        pc, cfg = self.cfg.policy, self.cfg.diffusion
         pix = self._pixels(obs, future=False, crop=self.cfg.train.augment if crop is None else crop)
         b = next(iter(pix.values())).shape[0]
         proprio = self.normalization.proprio.normalize(self._vector(obs, K.PROPRIO, pc.proprio_dim, b))
@@ -285,8 +285,13 @@ class SAWAMPolicy(nn.Module):
 
         with self._autocast():
             x0 = sample_2ab(denoise, x, sigmas)
+        return self._chunk_outputs(x0, raw, return_future)
+
+    def _chunk_outputs(self, x0: torch.Tensor, raw: torch.Tensor, return_future: bool) -> dict[str, Any]:
+        """What ``predict_chunk`` returns, read from the denoised sequence ``x0: B,C,T,h,w``."""
+        lay = self.layout
         out: dict[str, Any] = {K.ACTIONS: self.normalization.action.unnormalize(lay.extract(x0, "action"))}
-        if pc.with_value:
+        if self.cfg.policy.with_value:
             out[K.VALUE] = lay.extract(x0, "value").clamp(-1.0, 1.0)
         if return_future:
             out.update(self._decode_future(x0, raw))

@@ -13,7 +13,6 @@ Writes ``<out>/ablation.md`` (success with Wilson 95% intervals, final losses) a
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 VARIANTS: dict[str, str | None] = {"rgb_only": None, "linear": "linear", "inverse": "inverse", "log": "log"}
@@ -90,32 +89,21 @@ def write_ablation(cfg, rows: dict[str, dict]) -> Path:
 
 
 def register(sub) -> None:
-    from ..demo import DemoConfig
+    from ..demo import add_protocol_arguments
 
-    d = DemoConfig()
     p = sub.add_parser("ablate", help="train and evaluate RGB-only and RGB-D with each depth normalisation")
     p.add_argument("--out", default="runs/ablate")
     p.add_argument("--data", default=None, help="a collected dataset (default: collect like sawam demo)")
     p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
-    p.add_argument("--task", default=d.task)
-    p.add_argument("--episodes", type=int, default=d.episodes, help="demonstrations to collect without --data")
-    p.add_argument("--steps", type=int, default=1000)
-    p.add_argument("--batch-size", type=int, default=d.batch_size)
-    p.add_argument("--draws", type=int, default=d.draws)
-    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
-    p.add_argument("--eval-seed", type=int, default=d.eval_seed)
-    p.add_argument("--workers", type=int, default=d.workers)
+    add_protocol_arguments(p, steps=1000)
     p.add_argument("--no-eval", action="store_true", help="train only (tabulate later)")
-    p.add_argument("--quiet", action="store_true")
     p.set_defaults(fn=cmd_ablate)
 
 
 def cmd_ablate(a) -> int:
-    from ..demo import DemoConfig
+    from ..demo import protocol_config
 
-    cfg = replace(DemoConfig(), out=Path(a.out), task=a.task, episodes=a.episodes, steps=a.steps,
-                  batch_size=a.batch_size, draws=a.draws, eval_episodes=a.eval_episodes, eval_seed=a.eval_seed,
-                  workers=a.workers, videos=0, progress=not a.quiet)
+    cfg = protocol_config(a, videos=0)
     cfg.out.mkdir(parents=True, exist_ok=True)
     rows = run_ablation(cfg, [v for v in a.variants.split(",") if v], a.data, evaluate=not a.no_eval)
     path = write_ablation(cfg, rows)
