@@ -138,7 +138,7 @@ def train_policy(cfg: DemoConfig, data: Path, with_depth: bool, depth_mode: str 
     if not (run / "config.json").exists():
         prepare_run(pcfg, run, stats, DistInfo())
     trainer = Trainer(pcfg, policy, train_set, val_set, run, collate, progress=cfg.progress)
-    if trainer.resume():
+    if trainer.resume(found):
         _log(cfg, f"{name}: resumed at step {trainer.step}")
     _log(cfg, f"{name}: training to step {t.max_steps} (batch {t.batch_size}, {len(train_set)} samples)")
     last = trainer.fit() if trainer.step < t.max_steps else {}

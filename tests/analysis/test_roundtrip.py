@@ -1,4 +1,6 @@
 """Depth round trip through the codec and a tokenizer (identity: exactly the codec's own error)."""
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -8,6 +10,7 @@ from sawam.analysis.roundtrip import (
     IdentityTokenizer,
     depth_roundtrip,
     markdown_tables,
+    rgb_roundtrip_psnr,
     sample_depth_frames,
     wrist_camera,
 )
@@ -87,3 +90,21 @@ def test_wrist_camera_and_sample_frames():
     assert len(picks) == 7 and len(set(picks)) == 7 and frames["wrist"].shape == (7, 8, 8)
     e, t = picks[0]
     np.testing.assert_array_equal(frames["agentview"][0], src.eps[e]["agentview"][t][::2, ::2].astype(np.float32))
+
+
+def test_rgb_psnr_of_the_round_trip():
+    """Identity: +inf; a known uniform error of e grey levels: 20 log10(255 / e); per camera and pooled."""
+    rng = np.random.default_rng(0)
+    rgb = {"wrist": rng.integers(0, 256, (3, 8, 8, 3), dtype=np.uint8),
+           "agentview": rng.integers(10, 240, (5, 8, 8, 3), dtype=np.uint8)}
+    assert rgb_roundtrip_psnr(rgb, IdentityTokenizer(), batch_size=2) == {"wrist": math.inf, "agentview": math.inf,
+                                                                          "all": math.inf}
+
+    class Brighter(IdentityTokenizer):  # +4 grey levels on every pixel (no clipping for agentview's values)
+        def decode_images(self, latents):
+            return latents + 4 / 127.5
+
+    out = rgb_roundtrip_psnr({"agentview": rgb["agentview"]}, Brighter(), batch_size=2)
+    assert out["agentview"] == pytest.approx(20 * math.log10(255 / 4), abs=1e-3) == pytest.approx(out["all"])
+    with pytest.raises(ValueError, match="camera 'wrist'"):
+        rgb_roundtrip_psnr({"wrist": rgb["wrist"].astype(np.float32)}, IdentityTokenizer())

@@ -132,6 +132,10 @@ def test_roundtrip_and_worldmodel_cli(tmp_path, capsys):
                 "--modes", "log", "--dtype", "float64") == 0
     res = json.loads((tmp_path / "rt_id" / "results.json").read_text())
     assert res["overall"]["log"]["all"]["abs_rel"] < 1e-12 and res["frames"]["wrist"] == 4
+    assert res["rgb_psnr_db"]["all"] == "inf"  # +inf: the identity reproduces the RGB exactly
+    rgb = json.loads((tmp_path / "rt" / "results.json").read_text())["rgb_psnr_db"]
+    assert set(rgb) == {"wrist", "agentview", "all"} and 0 < rgb["all"] < 40  # an untrained VAE loses detail
+    assert "RGB PSNR" in (tmp_path / "rt" / "summary.md").read_text()
     for name in ("summary.md", "error_vs_depth.png", "examples.png"):
         assert (tmp_path / "rt" / name).is_file()
     assert _run("worldmodel", "--policy", tmp_path / "pol", "--name", "tiny", "--data", data, "--out",

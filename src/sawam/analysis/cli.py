@@ -38,7 +38,15 @@ def cmd_roundtrip(args) -> int:
     from ..data.stats import load_or_compute_stats
     from . import plots
     from .report import Report
-    from .roundtrip import depth_roundtrip, load_tokenizer, markdown_tables, roundtrip_frames, sample_depth_frames
+    from .roundtrip import (
+        depth_roundtrip,
+        load_tokenizer,
+        markdown_tables,
+        rgb_roundtrip_psnr,
+        roundtrip_frames,
+        sample_depth_frames,
+        sample_rgb_frames,
+    )
 
     modes = tuple(m for m in args.modes.split(",") if m)
     tok, info = load_tokenizer(args.tokenizer, args.vae_config)
@@ -58,6 +66,10 @@ def cmd_roundtrip(args) -> int:
              + ", ".join(f"{c} {a:.3f}-{b:.3f} m" for c, (a, b) in res.bounds.items()) + ".")
     rep.section("Depth reconstruction", markdown_tables(res))
     rep.image(plots.plot_error_vs_depth(res, rep.path("error_vs_depth.png")), "AbsRel vs true depth per normalisation")
+    rgb_psnr = rgb_roundtrip_psnr(sample_rgb_frames(source, picks, res.cameras, size), tok, args.batch_size)
+    rgb_table = ("| Camera | RGB PSNR [dB] |\n|---|---|\n"
+                 + "".join(f"| {c} | {v:.2f} |\n" for c, v in rgb_psnr.items()))
+    rep.section("RGB reconstruction (same frames)", rgb_table)
     from ..depth import DepthCodec
 
     rows = []
@@ -68,8 +80,9 @@ def cmd_roundtrip(args) -> int:
             rows.append({"label": f"{cam} {mode}", "true_depth": d[0], "pred_depth": rec, "bounds": codec.bounds[cam]})
     rep.image(plots.save_prediction_grid(rows, rep.path("examples.png"), "input vs round trip (first frame)"),
               "colour-mapped depth: input, round trip, |error|")
-    out = rep.write({**res.to_dict(), "dataset": str(source.path), "frames_used": picks})
+    out = rep.write({**res.to_dict(), "rgb_psnr_db": rgb_psnr, "dataset": str(source.path), "frames_used": picks})
     print(markdown_tables(res))
+    print(rgb_table)
     print(f"report: {out}")
     return 0
 

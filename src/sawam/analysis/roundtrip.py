@@ -163,7 +163,50 @@ def roundtrip_frames(depth: np.ndarray, codec: DepthCodec, camera: str, tokenize
     return codec.decode(out.detach().cpu().to(torch.float64), camera).numpy()
 
 
+def rgb_roundtrip_psnr(rgb: Mapping[str, np.ndarray], tokenizer, batch_size: int = 8) -> dict[str, float]:
+    """PSNR (dB, 8-bit scale, MSE pooled over frames) of ``rgb[camera]`` (``N,H,W,3`` uint8) through
+    ``tokenizer`` and back, per camera and ``"all"``: what the depth round trip costs the RGB, when a
+    tokenizer is trained for it."""
+    from ..images import model_to_rgb, rgb_to_model
+
+    sse, n, out = {}, {}, {}
+    for cam, frames in rgb.items():
+        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+            raise ValueError(f"camera {cam!r}: RGB frames must be N,H,W,3 uint8, got {frames.shape} {frames.dtype}")
+        sse[cam], n[cam] = 0.0, 0
+        for i in range(0, len(frames), batch_size):
+            x = torch.from_numpy(np.ascontiguousarray(frames[i:i + batch_size])).permute(0, 3, 1, 2)
+            with torch.no_grad():
+                rec = model_to_rgb(tokenizer.decode_images(tokenizer.encode_images(rgb_to_model(x, x.shape[-2:]))))
+            sse[cam] += float(((rec.double() - x.double()) ** 2).sum())
+            n[cam] += x.numel()
+    for cam in (*rgb, "all"):
+        s_, k = (sum(sse.values()), sum(n.values())) if cam == "all" else (sse[cam], n[cam])
+        out[cam] = math.inf if s_ == 0 else 10.0 * math.log10(255.0 ** 2 * k / s_)
+    return out
+
+
 # ---------------------------------------------------------------------------------------------- data
+def sample_rgb_frames(source, picks: Sequence[tuple[int, int]], cameras: Sequence[str],
+                      size: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
+    """The RGB ``{camera: N,H,W,3 uint8}`` of ``picks`` (``(episode, step)``, e.g. from
+    :func:`sample_depth_frames`); ``size``: resize (antialiased bilinear, as the policy does)."""
+    from ..images import model_to_rgb, rgb_to_model
+
+    out: dict[str, list] = {}
+    for e in sorted({e for e, _ in picks}):
+        ep = source.episode(e)
+        steps = [t for ee, t in picks if ee == e]
+        for c in cameras:
+            if c not in ep.rgb:
+                raise KeyError(f"{source.path}: episode {e} has RGB for {list(ep.rgb)}, need {c!r}")
+            x = torch.from_numpy(np.ascontiguousarray(ep.rgb[c][steps])).permute(0, 3, 1, 2)
+            if size and tuple(x.shape[-2:]) != tuple(size):
+                x = model_to_rgb(rgb_to_model(x, tuple(size)))
+            out.setdefault(c, []).append(x.permute(0, 2, 3, 1).numpy())
+    return {c: np.concatenate(v) for c, v in out.items()}
+
+
 def sample_depth_frames(source, frames: int, cameras: Sequence[str] | None = None, seed: int = 0,
                         size: tuple[int, int] | None = None) -> tuple[dict[str, np.ndarray], list[tuple[int, int]]]:
     """``frames`` (episode, step) pairs drawn uniformly without replacement over all steps of ``source``;

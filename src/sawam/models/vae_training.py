@@ -5,6 +5,12 @@ trains ``diffusers.AutoencoderKLWan`` itself (same class, small config) as an im
 (1-frame clips, the first-frame path every slot uses in ``independent`` mode). It never sees depth,
 as the paper's tokenizer never did: depth reaches it only through the codec, at policy time.
 
+Augmentation (RGB-derived only): horizontal flips and, with probability ``grey_p``, the frame's luminance
+replicated over the three channels under a random contrast / brightness / gamma change. A VAE trained on
+a few thousand simulator frames has only seen their palette; the released Wan2.1 VAE, trained on web-scale
+video, also reproduces grey and low-contrast images, which is what the depth codec's images are (paper
+Sec. III-B). The grey frames give the small VAE that property without showing it a depth map.
+
 Objective: L1 + L2 reconstruction of the posterior sample plus a small KL term (beta ``kl_weight``),
 AdamW, cosine decay. Afterwards the per-channel mean/std of the posterior means over the training
 frames replace the published Wan2.1 ``latents_mean``/``latents_std`` (those describe the released
@@ -36,6 +42,11 @@ class TokenizerTraining:
     seed: int = 0
     stats_frames: int = 512
     log_every: int = 50
+    grey_p: float = 0.0  # probability of a grey, intensity-jittered frame (module docstring)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.grey_p <= 1.0:
+            raise ValueError(f"grey_p must lie in [0, 1], got {self.grey_p!r}")
 
 
 class FramePool:
@@ -60,14 +71,32 @@ class FramePool:
         frames = np.concatenate(chunks)
         return cls(frames[rng.permutation(len(frames))[:max_frames]])
 
-    def batch(self, n: int, generator: torch.Generator, size: tuple[int, int]) -> torch.Tensor:
+    def batch(self, n: int, generator: torch.Generator, size: tuple[int, int], grey_p: float = 0.0) -> torch.Tensor:
+        """``n,3,H,W`` float in [-1,1]: random frames, flipped at random, a ``grey_p`` share of them grey
+        with random contrast (x0.3-x1.5), brightness (+-0.5) and gamma (0.5-2)."""
         idx = torch.randint(len(self.frames), (n,), generator=generator)
         x = self.frames[idx].float() / 127.5 - 1.0
         if tuple(x.shape[-2:]) != tuple(size):
             x = torch.nn.functional.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
         flip = torch.rand(n, generator=generator) < 0.5  # horizontal flips: cheap, label-free augmentation
         x[flip] = x[flip].flip(-1)
+        grey = torch.rand(n, generator=generator) < grey_p
+        if grey.any():
+            x[grey] = _grey_jitter(x[grey], generator)
         return x.clamp(-1, 1)
+
+
+def _grey_jitter(x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """``N,3,H,W`` in [-1,1] -> luminance (BT.601) on all channels, random gamma, contrast and brightness."""
+    m = x.shape[0]
+
+    def draw(lo: float, hi: float) -> torch.Tensor:
+        return (lo + (hi - lo) * torch.rand(m, generator=generator)).view(-1, 1, 1, 1)
+
+    lum = (0.299 * x[:, :1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3] + 1.0) / 2.0  # [0,1]
+    lum = lum.clamp(0, 1) ** torch.exp(draw(-0.69, 0.69))  # gamma 0.5-2
+    y = (lum * 2.0 - 1.0) * draw(0.3, 1.5) + draw(-0.5, 0.5)
+    return y.clamp(-1, 1).expand(-1, 3, -1, -1)
 
 
 def train_tokenizer(pool: FramePool, vae: VAEConfig, cfg: TokenizerTraining, out_dir: str | Path,
@@ -85,7 +114,7 @@ def train_tokenizer(pool: FramePool, vae: VAEConfig, cfg: TokenizerTraining, out
         opt, lambda s: min(1.0, (s + 1) / 100) * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
     curve, t0 = [], time.perf_counter()
     for step in range(cfg.steps):
-        x = pool.batch(cfg.batch_size, g, cfg.image_size).unsqueeze(2)  # N,3,1,H,W
+        x = pool.batch(cfg.batch_size, g, cfg.image_size, cfg.grey_p).unsqueeze(2)  # N,3,1,H,W
         post = model.encode(x).latent_dist
         z = post.mean + post.std * torch.randn(post.mean.shape, generator=g)
         rec = model.decode(z).sample

@@ -89,7 +89,8 @@ def cmd_train_tokenizer(args) -> int:
 
     pool = FramePool.from_source(open_dataset(args.data), max_frames=args.max_frames, seed=args.seed)
     cfg = TokenizerTraining(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                            image_size=(args.image_size, args.image_size), seed=args.seed)
+                            image_size=(args.image_size, args.image_size), seed=args.seed,
+                            grey_p=args.grey_p)
     print(f"training a Wan VAE (base_dim {args.base_dim}) on {len(pool.frames)} RGB frames")
     train_tokenizer(pool, VAEConfig(base_dim=args.base_dim), cfg, args.out,
                     log=lambda r: print(json.dumps({k: round(v, 5) if isinstance(v, float) else v for k, v in r.items()}),
@@ -121,5 +122,7 @@ def register(sub) -> None:
     p.add_argument("--base-dim", type=int, default=8)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--max-frames", type=int, default=20000)
+    p.add_argument("--grey-p", type=float, default=0.0,
+                   help="share of grey, intensity-jittered RGB frames (teaches the VAE grey images; never depth)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(fn=cmd_train_tokenizer)

@@ -144,8 +144,10 @@ class Trainer:
         self._tb = None
 
     # ------------------------------------------------------------------ state
-    def resume(self) -> bool:
-        found = ckpt.latest_checkpoint(self.run_dir)
+    def resume(self, found: tuple[Path, dict] | None = None) -> bool:
+        """Load the newest verified checkpoint of the run (or ``found``, a ``latest_checkpoint`` result the
+        caller already verified); False when there is none."""
+        found = found or ckpt.latest_checkpoint(self.run_dir)
         if found is None:
             return False
         model_state, optim_state, state = ckpt.load_checkpoint(*found)
