@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from ..depth import MODES, DepthCodec, valid_mask
-from .metrics import WRIST_RANGES, DepthErrors
+from .metrics import WRIST_RANGES, DepthErrors, psnr
 
 WRIST_HINTS = ("wrist", "eye_in_hand", "hand")
 
@@ -169,24 +169,29 @@ def rgb_roundtrip_psnr(rgb: Mapping[str, np.ndarray], tokenizer, batch_size: int
     tokenizer is trained for it."""
     from ..images import model_to_rgb, rgb_to_model
 
-    sse, n, out = {}, {}, {}
+    def pixels(a: np.ndarray) -> np.ndarray:  # every pixel of every frame as one image, for metrics.psnr
+        return a.reshape(-1, 1, 3)
+
+    rec = {}
     for cam, frames in rgb.items():
         if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
             raise ValueError(f"camera {cam!r}: RGB frames must be N,H,W,3 uint8, got {frames.shape} {frames.dtype}")
-        sse[cam], n[cam] = 0.0, 0
-        for i in range(0, len(frames), batch_size):
-            x = torch.from_numpy(np.ascontiguousarray(frames[i:i + batch_size])).permute(0, 3, 1, 2)
-            with torch.no_grad():
-                rec = model_to_rgb(tokenizer.decode_images(tokenizer.encode_images(rgb_to_model(x, x.shape[-2:]))))
-            sse[cam] += float(((rec.double() - x.double()) ** 2).sum())
-            n[cam] += x.numel()
-    for cam in (*rgb, "all"):
-        s_, k = (sum(sse.values()), sum(n.values())) if cam == "all" else (sse[cam], n[cam])
-        out[cam] = math.inf if s_ == 0 else 10.0 * math.log10(255.0 ** 2 * k / s_)
+        x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2)
+        with torch.no_grad():
+            rec[cam] = torch.cat([model_to_rgb(tokenizer.decode_images(tokenizer.encode_images(
+                rgb_to_model(x[i:i + batch_size], x.shape[-2:])))) for i in range(0, len(x), batch_size)])
+        rec[cam] = rec[cam].permute(0, 2, 3, 1).numpy()
+    out = {c: psnr(pixels(rec[c]), pixels(rgb[c])) for c in rgb}
+    out["all"] = psnr(np.concatenate([pixels(rec[c]) for c in rgb]), np.concatenate([pixels(rgb[c]) for c in rgb]))
     return out
 
 
 # ---------------------------------------------------------------------------------------------- data
+def _steps_by_episode(picks: Sequence[tuple[int, int]]) -> list[tuple[int, list[int]]]:
+    """``[(episode, [step, ...]), ...]`` of ``(episode, step)`` picks, episodes ascending, steps in pick order."""
+    return [(e, [t for ee, t in picks if ee == e]) for e in sorted({e for e, _ in picks})]
+
+
 def sample_rgb_frames(source, picks: Sequence[tuple[int, int]], cameras: Sequence[str],
                       size: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
     """The RGB ``{camera: N,H,W,3 uint8}`` of ``picks`` (``(episode, step)``, e.g. from
@@ -194,9 +199,8 @@ def sample_rgb_frames(source, picks: Sequence[tuple[int, int]], cameras: Sequenc
     from ..images import model_to_rgb, rgb_to_model
 
     out: dict[str, list] = {}
-    for e in sorted({e for e, _ in picks}):
+    for e, steps in _steps_by_episode(picks):
         ep = source.episode(e)
-        steps = [t for ee, t in picks if ee == e]
         for c in cameras:
             if c not in ep.rgb:
                 raise KeyError(f"{source.path}: episode {e} has RGB for {list(ep.rgb)}, need {c!r}")
@@ -223,7 +227,7 @@ def sample_depth_frames(source, frames: int, cameras: Sequence[str] | None = Non
     eps = np.searchsorted(ends, flat, side="right")
     picks = [(int(e), int(f - (ends[e - 1] if e else 0))) for e, f in zip(eps, flat)]
     out: dict[str, list] = {}
-    for e in sorted(set(eps.tolist())):
+    for e, steps in _steps_by_episode(picks):
         try:
             ep = source.episode(e, rgb=False)
         except TypeError:
@@ -231,7 +235,6 @@ def sample_depth_frames(source, frames: int, cameras: Sequence[str] | None = Non
         cams = list(cameras) if cameras else list(ep.depth)
         if not ep.depth or any(c not in ep.depth for c in cams):
             raise KeyError(f"{source.path}: episode {e} has depth for {list(ep.depth)}, need {cams}")
-        steps = [t for ee, t in picks if ee == e]
         for c in cams:
             d = torch.from_numpy(np.ascontiguousarray(ep.depth[c][steps], dtype=np.float32))
             out.setdefault(c, []).append((resize_depth(d, tuple(size)) if size else d).numpy())
