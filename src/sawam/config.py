@@ -12,7 +12,7 @@ import dataclasses
 import math
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -401,6 +401,9 @@ def _coerce(tp, value, where: str):
         return _build(tp, value, where)
     origin = typing.get_origin(tp)
     if origin is tuple:
+        if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
+            raise TypeError(f"{where}: expected a list, got {value!r} "
+                            f"(on the command line, JSON: --set {where.partition('.')[2]}='[\"a\", \"b\"]')")
         return tuple(value)
     if origin in (typing.Union, types.UnionType) and value is not None:
         inner = [a for a in typing.get_args(tp) if a is not type(None)]
