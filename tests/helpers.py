@@ -52,3 +52,17 @@ def codec_for(cfg, batch):
     from sawam import DepthCodec
 
     return DepthCodec.fit({c: batch["depth"][c].numpy() for c in cfg.policy.cameras}, mode=cfg.policy.depth_mode)
+
+
+def saved_micro_policy(folder, **overrides):
+    """A random-weight micro SAWAMPolicy (depth bounds 0.05-3 m) saved in ``folder``; returns (folder, cfg)."""
+    import numpy as np
+
+    from sawam import DepthCodec, SAWAMPolicy
+
+    cfg = micro_config(**overrides)
+    rng = np.random.default_rng(0)
+    h, w = cfg.policy.image_size
+    codec = DepthCodec.fit({c: rng.uniform(0.05, 3.0, (2, h, w)).astype(np.float32) for c in cfg.policy.cameras},
+                           mode=cfg.policy.depth_mode)
+    return SAWAMPolicy.build(cfg, codec=codec).save_pretrained(folder), cfg

@@ -93,15 +93,9 @@ def test_chunk_queue_renders_only_when_observing_and_writes_videos(tmp_path):
 
 def test_sawam_policy_in_the_loop(tmp_path):
     pytest.importorskip("diffusers")
-    from sawam import DepthCodec, SAWAMPolicy
-    from tests.helpers import micro_config
+    from tests.helpers import saved_micro_policy
 
-    cfg = micro_config()
-    rng = np.random.default_rng(0)
-    codec = DepthCodec.fit({c: rng.uniform(0.05, 3.0, (2, 32, 32)).astype(np.float32) for c in cfg.policy.cameras},
-                           mode=cfg.policy.depth_mode)
-    policy = SAWAMPolicy.build(cfg, codec=codec)
-    folder = policy.save_pretrained(tmp_path / "policy")
+    folder, _ = saved_micro_policy(tmp_path / "policy")
     rep = evaluate(str(folder), EvalConfig("Lift", episodes=1, seeds=(0,), horizon=6, videos=1,
                                            video_dir=str(tmp_path / "v"), progress=False))
     ep = rep["episodes_detail"][0]

@@ -5,6 +5,7 @@
     sawam worldmodel --policy DIR [--policy DIR2 ...] --data DATASET --out DIR [--samples 64]
                      [--episodes 3,7] [--lpips-backbone alexnet-owt-*.pth --lpips-linear alex.pth]
     sawam failure --rollouts DIR_OR_FILE [...] --out DIR [--fpr 0.13] [--method pixel|chamfer|centroid]
+    sawam attribution --policy DIR --task Lift --out DIR [--episodes 8] [--seed 100] [--steps 0,8,16]
 
 Each writes a report folder: ``summary.md``, PNG figures, ``results.json``. HDF5 datasets take the
 reading options of ``sawam stats`` (--mapping, --camera, ...). Heavy imports happen inside the commands.
@@ -185,9 +186,43 @@ def cmd_failure(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------- attribution
+def cmd_attribution(args) -> int:
+    from ..sim.env import SimEnv
+    from ..sim.evaluate import load_policy, policy_info
+    from .attribution import attribute, markdown_table, record_observations
+    from .report import Report
+
+    steps = _ints(args.steps)
+    if not steps:
+        raise ValueError(f"--steps expects comma-separated steps (e.g. 0,8,16), got {args.steps!r}")
+    policy = load_policy(args.policy, args.task)
+    info = policy_info(policy)
+    n_exec = args.n_exec or info["n_exec"] or 1
+    env = SimEnv(args.task, cameras=info["cameras"] or ("wrist", "agentview"),
+                 image_size=tuple(info["image_size"] or (128, 128)))
+    try:
+        observations = record_observations(policy, env, args.seed, args.episodes, steps, n_exec)
+    finally:
+        env.close()
+    res = attribute(policy, observations, n_exec, seed=args.sampler_seed)
+    table = markdown_table(res)
+    rep = Report(args.out, "Which inputs move the predicted actions")
+    rep.text(f"Policy `{args.policy}` on {args.task}: {args.episodes} closed-loop episodes of seed {args.seed}, "
+             f"observations recorded at steps {steps}. Each input of episode i is replaced by episode i+1's and the "
+             f"chunk predicted again (same sampler seed); figures are mean |action difference| over the first "
+             f"{n_exec} steps and the action dimensions, in the env's action units.")
+    rep.section("Effect of swapping one input", table)
+    out = rep.write({**res.to_dict(), "policy": str(args.policy), "task": args.task, "seed": args.seed,
+                     "n_exec": n_exec})
+    print(table)
+    print(f"report: {out}")
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------- register
 def register(subparsers) -> None:
-    """Add ``roundtrip``, ``worldmodel`` and ``failure`` to an ``argparse`` subparsers object."""
+    """Add ``roundtrip``, ``worldmodel``, ``failure`` and ``attribution`` to an ``argparse`` subparsers object."""
     from ..data.cli import _add_read_options
 
     p = subparsers.add_parser("roundtrip", help="depth -> codec -> frozen tokenizer -> codec inverse (Table I a)")
@@ -235,3 +270,13 @@ def register(subparsers) -> None:
     p.add_argument("--min-pixels", type=int, default=1, help="fewer valid object pixels: NaN error, left out")
     p.add_argument("--examples", type=int, default=4)
     p.set_defaults(fn=cmd_failure)
+    p = subparsers.add_parser("attribution", help="which inputs (cameras, depth, proprio) move the predicted actions")
+    p.add_argument("--policy", required=True, help="policy folder, http(s)://server (anything with predict_chunk)")
+    p.add_argument("--task", required=True)
+    p.add_argument("--out", required=True, help="report folder")
+    p.add_argument("--episodes", type=int, default=8, help="closed-loop episodes (2 or more)")
+    p.add_argument("--seed", type=int, default=100, help="episode seed, as sawam eval --seeds SEED,")
+    p.add_argument("--steps", default="0,8,16", help="steps whose observations are compared")
+    p.add_argument("--n-exec", type=int, help="actions executed and compared per chunk (default: the policy's)")
+    p.add_argument("--sampler-seed", type=int, default=0, help="sampler seed of the compared predictions")
+    p.set_defaults(fn=cmd_attribution)
