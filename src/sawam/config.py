@@ -422,6 +422,10 @@ def _tiny() -> SAWAMConfig:
         dit=DiTConfig(num_layers=4, num_heads=4, head_dim=32, text_embed_dim=128, text_in_dim=384, adaln_lora_dim=32,
                       learnable_pos_embed=True),
         text=TextConfig(kind="minilm", max_tokens=32, dim=384),
+        # trained from scratch: EDM's preconditioning (the network predicts x0 at high noise) reached the
+        # validation action error of RF's in 2.5x fewer steps on Lift (RESULTS.md); the paper presets keep RF,
+        # the scaling the pretrained Cosmos-Predict2 weights were trained with
+        diffusion=DiffusionConfig(precond="edm"),
         train=TrainConfig(lr=5e-4, weight_decay=0.01, warmup_steps=100, decay_until=3000, max_steps=4000,
                           batch_size=32, num_workers=0, val_every=500, checkpoint_every=500, val_batches=2),
     )
