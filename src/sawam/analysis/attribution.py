@@ -147,9 +147,8 @@ def markdown_table(res: Attribution) -> str:
     """One row per input: its effect, as a share of the between-episode spread, per recorded step."""
     head = "| input | effect | share of spread | " + " | ".join(f"t={t}" for t in res.steps) + " |\n"
     head += "|---|---|---|" + "---|" * len(res.steps) + "\n"
-    rows = []
-    for k in [*res.inputs, "spread", "floor"]:
-        val = res.effect.get(k, res.spread if k == "spread" else res.floor)
+    rows, values = [], {**res.effect, "spread": res.spread, "floor": res.floor}
+    for k, val in values.items():
         share = f"{val / res.spread:.0%}" if res.spread > 0 else "-"
         label = {"spread": "*between episodes (spread)*", "floor": "*sampler noise (floor)*"}.get(k, f"`{k}`")
         rows.append(f"| {label} | {val:.4f} | {share} | " + " | ".join(f"{res.per_step[k][t]:.4f}" for t in res.steps)
