@@ -12,6 +12,7 @@ from sawam.analysis.roundtrip import (
     markdown_tables,
     rgb_roundtrip_psnr,
     sample_depth_frames,
+    sample_rgb_frames,
     wrist_camera,
 )
 from sawam.depth import DepthCodec, valid_mask
@@ -108,3 +109,24 @@ def test_rgb_psnr_of_the_round_trip():
     assert out["agentview"] == pytest.approx(20 * math.log10(255 / 4), abs=1e-3) == pytest.approx(out["all"])
     with pytest.raises(ValueError, match="camera 'wrist'"):
         rgb_roundtrip_psnr({"wrist": rgb["wrist"].astype(np.float32)}, IdentityTokenizer())
+
+
+def test_sample_rgb_frames_follow_the_picks_and_name_a_missing_camera():
+    rng = np.random.default_rng(0)
+    eps = [{"wrist": rng.integers(0, 256, (4, 8, 8, 3), dtype=np.uint8)} for _ in range(2)]
+
+    class Source:
+        path = "memory.hdf5"
+
+        def episode(self, i, rgb=True):
+            return type("Ep", (), {"rgb": eps[i]})()
+
+    picks = [(1, 3), (0, 2), (1, 0)]
+    out = sample_rgb_frames(Source(), picks, ["wrist"])
+    assert out["wrist"].shape == (3, 8, 8, 3) and out["wrist"].dtype == np.uint8
+    order = [(0, 2), (1, 3), (1, 0)]  # episodes ascending, steps in pick order (as sample_depth_frames)
+    for i, (e, t) in enumerate(order):
+        np.testing.assert_array_equal(out["wrist"][i], eps[e]["wrist"][t])
+    assert sample_rgb_frames(Source(), picks, ["wrist"], size=(4, 4))["wrist"].shape == (3, 4, 4, 3)
+    with pytest.raises(KeyError, match=r"memory.hdf5: episode 0 has RGB for \['wrist'\], need 'agentview'"):
+        sample_rgb_frames(Source(), picks, ["agentview"])

@@ -195,7 +195,8 @@ def _steps_by_episode(picks: Sequence[tuple[int, int]]) -> list[tuple[int, list[
 def sample_rgb_frames(source, picks: Sequence[tuple[int, int]], cameras: Sequence[str],
                       size: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
     """The RGB ``{camera: N,H,W,3 uint8}`` of ``picks`` (``(episode, step)``, e.g. from
-    :func:`sample_depth_frames`); ``size``: resize (antialiased bilinear, as the policy does)."""
+    :func:`sample_depth_frames`), episodes ascending and steps in pick order (the order of
+    :func:`sample_depth_frames`' frames); ``size``: resize (antialiased bilinear, as the policy does)."""
     from ..images import model_to_rgb, rgb_to_model
 
     out: dict[str, list] = {}
