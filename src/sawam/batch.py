@@ -15,6 +15,8 @@ Training batch adds:
                  ``SAWAMPolicy.encode_latents`` returns (vector slots hold placeholders). When present the
                  batch needs no RGB/depth: training reads a latent cache instead of pixels.
 """
+import numpy as np
+
 RGB = "rgb"
 DEPTH = "depth"
 PROPRIO = "proprio"
@@ -29,3 +31,8 @@ LATENTS = "latents"
 
 OBSERVATION_KEYS = (RGB, DEPTH, PROPRIO, INSTRUCTION)
 TRAINING_KEYS = OBSERVATION_KEYS + (FUTURE_RGB, FUTURE_DEPTH, FUTURE_PROPRIO, ACTIONS, ACTION_IS_PAD, VALUE)
+
+
+def to_numpy(x) -> np.ndarray:
+    """A policy output (torch tensor on any device, or array-like) as a numpy array, without importing torch."""
+    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)

@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from ..batch import to_numpy
+
 Obs = dict[str, Any]
 
 
@@ -71,9 +73,7 @@ def _require_chunks(policy) -> None:
 
 
 def _chunk(policy, obs: Obs, n_exec: int) -> np.ndarray:
-    acts = policy.predict_chunk(obs)["actions"]
-    acts = acts.detach().cpu().numpy() if hasattr(acts, "detach") else np.asarray(acts)
-    return np.asarray(acts, dtype=np.float64)[0, :n_exec]
+    return to_numpy(policy.predict_chunk(obs)["actions"]).astype(np.float64)[0, :n_exec]
 
 
 def predict(policy, obs: Obs, seed: int, n_exec: int) -> np.ndarray:

@@ -188,8 +188,7 @@ def cmd_failure(args) -> int:
 
 # ---------------------------------------------------------------------------------------------- attribution
 def cmd_attribution(args) -> int:
-    from ..sim.env import SimEnv
-    from ..sim.evaluate import load_policy, policy_info
+    from ..sim.evaluate import load_policy, policy_env, policy_info
     from .attribution import attribute, markdown_table, record_observations
     from .report import Report
 
@@ -199,8 +198,7 @@ def cmd_attribution(args) -> int:
     policy = load_policy(args.policy, args.task)
     info = policy_info(policy)
     n_exec = args.n_exec or info["n_exec"] or 1
-    env = SimEnv(args.task, cameras=info["cameras"] or ("wrist", "agentview"),
-                 image_size=tuple(info["image_size"] or (128, 128)))
+    env = policy_env(args.task, info)
     try:
         observations = record_observations(policy, env, args.seed, args.episodes, steps, n_exec)
     finally:

@@ -29,13 +29,14 @@ from typing import Any
 
 import numpy as np
 
+from ..batch import to_numpy
 from ..depth import valid_mask
 
 METHODS = ("pixel", "chamfer", "centroid")
 
 
 def _np(x, dtype=None) -> np.ndarray:
-    a = x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+    a = to_numpy(x)
     return a.astype(dtype) if dtype is not None else a
 
 

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from ..batch import to_numpy
 from .perturb import Perturbation, PerturbationSpec, parse_perturbations
 
 
@@ -125,8 +126,14 @@ def policy_info(policy) -> dict[str, Any]:
     return {"cameras": tuple(pc.cameras), "image_size": tuple(pc.image_size), "n_exec": int(pc.n_exec)}
 
 
-def _np(x) -> np.ndarray:
-    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+def policy_env(task: str, info: dict[str, Any], cameras: Sequence[str] | None = None,
+               image_size: tuple[int, int] | None = None, horizon: int | None = None):
+    """The :class:`~sawam.sim.env.SimEnv` a policy acts in: ``cameras`` / ``image_size`` when given, else the
+    policy's (``policy_info``), else wrist + agentview at 128 px."""
+    from .env import SimEnv
+
+    return SimEnv(task, cameras=cameras or info["cameras"] or ("wrist", "agentview"),
+                  image_size=tuple(image_size or info["image_size"] or (128, 128)), horizon=horizon)
 
 
 def _hwc(img: np.ndarray) -> np.ndarray:
@@ -152,17 +159,13 @@ class EpisodeRunner:
     """One env + one policy; ``run(seed, index)`` plays one episode and returns its record."""
 
     def __init__(self, cfg: EvalConfig, policy_spec: Any) -> None:
-        from .env import SimEnv
-
         self.cfg = cfg
         self.policy = load_policy(policy_spec, cfg.task)
         info = policy_info(self.policy)
-        cams = cfg.cameras or info["cameras"] or ("wrist", "agentview")
-        size = tuple(cfg.image_size or info["image_size"] or (128, 128))
         self.n_exec = cfg.n_exec or info["n_exec"]
         self.needs_obs = getattr(self.policy, "needs_observation", True)
         self.chunked = self.needs_obs and hasattr(self.policy, "predict_chunk")
-        self.env = SimEnv(cfg.task, cameras=cams, image_size=size, horizon=cfg.horizon)
+        self.env = policy_env(cfg.task, info, cfg.cameras, cfg.image_size, cfg.horizon)
         self.probe = None
         if cfg.failure_records or cfg.monitor is not None:
             from .probe import FailureProbe
@@ -220,16 +223,16 @@ class EpisodeRunner:
                 if not queue:
                     out = policy.predict_chunk(obs, return_future=video is not None or (probe is not None
                                                                                         and probe.wants_future))
-                    acts = _np(out["actions"])[0]
+                    acts = to_numpy(out["actions"])[0]
                     queue = list(acts[: self.n_exec or len(acts)])
                     if video is not None and "future_rgb" in out:
-                        futures[t + len(acts)] = ({c: _hwc(_np(v)[0]) for c, v in out["future_rgb"].items()},
-                                                  {c: _np(v)[0] for c, v in out.get("future_depth", {}).items()})
+                        futures[t + len(acts)] = ({c: _hwc(to_numpy(v)[0]) for c, v in out["future_rgb"].items()},
+                                                  {c: to_numpy(v)[0] for c, v in out.get("future_depth", {}).items()})
                     if probe is not None:
                         probe.on_chunk(t, out)
                 action = queue.pop(0)
             else:
-                action = _np(policy.select_action(obs)).reshape(-1)
+                action = to_numpy(policy.select_action(obs)).reshape(-1)
             if probe is not None and probe.on_action(t, action):  # static predictor: the frame at the grasp
                 probe.on_frame(t, clean if probe_due else self._observe(pert, masks=True, for_policy=False)[0])
             if video is not None and live:

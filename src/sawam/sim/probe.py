@@ -34,11 +34,9 @@ from typing import Any
 
 import numpy as np
 
+from ..batch import to_numpy
+
 DEFAULT_HORIZON = 8  # due offset for the static predictor when the policy declares no action_horizon
-
-
-def _np(x) -> np.ndarray:
-    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
 
 
 def policy_view_info(policy) -> dict[str, Any]:
@@ -120,7 +118,7 @@ class FailureProbe:
         fd = out.get("future_depth") if isinstance(out, dict) else None
         if not fd or self.camera not in fd:
             return None
-        d = _np(fd[self.camera])[0].astype(np.float32)
+        d = to_numpy(fd[self.camera])[0].astype(np.float32)
         if tuple(d.shape) != self.size:
             raise ValueError(f"the predicted depth of {self.camera!r} is {d.shape}, not the policy's view {self.size} "
                              "(cfg.policy.image_size)")
@@ -129,7 +127,7 @@ class FailureProbe:
     def on_chunk(self, t: int, out: dict) -> None:
         self.chunk = (t, out)
         pred = self._future_depth(out)
-        n = len(_np(out["actions"])[0])
+        n = len(to_numpy(out["actions"])[0])
         if self.monitor is not None and not self.ended:
             if pred is None:
                 raise ValueError(f"monitor: the policy's chunk has no future_depth[{self.camera!r}]")
@@ -145,9 +143,9 @@ class FailureProbe:
             return
         rgb = (out.get("future_rgb") or {}).get(self.camera)
         if rgb is not None:
-            rgb = _np(rgb)[0]
+            rgb = to_numpy(rgb)[0]
             rgb = np.transpose(rgb, (1, 2, 0)) if rgb.shape[0] == 3 and rgb.shape[-1] != 3 else rgb
-        h = self.horizon(len(_np(out["actions"])[0]), world_model=True)
+        h = self.horizon(len(to_numpy(out["actions"])[0]), world_model=True)
         self.pending = {"due": t + h, "start": t, "horizon": h, "pred": pred, "pred_rgb": rgb,
                         "predictor": "world_model"}
 
