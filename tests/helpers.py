@@ -66,3 +66,13 @@ def saved_micro_policy(folder, **overrides):
     codec = DepthCodec.fit({c: rng.uniform(0.05, 3.0, (2, h, w)).astype(np.float32) for c in cfg.policy.cameras},
                            mode=cfg.policy.depth_mode)
     return SAWAMPolicy.build(cfg, codec=codec).save_pretrained(folder), cfg
+
+
+def assert_matches_to_scale(got, ref, rel: float = 1e-4, what: str = "output"):
+    """Assert ``max|got - ref| <= rel * max|ref|``: float32 round-off grows with the signal and varies with the
+    thread count and the CPU's kernels (a fixed absolute bound passed on 2 threads and failed on 1), so bounds are
+    relative to the reference's scale. A wrong path gives errors of the order of the scale itself."""
+    err = float((got - ref).abs().max())
+    scale = float(ref.abs().max())
+    assert scale > 0, f"{what}: the reference is all zero, the comparison would be vacuous"
+    assert err <= rel * scale, f"{what}: max error {err:.3g} > {rel:g} x reference scale {scale:.3g}"

@@ -17,6 +17,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .threads import apply_threads
+
+QUIET_COMMANDS = ("presets", "config")  # no torch work: no thread choice to print
+
 
 def _parse_overrides(pairs: Sequence[str]) -> dict:
     out = {}
@@ -124,6 +128,9 @@ def cmd_predict(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sawam", description="Spatially Aware World Action Models")
+    parser.add_argument("--threads", dest="torch_threads", type=int, default=None, metavar="N",
+                        help="torch threads for this command (default: the free cores, never more; "
+                             "also SAWAM_THREADS, OMP_NUM_THREADS)")
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("presets", help="list the named presets").set_defaults(fn=cmd_presets)
     p = sub.add_parser("config", help="print a resolved config")
@@ -155,6 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.command not in QUIET_COMMANDS:
+            apply_threads(args.torch_threads, announce=lambda msg: print(msg, file=sys.stderr))
         return args.fn(args)
     except (KeyError, ValueError, FileNotFoundError, TypeError, RuntimeError) as e:
         if os.environ.get("SAWAM_DEBUG"):

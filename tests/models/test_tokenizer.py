@@ -6,6 +6,7 @@ import torch
 
 from sawam.io import read_safetensors
 from sawam.models.tokenizer import WanTokenizer
+from tests.helpers import assert_matches_to_scale
 
 TINY = {"base_dim": 8, "z_dim": 16}
 
@@ -208,6 +209,6 @@ def test_first_frame_fast_path_matches_the_stock_causal_convs():
         rec = stock.decode(mu).sample
         video = torch.rand(1, 3, 5, 32, 32) * 2 - 1  # multi-frame clips still take the stock path after frame 0
         mu5 = stock.encode(video).latent_dist.mean
-    assert (tok.denormalize(tok.encode_images(x[:, :, 0]))[:, :, None] - mu).abs().max() < 1e-5
-    assert (tok.decode_images(tok.normalize(mu[:, :, 0])) - rec[:, :, 0]).abs().max() < 1e-5
-    assert (tok.denormalize(tok.encode_clip(video)) - mu5).abs().max() < 1e-5
+    assert_matches_to_scale(tok.denormalize(tok.encode_images(x[:, :, 0]))[:, :, None], mu, what="encode")
+    assert_matches_to_scale(tok.decode_images(tok.normalize(mu[:, :, 0])), rec[:, :, 0], what="decode")
+    assert_matches_to_scale(tok.denormalize(tok.encode_clip(video)), mu5, what="clip encode")
