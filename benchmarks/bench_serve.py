@@ -43,13 +43,14 @@ def main(argv=None) -> int:
     import numpy as np
     import torch
 
-    from sawam.cli import _parse_overrides, synthetic_observation
+    from sawam.cli import _parse_overrides
     from sawam.client import PolicyClient
     from sawam.config import preset
     from sawam.depth import DepthCodec
     from sawam.policy import SAWAMPolicy
     from sawam.serve.protocol import pack
     from sawam.serve.server import ServerThread, create_app
+    from sawam.synthetic import synthetic_observation
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -53,9 +53,9 @@ def load_policy(args):
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     if args.policy:
         return SAWAMPolicy.from_pretrained(args.policy, device=device)
-    from ..cli import synthetic_observation
     from ..config import preset
     from ..depth import DepthCodec
+    from ..synthetic import synthetic_observation
 
     cfg = preset(args.preset)
     codec = None
