@@ -65,7 +65,8 @@ def test_round_trip_hdf5_lerobot_hdf5(tmp_path, robosuite_file, eps):
             np.testing.assert_array_equal(ep.proprio, ref.proprio)
             assert ep.instruction == ref.instruction and ep.success  # the raw file has no success flags
             for cam in ref.cameras:
-                np.testing.assert_array_equal(ep.depth[cam], ref.depth[cam])
+                d = ref.depth[cam]  # exact where valid; LeRobot stores every hole as 0
+                np.testing.assert_array_equal(ep.depth[cam], np.where(np.isfinite(d) & (d > 0), d, 0))
                 if storage == "image":
                     np.testing.assert_array_equal(ep.rgb[cam], ref.rgb[cam])
                 else:

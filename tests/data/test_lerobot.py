@@ -46,7 +46,9 @@ def test_round_trip_video_storage(video_ds):
         np.testing.assert_array_equal(ep.proprio, ref.proprio)
         np.testing.assert_array_equal(ep.states, ref.states)
         for cam in ref.cameras:
-            np.testing.assert_array_equal(ep.depth[cam], ref.depth[cam])  # exact, NaN/inf/0 holes included
+            d = ref.depth[cam]  # exact where valid; every hole (0 / NaN / inf) is stored as LeRobot's 0
+            np.testing.assert_array_equal(ep.depth[cam], np.where(np.isfinite(d) & (d > 0), d, 0))
+            assert np.isnan(d).any() and np.isinf(d).any()  # the reference has every kind of hole
             np.testing.assert_array_equal(ep.intrinsics[cam], ref.intrinsics[cam])
             np.testing.assert_array_equal(ep.extrinsics[cam], ref.extrinsics[cam])
             assert ep.rgb[cam].shape == ref.rgb[cam].shape and ep.rgb[cam].dtype == np.uint8

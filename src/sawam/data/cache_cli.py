@@ -75,6 +75,7 @@ def _setup(args):
     cfg = preset(args.preset)
     if args.set:
         cfg = cfg.replace(**_parse_overrides(args.set))
+    cfg.require_pretrained(parts=("tokenizer",))  # latents of a random Wan2.1 VAE: only with from_scratch=true
     codec = DepthCodec.load(args.codec) if args.codec else None
     return cfg, build_tokenizer(cfg.tokenizer), codec
 

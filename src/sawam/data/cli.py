@@ -7,7 +7,9 @@
 
 HDF5 reading options (all three): --mapping, --camera NAME=OBS_PREFIX (repeatable), --cameras a,b,
 --instruction TEXT (used when the file has none), --flip/--no-flip, --flip-mode, --depth-unit,
---depth-near/--depth-far (metres), --proprio-keys k1,k2. Heavy imports happen inside the commands.
+--depth-near/--depth-far (metres), --proprio-keys k1,k2. Without --mapping/--camera, camera names are kept
+(an HDF5 camera is named as its obs prefix; a sawam-written file's recorded mapping is used); any rename is
+printed, as is a notice for cameras without depth. Heavy imports happen inside the commands.
 """
 from __future__ import annotations
 
@@ -24,8 +26,9 @@ HDF5_SUFFIXES = (".hdf5", ".h5")
 
 def _add_read_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("HDF5 reading (robomimic / LIBERO / RoboCasa)")
-    g.add_argument("--mapping", choices=MAPPING_PRESETS, help="key-mapping preset (default: robosuite key names, "
-                   "no flip, depth in metres)")
+    g.add_argument("--mapping", choices=MAPPING_PRESETS, help="key-mapping preset, which may rename cameras "
+                   "(default: the mapping a sawam-written file records, else each obs/<prefix>_image is a camera "
+                   "named <prefix>, robomimic proprio keys, no flip, depth in metres)")
     g.add_argument("--camera", action="append", default=[], metavar="NAME=OBS_PREFIX",
                    help="camera name -> obs key prefix, e.g. wrist=robot0_eye_in_hand (replaces the preset's)")
     g.add_argument("--cameras", help="comma-separated subset of cameras to read")
@@ -38,10 +41,21 @@ def _add_read_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--proprio-keys", help="comma-separated obs keys concatenated into proprio")
 
 
-def _mapping(args):
+def _mapping(args, path=None, keep_names: bool = False):
+    """The HDF5Mapping of the command line: ``--mapping`` preset, else the one a sawam-written file records,
+    else (``keep_names``, as ``convert`` does) one camera per ``obs/<prefix>_image`` named as its prefix, else
+    the default mapping; then ``--camera`` etc. on top."""
     from .hdf5 import HDF5Mapping
 
-    m = HDF5Mapping.preset(args.mapping) if args.mapping else HDF5Mapping()
+    if args.mapping:
+        m = HDF5Mapping.preset(args.mapping)
+    elif path is not None and Path(path).is_file():
+        try:
+            m = HDF5Mapping.from_file(path) or (HDF5Mapping.keep_names(path) if keep_names else HDF5Mapping())
+        except OSError:  # not an HDF5 file: HDF5Dataset says so, naming the file
+            m = HDF5Mapping()
+    else:
+        m = HDF5Mapping()
     over: dict = {}
     if args.camera:
         cams = {}
@@ -60,20 +74,90 @@ def _mapping(args):
     return replace(m, **over)
 
 
-def _open(args, path: str):
+def _renames(args, mapping, cameras) -> str | None:
+    """A notice naming each camera the mapping renames (obs prefix -> sawam name), or None."""
+    pairs = [f"{mapping.cameras[c]} -> {c}" for c in cameras if mapping.cameras.get(c, c) != c]
+    if not pairs:
+        return None
+    why = (f"--mapping {args.mapping}" if args.mapping else "the default mapping") if not args.camera else "--camera"
+    return f"notice: cameras renamed ({why}): {', '.join(pairs)}"
+
+
+def _depth_notice(src) -> str | None:
+    """The notice for cameras without depth (RGB-only sources such as published LIBERO demonstrations)."""
+    missing = [c for c in src.cameras if c not in set(getattr(src, "depth_cameras", ()))]
+    if not missing:
+        return None
+    return (f"notice: {src.path} has no depth for camera(s) {', '.join(missing)}: it is read as RGB-only and "
+            "anything written from it has no depth there. Add metric depth with `sawam regenerate` (re-renders "
+            "RGB-D from the recorded simulator states; for published LIBERO files run "
+            "scripts/libero/regenerate_libero.py first, see docs/simulation.md)")
+
+
+def _open(args, path: str, keep_names: bool = False):
     from .stats import open_dataset
 
     cameras = tuple(c for c in args.cameras.split(",") if c) if args.cameras else None
     if Path(path).suffix.lower() in HDF5_SUFFIXES:
-        return open_dataset(path, mapping=_mapping(args), cameras=cameras)
-    return open_dataset(path, cameras=cameras)
+        m = _mapping(args, path, keep_names)
+        src = open_dataset(path, mapping=m, cameras=cameras)
+        notices = [_renames(args, m, src.cameras), _depth_notice(src)]
+    else:
+        src = open_dataset(path, cameras=cameras)
+        notices = [_depth_notice(src)]
+    for text in notices:
+        if text:
+            print(text, file=sys.stderr)
+    return src
+
+
+def split_proprio_names(names) -> tuple[tuple[str, ...], tuple[int, ...]] | None:
+    """``["a.0", "a.1", "b.0"]`` -> ``(("a", "b"), (2, 1))``: the obs keys proprio was read from (the names
+    sawam gives HDF5 proprio); None when the names are not of that form."""
+    if not isinstance(names, (list, tuple)) or not names:
+        return None
+    keys: list[str] = []
+    dims: list[int] = []
+    for name in names:
+        key, dot, idx = str(name).rpartition(".")
+        if not dot or not key or not idx.isdigit():
+            return None
+        if keys and keys[-1] == key and int(idx) == dims[-1]:
+            dims[-1] += 1
+        elif key not in keys and int(idx) == 0:
+            keys.append(key)
+            dims.append(1)
+        else:
+            return None
+    return tuple(keys), tuple(dims)
+
+
+def _hdf5_out_mapping(args, src, first):
+    """The mapping a LeRobot/HDF5 source is written to HDF5 with: camera names kept (obs prefix = name)
+    unless ``--mapping``/``--camera`` say otherwise; proprio split by its names (``key.i``), else one key."""
+    from .hdf5 import GENERIC_PROPRIO_KEY
+
+    m = _mapping(args)
+    explicit = bool(args.mapping or args.camera)
+    cams = {**m.cameras, **{c: c for c in src.cameras if c not in m.cameras}} if explicit else \
+        {c: c for c in src.cameras}
+    over = {"cameras": cams}
+    dim = first.proprio.shape[1]
+    if not args.proprio_keys and not (args.mapping and sum(m.proprio_dims or ()) == dim):
+        split = split_proprio_names(first.meta.get("proprio_names"))
+        keys, dims = split if split and sum(split[1]) == dim else ((GENERIC_PROPRIO_KEY,), (dim,))
+        over.update(proprio_keys=keys, proprio_dims=dims)
+    elif args.proprio_keys and len(m.proprio_keys) != 1:
+        raise ValueError(f"--proprio-keys {','.join(m.proprio_keys)}: writing HDF5 cannot split {dim}-D proprio "
+                         "into several keys without their sizes; give one key")
+    return replace(m, **over)
 
 
 def cmd_convert(args) -> int:
     from ..io import atomic_dir
     from .stats import load_or_compute_stats
 
-    src = _open(args, args.src)
+    src = _open(args, args.src, keep_names=True)  # convert never renames a camera unless asked
     dst = Path(args.dst)
     to = args.to or ("hdf5" if dst.suffix.lower() in HDF5_SUFFIXES else "lerobot")
     if dst.exists() and not args.overwrite:
@@ -105,14 +189,8 @@ def cmd_convert(args) -> int:
     else:
         from .hdf5 import HDF5Dataset, write_hdf5
 
-        m = _mapping(args)
         first = src.episode(0, rgb=False) if hasattr(src, "frame") else src.episode(0)
-        cams = {**m.cameras, **{c: c for c in src.cameras if c not in m.cameras}}
-        over = {"cameras": cams, "fps": fps}
-        dims = m.proprio_dims or ()
-        if sum(dims) != first.proprio.shape[1] and len(m.proprio_keys) != 1:
-            over.update(proprio_keys=("proprio",), proprio_dims=(first.proprio.shape[1],))
-        m = replace(m, **over)
+        m = replace(_hdf5_out_mapping(args, src, first), fps=fps)
         write_hdf5(dst, episodes(), m)
         out = HDF5Dataset(dst, m, cameras=src.cameras)
     print(f"wrote {len(out)} episodes ({steps} steps) to {dst} [{to}] in {time.perf_counter() - t0:.1f}s")

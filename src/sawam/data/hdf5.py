@@ -33,6 +33,8 @@ from .episode import Episode
 from .lerobot_frames import assert_metric_depth
 
 DEPTH_UNITS = ("m", "mm", "normalized-robosuite")
+GENERIC_PROPRIO_KEY = "proprio"  # write_hdf5's one key for proprio whose names name no obs keys
+MAPPING_ATTR = "sawam_mapping"  # data/ attribute: the HDF5Mapping (JSON) write_hdf5 wrote the file with
 FLIP_MODES = ("vertical", "rot180")
 __all__ = ["PRESETS", "HDF5Dataset", "HDF5Mapping", "instruction_from_filename", "write_hdf5"]
 COSMOS_PROPRIO = ("robot0_gripper_qpos", "robot0_eef_pos", "robot0_eef_quat")  # 2 + 3 + 4 = 9-D
@@ -98,6 +100,32 @@ class HDF5Mapping:
 
     def to_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_file(cls, path) -> HDF5Mapping | None:
+        """The mapping ``write_hdf5`` recorded in the file (``data.attrs["sawam_mapping"]``), or None."""
+        with h5py.File(path, "r") as f:
+            text = _text(f["data"].attrs.get(MAPPING_ATTR)) if "data" in f else None
+        if not text:
+            return None
+        try:
+            d = json.loads(text)
+            return cls(**{k: v for k, v in d.items() if k in {f.name for f in fields(cls)}})
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"{path}: data attribute {MAPPING_ATTR!r} is not a valid mapping ({e})") from e
+
+    @classmethod
+    def keep_names(cls, path, base: HDF5Mapping | None = None) -> HDF5Mapping:
+        """``base`` with one camera per ``obs/<prefix><image_suffix>`` key of the first demo, named as
+        its prefix (no renaming); ``base`` unchanged when the file has no such key."""
+        base = base or cls()
+        with h5py.File(path, "r") as f:
+            demos = sorted(f["data"].keys(), key=_demo_sort_key) if "data" in f else []
+            obs = f["data"][demos[0]].get("obs") if demos else None
+            keys = sorted(obs.keys()) if obs is not None else []
+        sfx = base.image_suffix
+        cams = {k[:-len(sfx)]: k[:-len(sfx)] for k in keys if k.endswith(sfx) and len(k) > len(sfx)}
+        return replace(base, cameras=cams) if cams else base
 
     def image_key(self, cam: str) -> str:
         return self.cameras[cam] + self.image_suffix
@@ -170,7 +198,8 @@ class HDF5Dataset:
             for cam in cams:
                 if self.mapping.image_key(cam) not in obs:
                     raise KeyError(f"{self.path}: data/{demos[0]}: camera {cam!r} missing: expected key "
-                                   f"obs/{self.mapping.image_key(cam)}; obs keys: {sorted(obs.keys())}")
+                                   f"obs/{self.mapping.image_key(cam)}; obs keys: {sorted(obs.keys())}"
+                                   f"{preset_hint(obs, self._group(demos[0]))}")
             self._depth_cams = tuple(c for c in cams if self.mapping.depth_key(c) in obs)
         if self._depth_cams and self.mapping.depth_unit == "normalized-robosuite" and (
                 self.mapping.depth_near is None or self.mapping.depth_far is None):
@@ -302,7 +331,7 @@ class HDF5Dataset:
                 src, label = g, key
             else:
                 raise KeyError(f"{where}: proprio key {key!r} missing: expected obs/{key} (or {key} in the demo "
-                               f"group); obs keys: {sorted(obs.keys())}")
+                               f"group); obs keys: {sorted(obs.keys())}{preset_hint(obs, g)}")
             a = self._array(src, key, rows, where)
             parts.append(steps(a.reshape(a.shape[0], -1) if a.ndim >= 1 else a, label))
         proprio = np.concatenate(parts, axis=1).astype(np.float32) if parts else np.zeros((t, 0), np.float32)
@@ -337,7 +366,10 @@ class HDF5Dataset:
         meta = json.loads(_text(g.attrs.get("sawam_meta")) or "{}")
         meta.setdefault("source", self.path)
         meta.setdefault("demo", name)
-        meta.setdefault("proprio_names", [f"{k}.{i}" for k, p in zip(m.proprio_keys, parts) for i in range(p.shape[1])])
+        read_names = [f"{k}.{i}" for k, p in zip(m.proprio_keys, parts) for i in range(p.shape[1])]
+        kept = meta.get("proprio_names")
+        if m.proprio_keys != (GENERIC_PROPRIO_KEY,) or not isinstance(kept, list) or len(kept) != len(read_names):
+            meta["proprio_names"] = read_names  # the keys actually read, not a stale label from sawam_meta
         ep = Episode(rgb=rgb, proprio=proprio, actions=actions.astype(np.float32),
                      instruction=self._instruction(g, name), depth=depth, success=bool(g.attrs.get("success", True)),
                      intrinsics=intr, extrinsics=extr, states=states, meta=meta)
@@ -384,6 +416,19 @@ class HDF5Dataset:
             return m.instruction
         raise ValueError(f"{self.path}: data/{name}: no instruction text: tried {list(m.instruction_sources)}; "
                          "set HDF5Mapping.instruction (sawam convert --instruction TEXT)")
+
+
+def preset_hint(obs: h5py.Group, demo: h5py.Group) -> str:
+    """'; this file matches --mapping NAME ...' for the presets whose image and proprio keys the demo has."""
+    names = []
+    for name in PRESETS:
+        m = HDF5Mapping.preset(name)
+        if all(m.image_key(c) in obs for c in m.cameras) and all(k in obs or k in demo for k in m.proprio_keys):
+            names.append(name)
+    if not names:
+        return ("; set the keys with --camera NAME=OBS_PREFIX and --proprio-keys (HDF5Mapping), or use a preset: "
+                f"--mapping {'|'.join(PRESETS)}")
+    return "; this file matches " + " / ".join(f"--mapping {n} (HDF5Mapping.preset({n!r}))" for n in names)
 
 
 def _attr_text(attrs, spec: str) -> str | None:

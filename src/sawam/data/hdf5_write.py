@@ -11,7 +11,7 @@ import numpy as np
 from ..depth import valid_mask
 from ..io import atomic_path
 from .episode import Episode
-from .hdf5 import HDF5Mapping, _flip
+from .hdf5 import MAPPING_ATTR, HDF5Mapping, _flip
 
 
 def write_hdf5(path, episodes: Iterable[Episode], mapping: HDF5Mapping | None = None, *,
@@ -56,7 +56,8 @@ def write_hdf5(path, episodes: Iterable[Episode], mapping: HDF5Mapping | None = 
                            sawam_meta=json.dumps(ep.meta, default=_jsonable))
             total, n = total + ep.length, n + 1
         data.attrs.update(total=total, env_args=json.dumps({"env_name": "", "type": 1,
-                                                            "env_kwargs": {"control_freq": m.fps or 20}}))
+                                                            "env_kwargs": {"control_freq": m.fps or 20}}),
+                          **{MAPPING_ATTR: json.dumps(m.to_dict())})
         if n == 0:
             raise ValueError(f"{path}: no episodes to write")
 

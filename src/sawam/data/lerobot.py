@@ -2,9 +2,10 @@
 
 :class:`LeRobotDataset` reads a local v3 folder (written by sawam or by LeRobot) as :class:`Episode`s and
 gives fast random access to single steps (:meth:`LeRobotDataset.frame`); :class:`LeRobotWriter` writes
-one durably, episode by episode. The on-disk format, the depth convention and the video tolerance are
-described in ``docs/datasets.md``; ``check_lerobot_v3`` verifies a folder against the rules that
-LeRobot's own loader enforces.
+one durably, episode by episode. The on-disk format, the depth conventions read (``lerobot_depth``: numeric
+``(H, W)``/``(H, W, 1)`` columns in metres or millimetres, LeRobot >= 0.6's 12-bit depth-map videos and TIFF
+images) and the video tolerance are described in ``docs/datasets.md``; ``check_lerobot_v3`` verifies a folder
+against the rules that LeRobot's own loader enforces and refuses what this reader refuses.
 
 Shapes (``T`` steps): rgb[cam] T,H,W,3 uint8; depth[cam] T,H,W float32 metres (0/NaN/inf = hole);
 proprio T,P float32 (``observation.state``); actions T,D float32 (``action``).
@@ -24,10 +25,10 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from .episode import Episode
-from .lerobot_check import check_lerobot_v3, validate_lerobot_v3
-from .lerobot_frames import assert_metric_depth, column_numpy, depth_from_storage
+from .lerobot_check import check_lerobot_v3, validate_lerobot_v3, video_problems
+from .lerobot_depth import DEPTH_VIDEO_PIX_FMT, DepthSpec, decode_depth_image, depth_specs, is_depth_feature
+from .lerobot_frames import assert_metric_depth, column_numpy
 from .lerobot_schema import (
-    DEPTH_PREFIX,
     EP_INTRINSICS,
     EP_META,
     EP_SUCCESS,
@@ -45,17 +46,13 @@ from .lerobot_schema import (
     TIMESTAMP_TOLERANCE_S,
     read_episodes_table,
     read_info,
+    rgb_size,
 )
 from .lerobot_video import VideoFiles, png_decode
 from .lerobot_writer import LeRobotWriter, read_tasks_file
 
 __all__ = ["LeRobotDataset", "LeRobotWriter", "check_lerobot_v3", "validate_lerobot_v3"]
 KEY_NEXT_SUCCESS = "next.success"  # a per-frame success flag some LeRobot sim datasets carry
-
-
-def _is_depth_video(ft: dict) -> bool:
-    info = ft.get("info") or {}
-    return bool(info.get("is_depth_map") or info.get("video.is_depth_map"))
 
 
 class LeRobotDataset:
@@ -75,7 +72,7 @@ class LeRobotDataset:
         self.features: dict[str, dict] = self.info["features"]
         info_path = self.root / INFO_PATH
         rgb_keys = {k[len(RGB_PREFIX):]: k for k, ft in self.features.items()
-                    if k.startswith(RGB_PREFIX) and ft["dtype"] in ("video", "image") and not _is_depth_video(ft)}
+                    if k.startswith(RGB_PREFIX) and ft["dtype"] in ("video", "image") and not is_depth_feature(k, ft)}
         if cameras is None:
             cameras = tuple(rgb_keys)
         for cam in cameras:
@@ -85,10 +82,8 @@ class LeRobotDataset:
         if not cameras:
             raise ValueError(f"{info_path}: no RGB camera features ('{RGB_PREFIX}<camera>')")
         self._cameras = tuple(cameras)
-        self._depth = {c: DEPTH_PREFIX + c for c in self._cameras if DEPTH_PREFIX + c in self.features}
-        for key in self._depth.values():
-            if len(self.features[key]["shape"]) != 2:
-                raise ValueError(f"{info_path}: {key} must have shape [H, W], got {self.features[key]['shape']}")
+        self._sizes = {c: rgb_size(self.features[RGB_PREFIX + c], f"{info_path}: {RGB_PREFIX}{c}") for c in cameras}
+        self._depth: dict[str, DepthSpec] = depth_specs(self.features, self._sizes, str(info_path))
         for key in (KEY_STATE, KEY_ACTION):
             if key not in self.features:
                 raise KeyError(f"{info_path}: feature {key!r} is missing (sawam needs proprio in "
@@ -136,15 +131,30 @@ class LeRobotDataset:
         return [int(r["length"]) for r in self._rows]
 
     def image_size(self, camera: str) -> tuple[int, int]:
-        h, w = self.features[RGB_PREFIX + camera]["shape"][:2]
-        return int(h), int(w)
+        return self._sizes[camera]
+
+    def depth_spec(self, camera: str) -> DepthSpec:
+        """How ``camera``'s depth is stored (see ``sawam.data.lerobot_depth``)."""
+        return self._depth[camera]
+
+    def verify_files(self) -> None:
+        """Cheap container check of every referenced video (no decoding): it exists, its stream has the
+        fps and size info.json declares, and each episode's ``length`` frames sit at ``from_timestamp + k /
+        fps``. Raises ValueError listing every problem (file, episode, feature, expected vs got)."""
+        problems: list[str] = []
+        for key in self._video_keys():
+            problems += video_problems(self.root, self.info, self._rows, key)
+        if problems:
+            raise ValueError(f"{self.path}: video files do not match the metadata:\n  " + "\n  ".join(problems))
 
     def episode(self, index: int, *, rgb: bool = True) -> Episode:
         """Episode ``index``; ``rgb=False`` skips decoding images (``Episode.rgb`` is then empty)."""
         i = self._check_index(index)
         row, cols = self._rows[i], self._columns(i)
         where = f"{self.path}: episode {i}"
-        images = {cam: self._images(i, cam, 0, int(row["length"]), cols) for cam in self._cameras} if rgb else {}
+        n = int(row["length"])
+        images = {cam: self._images(i, cam, 0, n, cols) for cam in self._cameras} if rgb else {}
+        depth = {cam: self._depth_frames(i, cam, 0, n, cols) for cam in self._depth}
         intrinsics = {}
         for cam in self._cameras:
             k = row.get(EP_INTRINSICS + cam)
@@ -154,7 +164,7 @@ class LeRobotDataset:
         meta.setdefault("proprio_names", self.features[KEY_STATE].get("names"))
         meta.setdefault("action_names", self.features[KEY_ACTION].get("names"))
         ep = Episode(rgb=images, proprio=cols["proprio"], actions=cols["actions"],
-                     instruction=self._tasks[int(cols["task_index"][0])], depth=dict(cols["depth"]),
+                     instruction=self._tasks[int(cols["task_index"][0])], depth=depth,
                      success=self._success(row, cols), intrinsics=intrinsics, extrinsics=dict(cols["extrinsics"]),
                      states=cols.get("states"), meta=meta)
         if rgb:
@@ -173,7 +183,7 @@ class LeRobotDataset:
             raise IndexError(f"{self.path}: episode {i} has {n} steps, step {step} is out of range")
         cols = self._columns(i)
         return {"rgb": {cam: self._images(i, cam, step, 1, cols)[0] for cam in self._cameras},
-                "depth": {cam: d[step] for cam, d in cols["depth"].items()},
+                "depth": {cam: self._depth_frames(i, cam, step, 1, cols)[0] for cam in self._depth},
                 "proprio": cols["proprio"][step], "action": cols["actions"][step]}
 
     def close(self) -> None:
@@ -197,7 +207,9 @@ class LeRobotDataset:
         return index % n
 
     def _video_keys(self) -> list[str]:
-        return [RGB_PREFIX + c for c in self._cameras if self.features[RGB_PREFIX + c]["dtype"] == "video"]
+        """The video features read: the cameras' RGB and LeRobot depth-map videos."""
+        return [RGB_PREFIX + c for c in self._cameras if self.features[RGB_PREFIX + c]["dtype"] == "video"] + \
+            [s.key for s in self._depth.values() if s.storage == "video"]
 
     def _success(self, row: dict, cols: dict) -> bool:
         if row.get(EP_SUCCESS) is not None:
@@ -238,6 +250,9 @@ class LeRobotDataset:
             table = pf.read_row_groups(groups, columns=columns)
         except (pa.ArrowInvalid, OSError) as e:
             raise ValueError(f"{path}: episode {i}: cannot read rows ({e}); truncated file?") from e
+        rows = np.flatnonzero(table[KEY_EPISODE].to_numpy() == i)
+        if rows.size and rows[-1] - rows[0] + 1 == rows.size:  # one contiguous run (always, as LeRobot writes):
+            return table.slice(int(rows[0]), int(rows.size)), path  # a zero-copy slice, not a nested-list copy
         return table.filter(pc.equal(table[KEY_EPISODE], i)), path
 
     def _columns(self, i: int) -> dict:
@@ -250,8 +265,9 @@ class LeRobotDataset:
         img_keys = [RGB_PREFIX + c for c in self._cameras if self.features[RGB_PREFIX + c]["dtype"] == "image"]
         ext_keys = [EXTRINSICS_PREFIX + c for c in self._cameras if EXTRINSICS_PREFIX + c in self.features]
         extra = [k for k in (KEY_SIM_STATES, KEY_NEXT_SUCCESS) if k in self.features]
+        depth_cols = [s.key for s in self._depth.values() if s.storage != "video"]
         wanted = [KEY_EPISODE, KEY_FRAME, KEY_INDEX, KEY_TIMESTAMP, KEY_TASK, KEY_STATE, KEY_ACTION,
-                  *self._depth.values(), *img_keys, *ext_keys, *extra]
+                  *depth_cols, *img_keys, *ext_keys, *extra]
         table, path = self._rows_of(i, wanted)
         where = f"{path}: episode {i}"
         if table.num_rows != n:
@@ -270,10 +286,16 @@ class LeRobotDataset:
         for name, key in (("proprio", KEY_STATE), ("actions", KEY_ACTION)):
             dim = tuple(self.features[key]["shape"])
             out[name] = column_numpy(table[key], dim, f"{where}: {key}").astype(np.float32)
-        for cam, key in self._depth.items():
-            d = depth_from_storage(column_numpy(table[key], tuple(self.features[key]["shape"]), f"{where}: {key}"))
-            assert_metric_depth(d, f"{where}: {key}", "sawam stores float32 depth in metres")
-            out["depth"][cam] = d
+        for cam, spec in self._depth.items():
+            w = f"{where}: {spec.key}"
+            if spec.storage == "column":
+                raw = column_numpy(table[spec.key], spec.shape, w)
+            elif spec.storage == "image":
+                data = table[spec.key].combine_chunks().field("bytes").to_pylist()
+                raw = np.stack([decode_depth_image(b, spec.size, f"{w}: frame {k}") for k, b in enumerate(data)])
+            else:
+                continue
+            out["depth"][cam] = self._checked_depth(spec.to_metres(raw), spec, w)
         for key in ext_keys:
             out["extrinsics"][key[len(EXTRINSICS_PREFIX):]] = column_numpy(table[key], (4, 4), f"{where}: {key}")
         if KEY_SIM_STATES in self.features:
@@ -288,6 +310,36 @@ class LeRobotDataset:
             self._cache.popitem(last=False)
         return out
 
+    def _checked_depth(self, d: np.ndarray, spec: DepthSpec, where: str) -> np.ndarray:
+        unit = spec.unit or ("video codes" if spec.storage == "video" else "from the dtype")
+        assert_metric_depth(d, where, f"read as {spec.dtype} with unit {unit!r}; set the feature's "
+                            "info.depth_unit ('m' or 'mm') in meta/info.json if that is wrong")
+        return d
+
+    def _video_path(self, i: int, key: str) -> Path:
+        row = self._rows[i]
+        return self.root / self.info["video_path"].format(
+            video_key=key, chunk_index=row[f"videos/{key}/chunk_index"], file_index=row[f"videos/{key}/file_index"])
+
+    def _read_video(self, i: int, key: str, start: int, count: int, pix_fmt: str) -> np.ndarray:
+        where = f"{self.path}: episode {i}: {key}"
+        path = self._video_path(i, key)
+        if not path.is_file():
+            raise FileNotFoundError(f"{where}: video file {path} is missing")
+        t0 = float(self._rows[i][f"videos/{key}/from_timestamp"]) + start / self.fps
+        return self._videos.read(path, t0, count, self.fps, TIMESTAMP_TOLERANCE_S, where, pix_fmt=pix_fmt)
+
+    def _depth_frames(self, i: int, cam: str, start: int, count: int, cols: dict) -> np.ndarray:
+        """``count,H,W`` float32 metres of ``cam`` from step ``start``."""
+        spec = self._depth[cam]
+        if spec.storage != "video":
+            return cols["depth"][cam][start:start + count]
+        codes = self._read_video(i, spec.key, start, count, DEPTH_VIDEO_PIX_FMT)
+        where = f"{self.path}: episode {i}: {spec.key}"
+        if codes.shape[1:] != spec.size:
+            raise ValueError(f"{where}: depth frames are {codes.shape[1:]}, expected {spec.size} from info.json")
+        return self._checked_depth(spec.to_metres(codes), spec, where)
+
     def _images(self, i: int, cam: str, start: int, count: int, cols: dict) -> np.ndarray:
         key = RGB_PREFIX + cam
         h, w = self.image_size(cam)
@@ -298,13 +350,7 @@ class LeRobotDataset:
                 raise ValueError(f"{where}: image bytes are missing (not embedded in the parquet file)")
             frames = np.stack([png_decode(b, where) for b in data])
         else:
-            row = self._rows[i]
-            path = self.root / self.info["video_path"].format(
-                video_key=key, chunk_index=row[f"videos/{key}/chunk_index"], file_index=row[f"videos/{key}/file_index"])
-            if not path.is_file():
-                raise FileNotFoundError(f"{where}: video file {path} is missing")
-            t0 = float(row[f"videos/{key}/from_timestamp"]) + start / self.fps
-            frames = self._videos.read(path, t0, count, self.fps, TIMESTAMP_TOLERANCE_S, where)
+            frames = self._read_video(i, key, start, count, "rgb24")
         if frames.shape[1:] != (h, w, 3):
             raise ValueError(f"{where}: images are {frames.shape[1:]}, expected ({h}, {w}, 3) from info.json")
         return frames

@@ -1,8 +1,8 @@
 """Check a folder against the rules LeRobot's v3 loader (``lerobot.datasets.LeRobotDataset``) relies on.
 
-``lerobot`` cannot be a dependency (Python >= 3.12, another torch), so this re-states what its loader
-does and assumes, and tests sawam's writer against it. With ``lerobot`` installed, the authoritative check
-is in ``docs/datasets.md`` (``LeRobotDataset(repo_id, root=...)`` then indexing every frame).
+``lerobot`` cannot be a dependency (another torch, torchvision), so this re-states what its loader does and
+assumes; ``scripts/lerobot/check_sawam_output.py`` runs LeRobot's own loader on sawam's output where the
+separate LeRobot environment exists (``scripts/lerobot/README.md``).
 
 Rules (each violation is reported with the file and the expectation):
  1. info.json: every v3 key, ``codebase_version`` v3.x, integer fps, the default features with their
@@ -18,6 +18,8 @@ Rules (each violation is reported with the file and the expectation):
     from_timestamp + k/fps (within 1e-4 s), which is what ``decode_video_frames`` asserts.
  7. stats.json: min/max/mean/std/count for each feature it lists, images per channel as (3, 1, 1)
     (LeRobot's ``aggregate_stats`` asserts that shape for image keys).
+ 8. what sawam's reader needs (``sawam_feature_problems``, the reader's own messages): RGB cameras
+    ``[H, W, 3]``, depth features in a convention ``lerobot_depth`` reads, of their camera's size.
 """
 from __future__ import annotations
 
@@ -27,17 +29,21 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
+from .lerobot_depth import depth_camera, depth_specs, is_depth_feature, is_depth_map, spatial_size
 from .lerobot_schema import (
     DEFAULT_FEATURES,
     EPISODE_COLUMNS,
     INFO_KEYS,
     INFO_PATH,
+    RGB_PREFIX,
     STATS_PATH,
     TASKS_PATH,
     TIMESTAMP_TOLERANCE_S,
     arrow_type,
+    fps_problem,
     read_episodes_table,
     read_tasks,
+    rgb_size,
     types_compatible,
 )
 
@@ -58,8 +64,9 @@ def check_lerobot_v3(root, *, decode_videos: bool = True) -> list[str]:
         return [f"{where}: missing keys {missing}"]
     if not str(info["codebase_version"]).startswith("v3."):
         problems.append(f"{where}: codebase_version {info['codebase_version']!r}, expected 'v3.0'")
-    if not isinstance(info["fps"], int) or info["fps"] <= 0:
-        problems.append(f"{where}: fps must be a positive int, got {info['fps']!r}")
+    if fps_problem(info["fps"]) or not isinstance(info["fps"], int):
+        problems.append(f"{where}: field 'fps' must be a positive integer (LeRobot stores an int), "
+                        f"got {info['fps']!r}")
     feats = info["features"]
     for key, ft in DEFAULT_FEATURES.items():
         if key not in feats or feats[key]["dtype"] != ft["dtype"] or list(feats[key]["shape"]) != [1]:
@@ -73,6 +80,7 @@ def check_lerobot_v3(root, *, decode_videos: bool = True) -> list[str]:
             problems.append(f"{where}: visual feature {key!r} must have 3 dims (h, w, c), got {ft.get('shape')}")
     if problems:
         return problems
+    problems += sawam_feature_problems(where, feats)
     video_keys = [k for k, ft in feats.items() if ft["dtype"] == "video"]
     if video_keys and not info["video_path"]:
         problems.append(f"{where}: video features {video_keys} but video_path is null")
@@ -111,7 +119,7 @@ def check_lerobot_v3(root, *, decode_videos: bool = True) -> list[str]:
     problems += _check_data(root, info, rows, len(tasks))
     if decode_videos:
         for key in video_keys:
-            problems += _check_videos(root, info, rows, key)
+            problems += video_problems(root, info, rows, key)
     problems += _check_stats(root / STATS_PATH, feats)
     return problems
 
@@ -121,6 +129,25 @@ def validate_lerobot_v3(root, *, decode_videos: bool = True) -> None:
     problems = check_lerobot_v3(root, decode_videos=decode_videos)
     if problems:
         raise ValueError(f"{root}: not a valid LeRobot v3 dataset:\n  " + "\n  ".join(problems))
+
+
+def sawam_feature_problems(where: str, feats: dict[str, dict]) -> list[str]:
+    """What sawam's reader refuses in the features: RGB cameras not ``[H, W, 3]`` and depth features it
+    cannot read (see ``sawam.data.lerobot_depth``); the reader raises the same messages."""
+    problems, sizes = [], {}
+    for key, ft in feats.items():
+        if key.startswith(RGB_PREFIX) and ft.get("dtype") in ("video", "image") and not is_depth_feature(key, ft):
+            try:
+                sizes[key[len(RGB_PREFIX):]] = rgb_size(ft, f"{where}: {key}")
+            except ValueError as e:
+                problems.append(str(e))
+    for key, ft in feats.items():
+        if is_depth_feature(key, ft) and depth_camera(key, sizes) is not None:
+            try:
+                depth_specs({key: ft}, sizes, where)
+            except ValueError as e:
+                problems.append(str(e))
+    return problems
 
 
 def _check_tasks_pandas(path: Path) -> list[str]:
@@ -183,13 +210,21 @@ def _check_data(root: Path, info: dict, rows: list[dict], n_tasks: int) -> list[
     return problems
 
 
-def _check_videos(root: Path, info: dict, rows: list[dict], key: str) -> list[str]:
+def video_problems(root: Path, info: dict, rows: list[dict], key: str) -> list[str]:
+    """Cheap container check of video feature ``key`` (packets only, nothing decoded): each referenced file
+    exists and opens, its stream has info.json's fps and size (12-bit for a depth map), and each episode
+    has ``length`` frames at ``from_timestamp + k / fps``."""
     import av
 
     from .lerobot_video import frame_times
 
     problems: list[str] = []
-    fps, shape = info["fps"], info["features"][key]["shape"]
+    ft = info["features"][key]
+    fps, depth = info["fps"], is_depth_map(ft)
+    try:
+        size = list(spatial_size(ft["shape"]) if depth else ft["shape"][:2])
+    except ValueError as e:
+        return [f"{root / INFO_PATH}: {key}: {e}"]
     by_file: dict[Path, list[dict]] = {}
     for r in rows:
         path = root / info["video_path"].format(video_key=key, chunk_index=r[f"videos/{key}/chunk_index"],
@@ -204,11 +239,14 @@ def _check_videos(root: Path, info: dict, rows: list[dict], key: str) -> list[st
                 s = c.streams.video[0]
                 if round(float(s.average_rate or s.base_rate)) != fps:
                     problems.append(f"{path}: stream fps {s.average_rate}, info.json fps {fps}")
-                if [s.height, s.width] != list(shape[:2]):
-                    problems.append(f"{path}: frames are {s.height}x{s.width}, feature shape {shape}")
+                if [s.height, s.width] != size:
+                    problems.append(f"{path}: frames are {s.height}x{s.width}, feature {key} has shape {ft['shape']}")
+                if depth and "12" not in (s.pix_fmt or ""):
+                    problems.append(f"{path}: depth map {key} has pixel format {s.pix_fmt}, expected 12-bit "
+                                    "codes (gray12le)")
             times = frame_times(path)
-        except av.error.FFmpegError as e:
-            problems.append(f"{path}: unreadable video ({e})")
+        except (av.error.FFmpegError, IndexError) as e:
+            problems.append(f"{path}: unreadable video of {key} ({e}); truncated or not an mp4?")
             continue
         for r in eps:
             t0, t1 = r[f"videos/{key}/from_timestamp"], r[f"videos/{key}/to_timestamp"]

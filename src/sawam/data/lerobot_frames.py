@@ -3,7 +3,8 @@
 Column layout per frame (``T`` rows per episode; see ``lerobot_schema`` for the keys):
     observation.state (P,) float32   action (D,) float32
     observation.images.<cam>         video (mp4, not in parquet) or image {bytes: PNG, path}
-    observation.depth.<cam>          (H, W) float32 metres, or uint16 millimetres (0 = hole)
+    observation.depth.<cam>          (H, W, 1) float32 metres, or uint16 millimetres; every hole is 0
+                                     (LeRobot's no-reading value); reading: see ``lerobot_depth``
     sawam.extrinsics.<cam> (4, 4) float64   sawam.states (S,) float64        (when the episodes have them)
     timestamp float32 = frame_index / fps, frame_index, episode_index, index, task_index (int64)
 """
@@ -16,6 +17,7 @@ import pyarrow as pa
 
 from ..depth import valid_mask
 from .episode import Episode
+from .lerobot_depth import spatial_size
 from .lerobot_schema import (
     DEFAULT_FEATURES,
     DEPTH_PREFIX,
@@ -35,8 +37,12 @@ from .lerobot_video import png_encode
 
 DEPTH_STORAGES = ("float32", "uint16_mm")
 MM_PER_M = 1000.0
-QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
-MAX_STAT_IMAGES = 100  # frames sampled per episode for image statistics (LeRobot samples similarly)
+QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}  # LeRobot's DEFAULT_QUANTILES
+DEPTH_NAMES = ["height", "width", "channels"]
+DEPTH_UNIT_OF_STORAGE = {"float32": ("float32", "m"), "uint16_mm": ("uint16", "mm")}
+# LeRobot's image sampling for statistics (compute_stats.estimate_num_samples / auto_downsample_height_width)
+STAT_MIN_SAMPLES, STAT_MAX_SAMPLES, STAT_SAMPLE_POWER = 100, 10_000, 0.75
+STAT_DOWNSAMPLE_ABOVE, STAT_DOWNSAMPLE_TARGET = 300, 150
 
 
 def build_features(ep: Episode, rgb_storage: str, depth_storage: str) -> dict[str, dict]:
@@ -47,10 +53,9 @@ def build_features(ep: Episode, rgb_storage: str, depth_storage: str) -> dict[st
         feats[RGB_PREFIX + cam] = {"dtype": "video" if rgb_storage == "video" else "image", "shape": [h, w, 3],
                                    "names": ["height", "width", "channels"]}
     for cam, d in ep.depth.items():
-        unit = {"float32": ("float32", "m"), "uint16_mm": ("uint16", "mm")}[depth_storage]
-        feats[DEPTH_PREFIX + cam] = {"dtype": unit[0], "shape": list(d.shape[1:3]), "names": ["height", "width"],
-                                     "info": {"sawam.depth_unit": unit[1],
-                                              "sawam.holes": "0 (and NaN/inf for float32)"}}
+        dtype, unit = DEPTH_UNIT_OF_STORAGE[depth_storage]
+        feats[DEPTH_PREFIX + cam] = {"dtype": dtype, "shape": [*d.shape[1:3], 1], "names": list(DEPTH_NAMES),
+                                     "info": {"depth_unit": unit}}
     feats[KEY_STATE] = {"dtype": "float32", "shape": [ep.proprio.shape[1]],
                         "names": _names(ep.meta.get("proprio_names"), ep.proprio.shape[1], "state")}
     feats[KEY_ACTION] = {"dtype": "float32", "shape": [ep.actions.shape[1]],
@@ -78,7 +83,10 @@ def check_matches(ep: Episode, features: dict[str, dict], where: str) -> None:
             raise ValueError(f"{where}: missing {key} (the dataset's first episode has it, shape {want[key]['shape']})")
         if key not in want:
             raise ValueError(f"{where}: has {key}, which the dataset's first episode lacks (features: {sorted(want)})")
-        if list(got[key]["shape"]) != list(want[key]["shape"]):
+        shapes = [list(d[key]["shape"]) for d in (got, want)]
+        if key.startswith(DEPTH_PREFIX):
+            shapes = [list(spatial_size(x)) for x in shapes]
+        if shapes[0] != shapes[1]:
             raise ValueError(f"{where}: {key} has shape {got[key]['shape']}, expected {want[key]['shape']}")
 
 
@@ -101,20 +109,18 @@ def _leaf(t: pa.DataType) -> pa.DataType:
 
 
 def depth_to_storage(d: np.ndarray, depth_storage: str, where: str) -> np.ndarray:
-    if depth_storage == "float32":
-        return d.astype(np.float32, copy=False)
+    """``T,H,W`` metres -> ``T,H,W,1`` as stored: float32 metres or uint16 millimetres, every hole 0."""
+    return _depth_values(d, depth_storage, where)[..., None]
+
+
+def _depth_values(d: np.ndarray, depth_storage: str, where: str) -> np.ndarray:
     ok = valid_mask(d)
+    if depth_storage == "float32":
+        return np.where(ok, d, 0).astype(np.float32)
     mm = np.where(ok, np.rint(np.where(ok, d, 0) * MM_PER_M), 0)
     if mm.max(initial=0) > np.iinfo(np.uint16).max:
         raise ValueError(f"{where}: depth up to {d[ok].max():g} m does not fit uint16 millimetres (max 65.535 m)")
     return mm.astype(np.uint16)
-
-
-def depth_from_storage(raw: np.ndarray) -> np.ndarray:
-    """Stored depth -> float32 metres (uint16 is millimetres, 0 stays 0 = hole)."""
-    if raw.dtype == np.uint16:
-        return (raw.astype(np.float32) / np.float32(MM_PER_M))
-    return raw.astype(np.float32, copy=False)
 
 
 def episode_table(ep: Episode, features: dict[str, dict], *, episode_index: int, first_index: int,
@@ -135,6 +141,7 @@ def episode_table(ep: Episode, features: dict[str, dict], *, episode_index: int,
                                                    names=["bytes", "path"])
         elif key.startswith(DEPTH_PREFIX):
             d = depth_to_storage(ep.depth[key[len(DEPTH_PREFIX):]], depth_storage, f"{where}: {key}")
+            d = d.reshape(t, *ft["shape"])  # [H, W, 1]; [H, W] when resuming a folder written that way
             cols[key] = _list_array(d, d.shape[1:], typ)
         elif key.startswith(EXTRINSICS_PREFIX):
             cols[key] = _list_array(ep.extrinsics[key[len(EXTRINSICS_PREFIX):]].astype(np.float64), (4, 4), typ)
@@ -181,48 +188,69 @@ def column_numpy(col: pa.ChunkedArray | pa.Array, inner_shape: tuple[int, ...], 
 
 
 # ----------------------------------------------------------------------------- LeRobot statistics
-def _stats(x: np.ndarray, axis, keepdims: bool, quantiles: bool) -> dict[str, np.ndarray]:
+def _stats(x: np.ndarray, axis, keepdims: bool) -> dict[str, np.ndarray]:
+    """min/max (in ``x``'s dtype: integer features keep int64), mean/std, and LeRobot's quantiles."""
+    xf = x.astype(np.float64, copy=False)
     out = {"min": np.min(x, axis=axis, keepdims=keepdims), "max": np.max(x, axis=axis, keepdims=keepdims),
-           "mean": np.mean(x, axis=axis, keepdims=keepdims), "std": np.std(x, axis=axis, keepdims=keepdims)}
-    if quantiles:
-        for name, q in QUANTILES.items():
-            out[name] = np.quantile(x, q, axis=axis, keepdims=keepdims)
+           "mean": np.mean(xf, axis=axis, keepdims=keepdims), "std": np.std(xf, axis=axis, keepdims=keepdims)}
+    for name, q in QUANTILES.items():  # LeRobot's histogram quantile is the inverse empirical CDF (to a bin)
+        out[name] = np.quantile(xf, q, axis=axis, keepdims=keepdims, method="inverted_cdf")
     return out
 
 
-def episode_stats(ep: Episode, features: dict[str, dict], fps: int) -> dict[str, dict[str, np.ndarray]]:
-    """LeRobot per-episode stats (``compute_episode_stats``): vectors per dim, images per channel in [0,1]
-    as (3,1,1), depth as one scalar over valid pixels in metres (sawam's choice: per-pixel stats are useless)."""
+def stat_sample_indices(t: int) -> np.ndarray:
+    """The frames LeRobot samples from a ``t``-frame episode for image statistics."""
+    n = max(min(STAT_MIN_SAMPLES, t), min(int(t ** STAT_SAMPLE_POWER), STAT_MAX_SAMPLES))
+    return np.round(np.linspace(0, t - 1, n)).astype(int)
+
+
+def _stat_images(img: np.ndarray) -> np.ndarray:
+    """``T,H,W,3`` uint8 -> the sampled, downsampled frames as float64 in [0, 1] (LeRobot's image stats)."""
+    h, w = img.shape[1:3]
+    x = img[stat_sample_indices(len(img))]
+    if max(h, w) >= STAT_DOWNSAMPLE_ABOVE:
+        f = int((w if w > h else h) / STAT_DOWNSAMPLE_TARGET)
+        x = x[:, ::f, ::f]
+    return x.astype(np.float64) / 255.0
+
+
+def _vector_stats(v: np.ndarray) -> dict[str, np.ndarray]:
+    """LeRobot's stats of a numeric ``T, *shape`` feature: per entry of the last axis over all others
+    (``(T, D)`` -> per dimension; a ``(T, H, W, 1)`` depth map -> one value over all pixels)."""
+    flat = v.reshape(-1, 1) if v.ndim == 1 else v.reshape(-1, v.shape[-1])
+    return _stats(flat, 0, False)
+
+
+def episode_stats(ep: Episode, features: dict[str, dict], fps: int, depth_storage: str = "float32",
+                  where: str = "episode") -> dict[str, dict[str, np.ndarray]]:
+    """LeRobot's per-episode stats (``compute_episode_stats``) of the features sawam writes: images per
+    channel in [0, 1] as ``(3, 1, 1)`` from LeRobot's frame sample, numeric features per last-axis entry
+    in their stored values (depth: stored units, holes as 0, one value per camera), quantiles q01..q99."""
     t = ep.length
     out: dict[str, dict[str, np.ndarray]] = {}
-    idx = np.round(np.linspace(0, t - 1, min(t, MAX_STAT_IMAGES))).astype(int)
     for key in {**features, **DEFAULT_FEATURES}:
         if key.startswith(RGB_PREFIX):
-            img = ep.rgb[key[len(RGB_PREFIX):]][idx].astype(np.float64) / 255.0
-            s = _stats(img, (0, 1, 2), False, False)
+            s = _stats(_stat_images(ep.rgb[key[len(RGB_PREFIX):]]), (0, 1, 2), False)
             s = {k: v.reshape(3, 1, 1) for k, v in s.items()}
         elif key.startswith(DEPTH_PREFIX):
-            d = ep.depth[key[len(DEPTH_PREFIX):]]
-            vals = d[valid_mask(d)].astype(np.float64)
-            s = _stats(vals if vals.size else np.zeros(1), 0, True, False)
+            s = _vector_stats(depth_to_storage(ep.depth[key[len(DEPTH_PREFIX):]], depth_storage, where))
         elif key.startswith(EXTRINSICS_PREFIX):
-            s = _stats(ep.extrinsics[key[len(EXTRINSICS_PREFIX):]], 0, False, False)
+            s = _vector_stats(ep.extrinsics[key[len(EXTRINSICS_PREFIX):]])
         elif key in (KEY_STATE, KEY_ACTION, KEY_SIM_STATES):
             v = {KEY_STATE: ep.proprio, KEY_ACTION: ep.actions, KEY_SIM_STATES: ep.states}[key]
-            s = _stats(v.astype(np.float64), 0, False, True)
+            s = _vector_stats(v.astype(np.float32 if features[key]["dtype"] == "float32" else np.float64))
         elif key == KEY_TIMESTAMP:
-            s = _stats(np.arange(t) / fps, 0, True, False)
-        elif key in (KEY_FRAME, KEY_EPISODE, KEY_INDEX, KEY_TASK):
-            continue  # filled in by the writer, which knows the indices
+            s = _vector_stats((np.arange(t) / fps).astype(np.float32))
         else:
-            continue
+            continue  # frame_index, episode_index, index, task_index: index_stats, by the writer
         s["count"] = np.array([t])
         out[key] = s
     return out
 
 
 def index_stats(values: np.ndarray) -> dict[str, np.ndarray]:
-    s = _stats(values.astype(np.float64), 0, True, False)
+    """Stats of an integer index column as LeRobot writes them: min/max int64, the rest float."""
+    s = _vector_stats(np.asarray(values, np.int64))
     s["count"] = np.array([len(values)])
     return s
 
@@ -241,8 +269,8 @@ def aggregate_stats(per_episode: list[dict[str, dict[str, np.ndarray]]]) -> dict
         var = np.stack([np.asarray(s["std"], np.float64) ** 2 for s in items])
         wb = w.reshape(-1, *([1] * (means.ndim - 1)))
         mean = (wb * means).sum(0)
-        res = {"min": np.min(np.stack([s["min"] for s in items]), 0),
-               "max": np.max(np.stack([s["max"] for s in items]), 0),
+        res = {"min": np.min(np.stack([np.asarray(s["min"]) for s in items]), 0),
+               "max": np.max(np.stack([np.asarray(s["max"]) for s in items]), 0),
                "mean": mean, "std": np.sqrt((wb * (var + (means - mean) ** 2)).sum(0)),
                "count": np.array([int(total)])}
         for q in QUANTILES:

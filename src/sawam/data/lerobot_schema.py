@@ -40,7 +40,8 @@ TIMESTAMP_TOLERANCE_S = 1e-4  # LeRobotDataset(tolerance_s=1e-4): frame timestam
 KEY_STATE = "observation.state"  # proprio, float32 (P,)
 KEY_ACTION = "action"  # float32 (D,)
 RGB_PREFIX = "observation.images."  # + camera: "video" (mp4) or "image" (PNG bytes in parquet), (H, W, 3)
-DEPTH_PREFIX = "observation.depth."  # + camera: float32 metres or uint16 millimetres, (H, W), in parquet
+DEPTH_PREFIX = "observation.depth."  # + camera: numeric depth in parquet, (H, W, 1) as sawam writes it; the
+# conventions read (this one, LeRobot >= 0.6's depth-map video/images) are in lerobot_depth
 EXTRINSICS_PREFIX = "sawam.extrinsics."  # + camera: float64 (4, 4) camera-to-world, OpenCV axes
 KEY_SIM_STATES = "sawam.states"  # float64 (S,) simulator states
 KEY_INDEX, KEY_EPISODE, KEY_FRAME, KEY_TIMESTAMP, KEY_TASK = (
@@ -179,7 +180,28 @@ def read_info(root) -> dict:
     if not version.startswith("v3."):
         raise ValueError(f"{path}: codebase_version {version!r}; only LeRobot v3.x is supported "
                          "(convert v2.1 datasets with lerobot's convert_dataset_v21_to_v30 first)")
+    problem = fps_problem(info["fps"])
+    if problem:
+        raise ValueError(f"{path}: field 'fps' {problem}")
     return info
+
+
+def fps_problem(fps: Any) -> str | None:
+    """Why ``fps`` is not what LeRobot stores (a positive integer), or None."""
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or fps <= 0 or fps != int(fps):
+        return f"must be a positive integer (frames per second), got {fps!r}"
+    return None
+
+
+def rgb_size(feature: dict, where: str) -> tuple[int, int]:
+    """``(H, W)`` of an RGB camera feature, whose shape must be ``[H, W, 3]`` (LeRobot's names
+    height, width, channels); ``where`` names info.json and the feature in the error."""
+    shape = feature.get("shape")
+    ok = isinstance(shape, (list, tuple)) and len(shape) == 3 and shape[2] == 3 and all(
+        isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in shape)
+    if not ok:
+        raise ValueError(f"{where}: RGB feature shape must be [H, W, 3], got {shape!r}")
+    return int(shape[0]), int(shape[1])
 
 
 def read_episodes_table(root, columns: list[str] | None = None) -> pa.Table:

@@ -20,6 +20,7 @@ VIDEO_CODEC = "libx264"
 VIDEO_PIX_FMT = "yuv420p"
 VIDEO_OPTIONS = {"crf": "18", "g": "2", "bf": "0"}
 PNG_COMPRESS_LEVEL = 3
+REWIND_S = 2.0  # how much earlier than the wanted frame to seek again when it was not decodable
 
 
 def encode_video(path: str | os.PathLike, frames: np.ndarray, fps: int) -> None:
@@ -115,35 +116,54 @@ class VideoFiles:
             c.close()
         self._open.clear()
 
-    def read(self, path: str | Path, start_s: float, count: int, fps: int, tol_s: float, where: str) -> np.ndarray:
-        """``count`` frames from ``start_s`` on -> ``count,H,W,3 uint8``; checks each frame's timestamp."""
+    def read(self, path: str | Path, start_s: float, count: int, fps: int, tol_s: float, where: str,
+             pix_fmt: str = "rgb24") -> np.ndarray:
+        """``count`` frames from ``start_s`` on -> ``count,H,W,3 uint8`` (``pix_fmt="rgb24"``) or ``count,H,W
+        uint16`` (``"gray12le"``: LeRobot's 12-bit depth codes); checks each frame's timestamp.
+
+        Seeks to the key frame before ``start_s``; when the wanted frame cannot be decoded from there (open-GOP
+        streams such as libx265's defaults, whose leading frames need the previous GOP), seeks
+        ``REWIND_S`` earlier, then to the start of the file."""
         path = str(path)
+        seeks = sorted({start_s, max(start_s - REWIND_S, 0.0), 0.0}, reverse=True)
         try:
-            c = self._container(path)
-            s = c.streams.video[0]
-            tb = float(s.time_base)
-            c.seek(round(start_s / tb), stream=s, backward=True, any_frame=False)
-            out: list[np.ndarray] = []
-            for frame in c.decode(s):
-                if frame.pts is None:
-                    continue
-                t = frame.pts * tb
-                if t < start_s - tol_s:
-                    continue
-                want = start_s + len(out) / fps
-                if abs(t - want) > tol_s:
-                    raise ValueError(f"{where}: frame {len(out)} has timestamp {t:.6f}s, expected {want:.6f}s "
-                                     f"(+-{tol_s:g}s)")
-                out.append(frame.to_ndarray(format="rgb24"))
-                if len(out) == count:
+            for k, seek_s in enumerate(seeks):
+                out, problem = self._decode(path, seek_s, start_s, count, fps, tol_s, pix_fmt)
+                if problem is None or not problem[1] or k == len(seeks) - 1:
                     break
         except av.error.FFmpegError as e:
             self._open.pop(path, None)
             raise ValueError(f"{where}: {path} is not a readable video ({e}); truncated or corrupt file?") from e
+        if problem is not None:
+            raise ValueError(f"{where}: {problem[0]}")
         if len(out) != count:
             raise ValueError(f"{where}: {path} holds {len(out)} frames from {start_s:.4f}s on, expected {count} "
                              "(truncated video?)")
         return np.stack(out)
+
+    def _decode(self, path: str, seek_s: float, start_s: float, count: int, fps: int, tol_s: float,
+                pix_fmt: str) -> tuple[list[np.ndarray], tuple[str, bool] | None]:
+        """Frames from ``start_s`` after seeking to ``seek_s``; the problem (and whether the first wanted
+        frame was missed, so an earlier seek may find it), or None."""
+        c = self._container(path)
+        s = c.streams.video[0]
+        tb = float(s.time_base)
+        c.seek(round(seek_s / tb), stream=s, backward=True, any_frame=False)
+        out: list[np.ndarray] = []
+        for frame in c.decode(s):
+            if frame.pts is None:
+                continue
+            t = frame.pts * tb
+            if t < start_s - tol_s:
+                continue
+            want = start_s + len(out) / fps
+            if abs(t - want) > tol_s:
+                return out, (f"frame {len(out)} has timestamp {t:.6f}s, expected {want:.6f}s (+-{tol_s:g}s)",
+                             not out and t > want)
+            out.append(frame.to_ndarray(format=pix_fmt))
+            if len(out) == count:
+                break
+        return out, None
 
 
 def png_encode(img: np.ndarray) -> bytes:

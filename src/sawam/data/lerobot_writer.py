@@ -145,7 +145,7 @@ class LeRobotWriter:
         task_index = self._tasks.index(ep.instruction) if known else len(self._tasks)
         table = episode_table(ep, features, episode_index=index, first_index=self._frames,
                               task_index=task_index, fps=self.fps, depth_storage=self.depth_storage, where=where)
-        stats = episode_stats(ep, features, self.fps)
+        stats = episode_stats(ep, features, self.fps, self.depth_storage, where)
         for key, col in ((KEY_FRAME, np.arange(ep.length)), (KEY_EPISODE, np.full(ep.length, index)),
                          (KEY_INDEX, np.arange(self._frames, self._frames + ep.length)),
                          (KEY_TASK, np.full(ep.length, task_index))):

@@ -1,7 +1,8 @@
 """Dataset statistics in one streaming pass: action/proprio ranges and moments, per-camera depth bounds.
 
-``compute_stats`` reads one episode at a time (images are not decoded where the source allows it) and
-keeps constant memory:
+``compute_stats`` first checks the source's files cheaply where it can (``LeRobotDataset.verify_files``:
+every referenced video exists and holds the frames the metadata promises), then reads one episode at a
+time (images are not decoded where the source allows it) and keeps constant memory:
 
 - min / max: exact.
 - mean / std (population, ddof=0): exact up to float64 rounding (Chan et al.'s pairwise update of
@@ -180,6 +181,9 @@ def compute_stats(source: EpisodeSource, depth_mode: str = "log", *, percentiles
     """One streaming pass over ``source``; see the module docstring for the accuracy of each number."""
     if len(source) == 0:
         raise ValueError(f"{source.path}: the dataset has no episodes")
+    verify = getattr(source, "verify_files", None)
+    if callable(verify):  # LeRobot: every referenced video exists and holds its frames (packets, no decoding)
+        verify()
     acts, prop = _Moments("actions", reservoir, seed), _Moments("proprio", reservoir, seed + 1)
     hists: dict[str, DepthHistogram] = {}
     pix: dict[str, list] = {}  # camera -> [pixels, min, max]
