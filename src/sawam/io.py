@@ -1,12 +1,17 @@
 """Atomic, pickle-free persistence: JSON and safetensors written to a temp file, fsynced, then renamed.
 
 A reader never sees a half-written file: either the old file or the complete new one is at the path.
+The rename is made durable by fsyncing the parent folder too. Temporary files and folders are created
+with the usual permissions (0666 / 0777 less the umask: 0644 / 0755 under the common umask 022), so
+what one user writes another can read. Temporaries are named ``.<name>.<random>.tmp``;
+:func:`recover_atomic` removes the ones an interrupted process left behind.
 """
 from __future__ import annotations
 
 import json
 import os
-import tempfile
+import secrets
+import shutil
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
@@ -16,19 +21,52 @@ import torch
 from safetensors.torch import load_file, save_file
 
 
+def fsync_dir(path: str | os.PathLike) -> None:
+    """Make the entries of folder ``path`` (creations, renames) durable; a no-op where folders cannot be
+    opened (Windows)."""
+    if os.name != "posix":
+        return
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _temp_name(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+
+
+def _new_temp(path: Path, folder: bool) -> Path:
+    """A fresh temporary file or folder beside ``path``, mode 0666 / 0777 less the umask (not 0600)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        tmp = _temp_name(path)
+        try:
+            if folder:
+                os.mkdir(tmp, 0o777)
+            else:
+                os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            return tmp
+        except FileExistsError:
+            continue
+
+
 @contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path in the same directory; on success it is renamed onto ``path``."""
+    """Yield a temporary path in the same directory; on success it is fsynced, renamed onto ``path``
+    and the rename made durable."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp)
+    tmp = _new_temp(path, folder=False)
+    mode = tmp.stat().st_mode & 0o777  # 0666 less the umask
     try:
         yield tmp
+        if tmp.stat().st_mode & 0o777 != mode:  # some writers (safetensors) recreate the file as 0600
+            os.chmod(tmp, mode)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
+        fsync_dir(path.parent)
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -72,23 +110,49 @@ def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a fresh temporary directory beside ``path``; on success it replaces ``path`` whole.
 
     An existing ``path`` is moved aside first and deleted only after the new one is in place, so an
-    interruption leaves either the old directory or the new one (plus at most a stale ``.old``).
+    interruption leaves either the old directory or the new one (plus at most a stale ``.old``, which
+    :func:`recover_atomic` puts back when ``path`` is missing). The new folder's entries and the parent's
+    renames are fsynced.
     """
-    import shutil
-
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    tmp = _new_temp(path, folder=True)
     try:
         yield tmp
+        fsync_dir(tmp)
         old = path.with_name(f".{path.name}.old")
         if old.exists():
             shutil.rmtree(old)
         if path.exists():
             os.replace(path, old)
         os.replace(tmp, path)
+        fsync_dir(path.parent)
         if old.exists():
             shutil.rmtree(old)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)
+
+
+def recover_atomic(folder: str | os.PathLike) -> list[Path]:
+    """Clean up after writes of :func:`atomic_path` / :func:`atomic_dir` in ``folder`` that a killed
+    process left unfinished: every ``.<name>.*.tmp`` is removed; a ``.<name>.old`` is renamed back to
+    ``<name>`` when ``<name>`` is missing (the kill came between the two renames), else removed.
+    Call it only while no process writes into ``folder``. Returns the paths removed."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    removed = []
+    for entry in sorted(folder.iterdir()):
+        name = entry.name
+        if name.startswith(".") and name.endswith(".old") and len(name) > 5:
+            final = folder / name[1:-len(".old")]
+            if not final.exists():
+                os.replace(entry, final)
+                continue
+        elif not (name.startswith(".") and name.endswith(".tmp")):
+            continue
+        shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
+        removed.append(entry)
+    if removed:
+        fsync_dir(folder)
+    return removed

@@ -1,17 +1,24 @@
-"""Checkpoints: exact round trip of weights, optimizer and RNG; keep-last-k; corrupt/partial refused."""
+"""Checkpoints: exact round trip of weights, optimizer and RNG; keep-last-k; corrupt/partial/malformed refused
+with the reason; set aside, never deleted."""
+import json
 import random
 
 import numpy as np
 import pytest
 import torch
 
+from sawam.io import read_json
 from sawam.train.checkpoint import (
     CheckpointError,
+    ResumeRefused,
+    find_resume_point,
     latest_checkpoint,
     list_checkpoints,
     load_checkpoint,
+    require_resume_point,
     rng_state,
     save_checkpoint,
+    set_aside,
     set_rng_state,
     verify_checkpoint,
 )
@@ -83,3 +90,95 @@ def test_keep_last_and_corruption_fallback(tmp_path):
         verify_checkpoint(paths[1])
     with pytest.warns(UserWarning):
         assert latest_checkpoint(tmp_path)[0].name == "step-00000020"
+
+
+TRAINER_STATE = {"step": int, "scheduler": dict, "rng": list}  # what sawam.train.loop requires
+
+
+def _save(run, step, keep_last=3):
+    model, opt = _trained()
+    return save_checkpoint(run, step, model.state_dict(), opt.state_dict(),
+                           {"step": step, "scheduler": {"last_epoch": step}, "rng": [rng_state()]}, keep_last=keep_last)
+
+
+def _damage(manifest, how):
+    if how == "list":
+        return [manifest]
+    if how == "no files":
+        del manifest["files"]
+    elif how == "empty files":
+        manifest["files"] = {}
+    elif how == "no optimizer file":
+        del manifest["files"]["optimizer.safetensors"]
+    elif how == "bad digest":
+        manifest["files"]["model.safetensors"] = "abc"
+    elif how == "path in files":
+        manifest["files"]["../trainer.json"] = "0" * 64
+    elif how == "step mismatch":
+        manifest["step"] = 30
+    elif how == "no rng":
+        del manifest["trainer"]["rng"]
+    elif how == "rng not a list":
+        manifest["trainer"]["rng"] = {"python": 1}
+    elif how == "short numpy rng":
+        manifest["trainer"]["rng"][0]["numpy"] = [1, 2]
+    elif how == "trainer step":
+        manifest["trainer"]["step"] = 19
+    elif how == "no trainer":
+        del manifest["trainer"]
+    elif how == "optimizer groups":
+        manifest["optimizer"]["param_groups"] = "x"
+    return manifest
+
+
+@pytest.mark.parametrize("how, message", [
+    ("list", "expected a JSON object, got list"), ("no files", r"missing key\(s\) \['files'\]"),
+    ("empty files", "does not list model.safetensors"), ("no optimizer file", "does not list optimizer.safetensors"),
+    ("bad digest", "must be a sha256 hex digest"), ("path in files", "not a plain file name"),
+    ("step mismatch", "the folder says 20"), ("no rng", '"trainer" has no "rng"'),
+    ("rng not a list", '"trainer.rng" must be list, got dict'), ("short numpy rng", r'"trainer.rng\[0\].numpy"'),
+    ("trainer step", '"trainer.step" is 19'), ("no trainer", r"missing key\(s\) \['trainer'\]"),
+    ("optimizer groups", '"param_groups" list'),
+])
+def test_structural_manifest_damage_is_refused_and_the_previous_one_used(tmp_path, how, message):
+    _save(tmp_path, 10)
+    path = _save(tmp_path, 20)
+    manifest = read_json(path / "trainer.json")
+    (path / "trainer.json").write_text(json.dumps(_damage(manifest, how)))
+    with pytest.raises(CheckpointError, match=message):
+        verify_checkpoint(path, TRAINER_STATE)
+    point = find_resume_point(tmp_path, TRAINER_STATE)
+    assert point.found[0].name == "step-00000010" and point.step == 10
+    assert [r.path.name for r in point.refused] == ["step-00000020"] and "trainer.json" in point.refused[0].reason
+
+
+def test_no_valid_checkpoint_raises_resume_refused_listing_each(tmp_path):
+    with pytest.raises(ResumeRefused, match="has no checkpoint"):
+        require_resume_point(tmp_path, TRAINER_STATE)
+    for step in (10, 20):
+        (_save(tmp_path, step) / "optimizer.safetensors").write_bytes(b"truncated")
+    with pytest.raises(ResumeRefused, match=r"(?s)none of its 2.*step-00000020:.*checksum.*step-00000010:.*checksum"):
+        require_resume_point(tmp_path, TRAINER_STATE, hint="pass --restart")
+    assert len(list_checkpoints(tmp_path)) == 2  # nothing moved or deleted
+
+
+def test_keep_last_never_counts_checkpoints_newer_than_the_one_saved(tmp_path):
+    for step in (30, 40, 50):  # say, from a timeline a resume at step 10 abandoned
+        _save(tmp_path, step)
+    _save(tmp_path, 10, keep_last=2)
+    _save(tmp_path, 20, keep_last=2)
+    assert [p.name for p in list_checkpoints(tmp_path)] == [f"step-000000{s}" for s in (10, 20, 30, 40, 50)]
+    _save(tmp_path, 25, keep_last=2)
+    assert [p.name for p in list_checkpoints(tmp_path)][:2] == ["step-00000020", "step-00000025"]
+
+
+def test_saving_over_an_existing_checkpoint_sets_it_aside(tmp_path):
+    old = _save(tmp_path, 10)
+    (old / "model.safetensors").write_bytes(b"corrupt")
+    _save(tmp_path, 10)
+    verify_checkpoint(old, TRAINER_STATE)
+    aside = tmp_path / "aside" / "step-00000010"
+    assert (aside / "model.safetensors").read_bytes() == b"corrupt"
+    assert "saved in its place" in (aside / "why.txt").read_text()
+    moved = set_aside(tmp_path, old, "test")  # a second one of the same name gets a free name
+    assert moved.name == "step-00000010.2" and not old.exists()

@@ -3,16 +3,28 @@
 Single process when ``WORLD_SIZE`` is unset. Backend: NCCL on GPU, gloo on CPU. The global batch is
 split evenly across ranks and accumulation steps, and every sample carries its own noise seed, so a
 run on W ranks with global batch B follows the same trajectory as one process with batch B.
+
+:class:`Parallel` is what the Trainer asks to wrap the trainable module and to save and restore it:
+DDP with full (unsharded) checkpoints, or FSDP (``train.strategy = "fsdp"`` under torchrun) with sharded
+ones (:mod:`sawam.train.fsdp`). Either restores either layout, in any world size.
 """
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from contextlib import nullcontext
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import torch
 import torch.distributed as tdist
 from torch import nn
+from torch.distributed.checkpoint.state_dict import StateDictOptions, get_state_dict, set_state_dict
+
+from ..config import TrainConfig
+from . import checkpoint as ckpt
+from . import fsdp
 
 
 @dataclass(frozen=True)
@@ -45,17 +57,14 @@ def init_distributed(device: str | None = None) -> DistInfo:
     return DistInfo(rank, world, local, dev)
 
 
-def wrap_model(model: nn.Module, info: DistInfo, strategy: str) -> nn.Module:
-    """DDP or FSDP (per transformer block, then the root) around the trainable module."""
+def wrap_model(model: nn.Module, info: DistInfo, strategy: str, param_dtype: str = "bfloat16",
+               reduce_dtype: str = "float32") -> nn.Module:
+    """DDP, or FSDP (per DiT block, then the DiT; :func:`sawam.train.fsdp.shard_dit`) around the trainable
+    module; unchanged in a single process."""
     if not info.enabled:
         return model
     if strategy == "fsdp":
-        from torch.distributed.fsdp import fully_shard
-
-        for block in getattr(getattr(model, "dit", model), "transformer_blocks", []):
-            fully_shard(block)
-        fully_shard(model)
-        return model
+        return fsdp.shard_dit(model, param_dtype, reduce_dtype)
     from torch.nn.parallel import DistributedDataParallel
 
     ids = [info.device.index] if info.device.type == "cuda" else None
@@ -69,27 +78,88 @@ def no_sync(model: nn.Module, last_micro_step: bool):
     return model.no_sync()
 
 
+def _inner(model: nn.Module) -> nn.Module:
+    return model.module if hasattr(model, "module") else model
+
+
 def full_state(model: nn.Module, optimizer: torch.optim.Optimizer, info: DistInfo) -> tuple[dict, dict]:
-    """Unsharded CPU state dicts of the trainable module and its optimizer (collective under FSDP)."""
+    """Unsharded CPU state dicts of the trainable module and its optimizer (collective when distributed)."""
     if not info.enabled:
         return model.state_dict(), optimizer.state_dict()
-    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_state_dict
+    return get_state_dict(_inner(model), optimizer, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
 
-    inner = model.module if hasattr(model, "module") else model
-    return get_state_dict(inner, optimizer, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
+
+def _by_name(optim_state: dict, model: nn.Module, optimizer: torch.optim.Optimizer) -> dict:
+    """An optimizer state keyed by parameter index (``optimizer.state_dict()`` of a single process) re-keyed by
+    parameter name, as ``set_state_dict`` needs; index i is the i-th parameter of ``optimizer``'s groups (the
+    rule ``Optimizer.load_state_dict`` applies). A state already keyed by name is returned unchanged."""
+    ids = [i for g in optim_state["param_groups"] for i in g["params"]]
+    if not all(isinstance(i, int) for i in ids):
+        return optim_state
+    names = {id(p): n for n, p in _inner(model).named_parameters()}
+    ours = [names[id(p)] for g in optimizer.param_groups for p in g["params"]]
+    if len(ours) != len(ids):
+        raise ValueError(f"the checkpoint's optimizer holds {len(ids)} parameters, this one {len(ours)}")
+    name = dict(zip(ids, ours))
+    return {"state": {name[i]: v for i, v in optim_state["state"].items()},
+            "param_groups": [{**g, "params": [name[i] for i in g["params"]]} for g in optim_state["param_groups"]]}
 
 
 def load_full_state(model: nn.Module, optimizer: torch.optim.Optimizer, model_state: dict, optim_state: dict,
                     info: DistInfo) -> None:
+    """Load full (unsharded) state dicts; under DDP/FSDP ``optim_state`` may be keyed by index or by name."""
     if not info.enabled:
         model.load_state_dict(model_state)
         optimizer.load_state_dict(optim_state)
         return
-    from torch.distributed.checkpoint.state_dict import StateDictOptions, set_state_dict
+    set_state_dict(_inner(model), optimizer, model_state_dict=model_state,
+                   optim_state_dict=_by_name(optim_state, model, optimizer), options=StateDictOptions(full_state_dict=True))
 
-    inner = model.module if hasattr(model, "module") else model
-    set_state_dict(inner, optimizer, model_state_dict=model_state, optim_state_dict=optim_state,
-                   options=StateDictOptions(full_state_dict=True))
+
+@dataclass(frozen=True)
+class Parallel:
+    """How the Trainer wraps, checkpoints and restores the trainable module on this rank.
+
+    ``sharded``: FSDP under torchrun (sharded checkpoints); otherwise DDP or a single process (full ones).
+    """
+
+    info: DistInfo
+    strategy: str = "ddp"
+    param_dtype: str = "bfloat16"
+    reduce_dtype: str = "float32"
+
+    @classmethod
+    def from_config(cls, train: TrainConfig, info: DistInfo) -> "Parallel":
+        return cls(info, train.strategy, train.fsdp_param_dtype, train.fsdp_reduce_dtype)
+
+    @property
+    def sharded(self) -> bool:
+        return self.info.enabled and self.strategy == "fsdp"
+
+    def wrap(self, model: nn.Module) -> nn.Module:
+        return wrap_model(model, self.info, self.strategy, self.param_dtype, self.reduce_dtype)
+
+    def save(self, run_dir: str | Path, step: int, model: nn.Module, optimizer: torch.optim.Optimizer,
+             trainer_state: Mapping[str, Any], keep_last: int) -> tuple[Path, dict[str, torch.Tensor]]:
+        """Write the checkpoint of ``step`` (collective); returns its folder and, on rank 0, the full model
+        state (``{}`` on the other ranks under FSDP)."""
+        if self.sharded:
+            model_state = fsdp.full_model_state(model)
+            return fsdp.save_sharded(run_dir, step, model, optimizer, trainer_state, keep_last), model_state
+        model_state, optim_state = full_state(model, optimizer, self.info)
+        path = ckpt.checkpoint_dir(run_dir, step)
+        if self.info.is_main:
+            path = ckpt.save_checkpoint(run_dir, step, model_state, optim_state, trainer_state, keep_last=keep_last)
+        return path, model_state
+
+    def load(self, path: str | Path, manifest: Mapping[str, Any], model: nn.Module,
+             optimizer: torch.optim.Optimizer) -> dict[str, Any]:
+        """Restore a verified checkpoint of either layout (collective); returns its trainer state."""
+        if fsdp.is_sharded(manifest):
+            return fsdp.load_sharded(path, manifest, _inner(model), optimizer)
+        model_state, optim_state, state = ckpt.load_checkpoint(path, manifest)
+        load_full_state(model, optimizer, model_state, optim_state, self.info)
+        return state
 
 
 def barrier(info: DistInfo) -> None:

@@ -8,14 +8,20 @@ and the RNG states, which every checkpoint holds.
 
 Run directory::
 
-    config.json  stats.json  normalization.json  depth_codec.json   (written before step 0)
+    config.json  stats.json  normalization.json  depth_codec.json  dataset.json   (written before step 0)
     checkpoints/step-XXXXXXXX/   policy/ (the latest exported SAWAMPolicy)   tb/ (TensorBoard)   metrics.jsonl
+    aside/ (refused checkpoints, outputs a restart replaced; see ``sawam.train.run``)
+
+A resume never starts over silently: with checkpoints but none that verifies, :meth:`Trainer.resume`
+raises :class:`~sawam.train.checkpoint.ResumeRefused`; refused newer checkpoints are moved aside and
+``metrics.jsonl`` is cut back to the resumed step.
 """
 from __future__ import annotations
 
 import json
 import math
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,23 +30,34 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..compiling import compile_module
 from ..config import SAWAMConfig
 from ..io import write_json
 from . import checkpoint as ckpt
+from . import run as run_state
 from .distributed import (
     DistInfo,
+    Parallel,
     all_mean,
     barrier,
-    full_state,
     init_distributed,
-    load_full_state,
     no_sync,
     shutdown,
-    wrap_model,
 )
 from .schedule import lr_factor
 
 _MIX = 0x9E3779B97F4A7C15
+TRAINER_STATE = {"step": int, "scheduler": dict, "rng": list}  # what trainer.json's "trainer" must hold
+# train.compile=auto compiles runs with at least this many steps left: a cold compile of the tiny preset's
+# step costs ~100-300 s on a loaded 2-core CPU (seconds from a warm cache) and saves ~0.15 s per step there
+# (BENCHMARKS.md, bench_train.py); short runs (tests, smoke runs) stay eager
+AUTO_COMPILE_STEPS = 1000
+
+
+def _fusable(params: Sequence[torch.Tensor]) -> bool:
+    """Whether AdamW's fused kernel takes these parameters: plain (not FSDP-sharded) float CPU/CUDA tensors."""
+    return bool(params) and all(type(p.data) is torch.Tensor and p.device.type in ("cpu", "cuda")
+                                and p.dtype in (torch.float32, torch.bfloat16, torch.float16) for p in params)
 
 
 def sample_seed(base: int, position: int) -> int:
@@ -135,37 +152,54 @@ class Trainer:
         policy.to(self.info.device)
         if cfg.train.grad_checkpointing:
             policy.denoiser.dit.enable_gradient_checkpointing()
-        self.model = wrap_model(policy.denoiser, self.info, cfg.train.strategy)
+        self.parallel = Parallel.from_config(cfg.train, self.info)  # DDP/FSDP: wraps, saves, restores
+        self.model = self.parallel.wrap(policy.denoiser)
         t = cfg.train
-        self.optimizer = torch.optim.AdamW([p for p in self.model.parameters() if p.requires_grad], lr=t.lr,
-                                           betas=tuple(t.betas), eps=t.eps, weight_decay=t.weight_decay)
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.AdamW(params, lr=t.lr, betas=tuple(t.betas), eps=t.eps,
+                                           weight_decay=t.weight_decay, fused=_fusable(params))
+        # the module the training step runs: the wrapped denoiser, or it under torch.compile (train.compile)
+        self._step_model = self._compiled() if t.compile == "on" else self.model
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lambda s: lr_factor(s, t))
-        self.step = 0
+        self.step = self._start = 0
         self._tb = None
+        if self.info.is_main:  # temporaries of a killed process; nobody else writes here yet
+            run_state.clean_stale(self.run_dir)
 
     # ------------------------------------------------------------------ state
-    def resume(self, found: tuple[Path, dict] | None = None) -> bool:
-        """Load the newest verified checkpoint of the run (or ``found``, a ``latest_checkpoint`` result the
-        caller already verified); False when there is none."""
-        found = found or ckpt.latest_checkpoint(self.run_dir)
-        if found is None:
+    def resume(self, found: ckpt.ResumePoint | tuple[Path, dict] | None = None) -> bool:
+        """Load the newest verified checkpoint of the run (``found``: a ``find_resume_point`` result the caller
+        already has; None or a ``latest_checkpoint`` tuple: verify here). False when the run has no checkpoint;
+        :class:`~sawam.train.checkpoint.ResumeRefused` when it has some but none verifies. Newer refused ones
+        are moved to ``aside/`` and ``metrics.jsonl`` rows after the resumed step dropped (rank 0)."""
+        if not isinstance(found, ckpt.ResumePoint):
+            found = ckpt.find_resume_point(self.run_dir, TRAINER_STATE)
+        if found.found is None:
+            if found.refused:
+                raise ckpt.resume_refused(self.run_dir, found, "move them away (or pass --restart to sawam train) "
+                                                               "to start over from step 0")
             return False
-        model_state, optim_state, state = ckpt.load_checkpoint(*found)
-        load_full_state(self.model, self.optimizer, model_state, optim_state, self.info)
+        barrier(self.info)  # every rank has verified before rank 0 moves anything
+        if self.info.is_main:
+            _set_aside_refused(self.run_dir, found)
+        barrier(self.info)
+        found = found.found
+        state = self.parallel.load(*found, self.model, self.optimizer)  # full or sharded, any world size
         self.scheduler.load_state_dict(state["scheduler"])
         ckpt.set_rng_state(state["rng"][min(self.info.rank, len(state["rng"]) - 1)])
-        self.step = int(state["step"])
+        self.step = self._start = int(state["step"])
+        if self.info.is_main:
+            _cut_metrics(self.run_dir, self.step)
         return True
 
     def save(self) -> None:
-        model_state, optim_state = full_state(self.model, self.optimizer, self.info)
         rngs = [ckpt.rng_state()]
+        path, model_state = self.parallel.save(  # collective; model_state: the full weights on rank 0
+            self.run_dir, self.step, self.model, self.optimizer,
+            {"step": self.step, "scheduler": self.scheduler.state_dict(), "rng": rngs}, self.cfg.train.keep_last)
         if self.info.is_main:
-            ckpt.save_checkpoint(self.run_dir, self.step, model_state, optim_state,
-                                 {"step": self.step, "scheduler": self.scheduler.state_dict(), "rng": rngs},
-                                 keep_last=self.cfg.train.keep_last)
             dit = {k[len("dit."):]: v for k, v in model_state.items() if k.startswith("dit.")}
-            self.policy.save_pretrained(self.run_dir / "policy", dit_state=dit)
+            run_state.export_policy(self.run_dir, self.policy, dit, self.step, path)
         barrier(self.info)
 
     # ------------------------------------------------------------------ loop
@@ -181,13 +215,21 @@ class Trainer:
         on_gpu = self.info.device.type == "cuda" and self.cfg.train.bf16
         return torch.autocast("cuda", dtype=torch.bfloat16, enabled=on_gpu)
 
-    def train_step(self, micro_batches: Sequence[dict]) -> dict[str, float]:
+    def _compiled(self) -> torch.nn.Module:
+        """The wrapped denoiser under ``torch.compile`` (forward + backward of the step; persistent cache)."""
+        if self.parallel.sharded:
+            raise ValueError("train.compile=on is not supported with FSDP (strategy fsdp under torchrun); "
+                             "set train.compile=off or auto")
+        return compile_module(self.model)
+
+    def train_step(self, micro_batches: Sequence[dict]) -> dict[str, torch.Tensor | float]:
+        """One optimizer step. The metrics stay 0-d tensors (no host sync); ``float()`` them to log."""
         self.model.train()
         accum, logs = len(micro_batches), []
         for i, batch in enumerate(micro_batches):
             seeds = batch.pop("_seed")
             with no_sync(self.model, i == accum - 1), self._autocast():
-                loss, info = self.policy.compute_loss(batch, sample_seeds=seeds, denoiser=self.model)
+                loss, info = self.policy.compute_loss(batch, sample_seeds=seeds, denoiser=self._step_model)
                 (loss / accum).backward()
             logs.append(info)
         clip = self.cfg.train.grad_clip
@@ -196,8 +238,8 @@ class Trainer:
         self.scheduler.step()
         self.optimizer.zero_grad(set_to_none=True)
         self.step += 1
-        out = {k: float(np.mean([d[k] for d in logs])) for k in logs[0]}
-        out.update(grad_norm=float(grad_norm), lr=self.scheduler.get_last_lr()[0])
+        out = {k: torch.stack([d[k] for d in logs]).mean() for k in logs[0]}
+        out.update(grad_norm=grad_norm.detach(), lr=self.scheduler.get_last_lr()[0])
         return out
 
     @torch.no_grad()
@@ -229,7 +271,7 @@ class Trainer:
         if self._tb is None:
             from torch.utils.tensorboard import SummaryWriter
 
-            self._tb = SummaryWriter(str(self.run_dir / "tb"))
+            self._tb = SummaryWriter(str(self.run_dir / "tb"), purge_step=self._start + 1)  # hide replayed steps
         for k, v in metrics.items():
             if isinstance(v, (int, float)) and math.isfinite(v):
                 self._tb.add_scalar(k, v, self.step)
@@ -244,6 +286,9 @@ class Trainer:
             from tqdm import tqdm
 
             bar = tqdm(total=stop, initial=self.step, desc="train", dynamic_ncols=True)
+        if (t.compile == "auto" and self._step_model is self.model and not self.parallel.sharded
+                and stop - self.step >= AUTO_COMPILE_STEPS):
+            self._step_model = self._compiled()
         loader = iter(self._loader(self.step, stop))
         last = {}
         t0, samples0 = time.perf_counter(), 0
@@ -251,12 +296,15 @@ class Trainer:
             micro = [next(loader) for _ in range(t.grad_accum)]
             last = self.train_step(micro)
             samples0 += t.batch_size
-            last["samples_per_s"] = samples0 / max(time.perf_counter() - t0, 1e-9)
-            if self.step % t.log_every == 0 or self.step == stop:
+            if self.step % t.log_every == 0 or self.step == stop:  # the only host sync of a step
+                last = {k: float(v) for k, v in last.items()}
+                last["samples_per_s"] = samples0 / max(time.perf_counter() - t0, 1e-9)
                 self._log(last)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{last['loss']:.4f}", lr=f"{last['lr']:.2e}",
+                                    sps=f"{last['samples_per_s']:.1f}")
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{last['loss']:.4f}", lr=f"{last['lr']:.2e}", sps=f"{last['samples_per_s']:.1f}")
             if self.step % t.val_every == 0 or self.step == stop:
                 val = self.validate()
                 if val:
@@ -271,17 +319,36 @@ class Trainer:
         return last
 
 
-def prepare_run(cfg: SAWAMConfig, run_dir: str | Path, stats: Any, info: DistInfo) -> None:
-    """Write the resolved config and the data statistics next to the outputs (rank 0)."""
+def _set_aside_refused(run_dir: Path, point: ckpt.ResumePoint) -> None:
+    for refusal in point.refused:
+        dest = ckpt.set_aside(run_dir, refusal.path, f"refused on resume: {refusal.reason}")
+        warnings.warn(f"refusing checkpoint: {refusal.reason}; moved to {dest}, resuming from "
+                      f"{point.found[0].name}", stacklevel=3)
+
+
+def _cut_metrics(run_dir: Path, step: int) -> None:
+    later, bad = run_state.truncate_metrics(run_dir, step)
+    if later or bad:
+        warnings.warn(f"{run_dir / run_state.METRICS_FILE}: dropped {later} row(s) logged after step {step} (they "
+                      f"are trained again) and {bad} unreadable one(s)", stacklevel=3)
+
+
+def prepare_run(cfg: SAWAMConfig, run_dir: str | Path, stats: Any, info: DistInfo, policy=None) -> None:
+    """Write the resolved config, the data statistics and their fingerprint next to the outputs (rank 0),
+    with the normalisation and depth codec of ``policy`` (the ones it trains under) when given, else the
+    ones ``stats`` give."""
     if not info.is_main:
         return
     run_dir = Path(run_dir)
     write_json(run_dir / "config.json", cfg.to_dict())
     stats.save(run_dir / "stats.json")
-    norm = stats.normalization()
+    run_state.write_dataset_record(run_dir, stats)
+    norm = policy.normalization if policy is not None else stats.normalization()
     write_json(run_dir / "normalization.json", norm.to_dict())
     if cfg.policy.with_depth:
-        stats.depth_codec(cfg.policy.depth_mode).save(run_dir / "depth_codec.json")
+        codec = policy.codec if policy is not None and policy.codec is not None else \
+            stats.depth_codec(cfg.policy.depth_mode, cfg.policy.depth_fill)
+        codec.save(run_dir / "depth_codec.json")
 
 
 __all__ = ["SampleStream", "StreamDataset", "Trainer", "init_distributed", "prepare_run", "sample_seed", "shutdown"]

@@ -3,6 +3,9 @@
     step < W:              linear warm-up from 0 to 1 (reaches 1 at step W)
     W <= step < D:         linear decay from 1 to min_factor at step D
     step >= D:             min_factor / final_drop, constant   (paper: a further /5 after 30k steps)
+
+``min_factor = 0`` (with ``final_drop = 1``) is a plain linear decay to zero at step D (the UR5 key-step
+recipe: W = 300, D = 2400); ``W = 0`` starts at the peak.
 """
 from __future__ import annotations
 

@@ -1,0 +1,243 @@
+"""FSDP2 for the 2B presets: per-block sharding in bf16 with float32 master weights, and sharded checkpoints.
+
+Wrapping (:func:`shard_dit`): ``fully_shard`` on every DiT transformer block, then on the DiT itself (its
+patch and time embeddings and output head). Each rank stores a 1/W slice of every parameter in float32:
+the master weights AdamW updates, whose state is sharded and float32 too. A ``MixedPrecisionPolicy``
+all-gathers the parameters in ``param_dtype`` (bf16) for the forward and backward of each block and
+reduce-scatters the gradients in ``reduce_dtype`` (float32); the DiT's output is cast back to float32, so
+the preconditioning and the loss are float32. Activation checkpointing is diffusers' per-block recompute
+(``train.grad_checkpointing``), which runs inside each block's FSDP unit. A sharded DiT runs diffusers'
+forward (``Denoiser.reference_dit``): FSDP's hooks sit on the module calls sawam's fused forward skips.
+
+A sharded checkpoint (rank ``R`` writes ``shard-0000{R+1}-...``)::
+
+    checkpoints/step-XXXXXXXX/
+        shard-00001-model-00001-of-00001.safetensors   rank 0's slices of the weights ("model.<name>") and
+        shard-00002-model-00001-of-00001.safetensors   of the AdamW state ("optim.<name>.<exp_avg|...>"),
+        ...                                            each with its offsets in the safetensors header
+        trainer.json   as a full checkpoint's (sawam.train.checkpoint): step, trainer state, the SHA-256
+                       of every shard, the optimizer's param groups (by parameter name) and non-tensor
+                       state; plus "sharded": the world size that wrote it
+
+It is written by ``torch.distributed.checkpoint`` (DCP) with its safetensors writer (no pickle) into a
+temporary folder that is renamed into place once every rank has written and rank 0 has hashed the
+shards, and is read back by DCP under any world size: a single process reassembles full tensors.
+"""
+from __future__ import annotations
+
+import hashlib
+import shutil
+import warnings
+from collections.abc import Mapping
+from contextlib import contextmanager, nullcontext
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as tdist
+import torch.distributed.checkpoint as dcp
+from torch import nn
+from torch.distributed.checkpoint.state_dict import (
+    StateDictOptions,
+    get_model_state_dict,
+    get_state_dict,
+    set_state_dict,
+)
+from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
+
+from ..io import atomic_dir, write_json
+from . import checkpoint as ckpt
+
+DTYPES = {"bfloat16": torch.bfloat16, "float32": torch.float32}
+SHARD_SUFFIX = ".safetensors"
+
+
+def _dtype(name: str, field: str) -> torch.dtype:
+    if name not in DTYPES:
+        raise ValueError(f"train.{field} must be one of {sorted(DTYPES)}, got {name!r}")
+    return DTYPES[name]
+
+
+def shard_dit(model: nn.Module, param_dtype: str = "bfloat16", reduce_dtype: str = "float32") -> nn.Module:
+    """``fully_shard`` every block of ``model.dit`` then ``model.dit`` (in place; returns ``model``).
+
+    ``model``: the Denoiser (all its parameters live in ``.dit``, whose ``transformer_blocks`` are the units).
+    Needs an initialised process group. Outputs of the DiT are float32 whatever ``param_dtype`` is.
+    """
+    dit = getattr(model, "dit", None)
+    blocks = getattr(dit, "transformer_blocks", None)
+    if dit is None or blocks is None:
+        raise TypeError(f"FSDP wraps a module with .dit.transformer_blocks (the Denoiser), got {type(model).__name__}")
+    outside = [n for n, _ in model.named_parameters() if not n.startswith("dit.")]
+    if outside:
+        raise ValueError(f"FSDP shards the DiT only; {type(model).__name__} has parameters outside it: {outside[:5]}")
+    param, reduce = _dtype(param_dtype, "fsdp_param_dtype"), _dtype(reduce_dtype, "fsdp_reduce_dtype")
+    for block in blocks:
+        fully_shard(block, mp_policy=MixedPrecisionPolicy(param_dtype=param, reduce_dtype=reduce))
+    fully_shard(dit, mp_policy=MixedPrecisionPolicy(param_dtype=param, reduce_dtype=reduce,
+                                                    output_dtype=torch.float32))
+    # FSDP all-gathers a unit's parameters in hooks on its module call: the DiT must run through its
+    # modules (diffusers' forward), not sawam's fused forward, which calls no block module
+    model.reference_dit = True
+    return model
+
+
+def full_model_state(model: nn.Module) -> dict[str, torch.Tensor]:
+    """The unsharded float32 weights on rank 0's CPU (``{}`` on the other ranks); collective."""
+    return get_model_state_dict(model, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
+
+
+def is_sharded(manifest: Mapping[str, Any]) -> bool:
+    """Whether a verified checkpoint's manifest describes a sharded checkpoint."""
+    return "sharded" in manifest
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def _distributed() -> bool:
+    return tdist.is_available() and tdist.is_initialized()
+
+
+@contextmanager
+def _single_process_ok():
+    """DCP warns whenever it runs without a process group; a single process is intended here."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="torch.distributed is (disabled, )?unavailable or uninitialized")
+        yield
+
+
+def _rank_world() -> tuple[int, int]:
+    return (tdist.get_rank(), tdist.get_world_size()) if _distributed() else (0, 1)
+
+
+def _from_rank0(value: Any) -> Any:
+    if not _distributed():
+        return value
+    box = [value]
+    tdist.broadcast_object_list(box, src=0)
+    return box[0]
+
+
+def _shard_files(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name.endswith(SHARD_SUFFIX))
+
+
+def _digests(folder: Path) -> dict[str, str]:
+    """SHA-256 of every shard in ``folder``, each rank hashing a share of them; collective."""
+    rank, world = _rank_world()
+    mine = {}
+    for name in _shard_files(folder)[rank::world]:
+        with open(folder / name, "rb") as f:
+            mine[name] = hashlib.file_digest(f, "sha256").hexdigest()
+    if not _distributed():
+        return mine
+    shares: list[dict[str, str]] = [{} for _ in range(world)]
+    tdist.all_gather_object(shares, mine)
+    return {k: v for share in shares for k, v in sorted(share.items())}
+
+
+def _split_optimizer(optim_state: Mapping[str, Any]) -> tuple[dict[str, dict[str, torch.Tensor]], dict[str, Any]]:
+    """``get_state_dict``'s optimizer state -> (tensors per parameter name, {"param_groups", "scalars"})."""
+    tensors = {fqn: {k: v for k, v in st.items() if isinstance(v, torch.Tensor)} for fqn, st in
+               optim_state["state"].items()}
+    scalars = {f"{fqn}/{k}": v for fqn, st in optim_state["state"].items() for k, v in st.items()
+               if not isinstance(v, torch.Tensor)}
+    return tensors, {"param_groups": [dict(g) for g in optim_state["param_groups"]], "scalars": scalars}
+
+
+def _join_optimizer(tensors: Mapping[str, Mapping[str, torch.Tensor]], meta: Mapping[str, Any]) -> dict[str, Any]:
+    state = {fqn: dict(st) for fqn, st in tensors.items()}
+    for key, value in meta["scalars"].items():
+        fqn, name = key.rsplit("/", 1)
+        state.setdefault(fqn, {})[name] = value
+    groups = [{k: (tuple(v) if k == "betas" else v) for k, v in g.items()} for g in meta["param_groups"]]
+    return {"state": state, "param_groups": groups}
+
+
+def _prune(run_dir: Path, step: int, keep_last: int) -> None:
+    """Keep-last-k among checkpoints at or before ``step``: the rule of ``checkpoint.save_checkpoint``."""
+    for old in [p for p in ckpt.list_checkpoints(run_dir) if ckpt.step_of(p) <= step][:-keep_last]:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------------------------------- save / load
+def save_sharded(run_dir: str | Path, step: int, model: nn.Module, optimizer: torch.optim.Optimizer,
+                 trainer_state: Mapping[str, Any], keep_last: int = 3) -> Path:
+    """Write the sharded checkpoint of ``step`` (collective: every rank calls it) and prune old ones.
+
+    An existing folder of that step is moved to ``<run>/aside/`` first, as for a full checkpoint.
+    """
+    run_dir = Path(run_dir)
+    path = ckpt.checkpoint_dir(run_dir, step)
+    rank, world = _rank_world()
+    if rank == 0 and path.exists():
+        ckpt.set_aside(run_dir, path, f"a new checkpoint of step {step} was saved in its place")
+    model_state, optim_state = get_state_dict(model, optimizer)
+    tensors, optim_meta = _split_optimizer(optim_state)
+    with (atomic_dir(path) if rank == 0 else nullcontext()) as tmp:
+        tmp = Path(_from_rank0(str(tmp) if rank == 0 else None))
+        with _single_process_ok():
+            dcp.save({"model": model_state, "optim": tensors},
+                     storage_writer=dcp.HuggingFaceStorageWriter(str(tmp), save_distributed=True),
+                     no_dist=not _distributed())
+        files = _digests(tmp)
+        if rank == 0:
+            write_json(tmp / "trainer.json", {
+                "format": ckpt.FORMAT, "version": ckpt.VERSION, "step": int(step), "files": files,
+                "optimizer": optim_meta, "trainer": dict(trainer_state), "sharded": {"world": world}})
+    if _distributed():
+        tdist.barrier()  # the folder is in place before anyone goes on
+    if rank == 0:
+        _prune(run_dir, step, keep_last)
+    return path
+
+
+def _flat_keys(target: Mapping[str, Mapping[str, Any]]) -> dict[str, tuple[int, ...]]:
+    """DCP's flattened names (``model.<name>``, ``optim.<name>.<state>``) -> global shapes."""
+    out = {f"model.{k}": tuple(v.shape) for k, v in target["model"].items()}
+    out.update({f"optim.{fqn}.{k}": tuple(v.shape) for fqn, st in target["optim"].items() for k, v in st.items()})
+    return out
+
+
+def _check_against(path: Path, manifest: Mapping[str, Any], reader, target: Mapping[str, Any]) -> None:
+    """Refuse a sharded checkpoint whose shards or tensors do not match what is being loaded, naming them."""
+    listed = sorted(n for n in manifest["files"] if n.endswith(SHARD_SUFFIX))
+    present = _shard_files(path)
+    if listed != present or not listed:
+        raise ckpt.CheckpointError(f"{path}: shards on disk {present} differ from trainer.json's files {listed}")
+    saved = {k: tuple(m.size) for k, m in reader.read_metadata().state_dict_metadata.items()}
+    want = _flat_keys(target)
+    problems = [f"{what}: {names[:10]}" for what, names in (
+        ("missing from the checkpoint", sorted(set(want) - set(saved))),
+        ("not in the model/optimizer", sorted(set(saved) - set(want))),
+        ("shape mismatch (checkpoint vs model)",
+         [f"{k} {saved[k]} vs {want[k]}" for k in sorted(set(saved) & set(want)) if saved[k] != want[k]])) if names]
+    if problems:
+        raise ckpt.CheckpointError(f"{path}: does not match the model being trained: " + "; ".join(problems))
+
+
+def load_sharded(path: str | Path, manifest: Mapping[str, Any], model: nn.Module,
+                 optimizer: torch.optim.Optimizer) -> dict[str, Any]:
+    """Restore a verified sharded checkpoint into ``model`` and ``optimizer`` (sharded or not: any world size,
+    one process included; collective when distributed). Returns the manifest's trainer state."""
+    path = Path(path)
+    model_state, optim_state = get_state_dict(model, optimizer)  # allocates AdamW state when still empty
+    tensors, _ = _split_optimizer(optim_state)
+    target = {"model": model_state, "optim": tensors}
+    reader = dcp.HuggingFaceStorageReader(str(path))
+    _check_against(path, manifest, reader, target)
+    with _single_process_ok():
+        dcp.load(target, storage_reader=reader, no_dist=not _distributed())
+    set_state_dict(model, optimizer, model_state_dict=model_state,
+                   optim_state_dict=_join_optimizer(tensors, manifest["optimizer"]))
+    return dict(manifest["trainer"])
+
+
+def read_sharded(path: str | Path) -> dict[str, torch.Tensor]:
+    """Every tensor of a sharded checkpoint reassembled whole on the CPU, by DCP name (``model.<name>``,
+    ``optim.<name>.<exp_avg|exp_avg_sq|step>``); in one process, for inspection or export."""
+    reader = dcp.HuggingFaceStorageReader(str(path))
+    meta = reader.read_metadata().state_dict_metadata
+    out = {k: torch.empty(tuple(m.size), dtype=m.properties.dtype) for k, m in meta.items()}
+    with _single_process_ok():
+        dcp.load(out, storage_reader=reader, no_dist=True)
+    return out

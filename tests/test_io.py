@@ -1,0 +1,78 @@
+"""sawam.io: atomic writes create files/folders with the usual permissions, fsync the parent folder,
+and what a killed writer leaves is cleaned up (or put back)."""
+import os
+import stat
+
+import pytest
+import torch
+
+from sawam.io import atomic_dir, read_json, read_safetensors, recover_atomic, write_json, write_safetensors
+
+
+@pytest.fixture
+def umask022():
+    old = os.umask(0o022)
+    yield
+    os.umask(old)
+
+
+def _mode(path) -> int:
+    return path.stat().st_mode & 0o777
+
+
+def test_files_and_folders_are_readable_by_others(tmp_path, umask022):
+    write_json(tmp_path / "a.json", {"x": 1})
+    write_safetensors(tmp_path / "w.safetensors", {"w": torch.arange(6.0)})  # safetensors itself creates 0600
+    with atomic_dir(tmp_path / "folder") as tmp:
+        write_json(tmp / "inner.json", [1, 2])
+    assert _mode(tmp_path / "a.json") == 0o644
+    assert _mode(tmp_path / "w.safetensors") == 0o644
+    assert _mode(tmp_path / "folder") == 0o755 and _mode(tmp_path / "folder" / "inner.json") == 0o644
+    assert read_json(tmp_path / "folder" / "inner.json") == [1, 2]
+    assert torch.equal(read_safetensors(tmp_path / "w.safetensors")["w"], torch.arange(6.0))
+
+
+def test_a_stricter_umask_is_respected(tmp_path):
+    old = os.umask(0o077)
+    try:
+        write_json(tmp_path / "private.json", {})
+    finally:
+        os.umask(old)
+    assert _mode(tmp_path / "private.json") == 0o600
+
+
+def test_the_rename_is_made_durable(tmp_path, monkeypatch):
+    """os.fsync is wrapped (still called) to record which folders were fsynced."""
+    real, synced = os.fsync, []
+
+    def spy(fd):
+        st = os.fstat(fd)
+        if stat.S_ISDIR(st.st_mode):
+            synced.append((st.st_dev, st.st_ino))
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", spy)
+    parent = tmp_path / "run"
+    parent.mkdir()
+    key = (parent.stat().st_dev, parent.stat().st_ino)
+    write_json(parent / "a.json", {})
+    assert key in synced
+    synced.clear()
+    with atomic_dir(parent / "policy") as tmp:
+        write_json(tmp / "b.json", {})
+    assert key in synced
+
+
+def test_recover_atomic_removes_temporaries_and_puts_back_an_orphaned_old(tmp_path):
+    (tmp_path / ".step-00000006.1a2b3c4d.tmp").mkdir()
+    (tmp_path / ".step-00000006.1a2b3c4d.tmp" / "model.safetensors").write_bytes(b"partial")
+    (tmp_path / ".metrics.jsonl.99aa.tmp").write_text("{}")
+    (tmp_path / ".policy.old").mkdir()  # killed between the two renames: the old policy is the only copy
+    (tmp_path / ".policy.old" / "config.json").write_text("{}")
+    (tmp_path / "cfg").mkdir()
+    (tmp_path / ".cfg.old").mkdir()  # cfg is in place: the stale .old goes
+    (tmp_path / "keep.json").write_text("{}")
+    removed = recover_atomic(tmp_path)
+    assert sorted(p.name for p in removed) == [".cfg.old", ".metrics.jsonl.99aa.tmp", ".step-00000006.1a2b3c4d.tmp"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cfg", "keep.json", "policy"]
+    assert (tmp_path / "policy" / "config.json").read_text() == "{}"
