@@ -84,10 +84,12 @@ class LiberoRGBD:
     view (LIBERO's published HDF5s store them upside down; this harness never flips).
     """
 
-    def __init__(self, bddl_file: str, cameras: dict[str, str], image_size: tuple[int, int]) -> None:
-        from libero.libero.envs.env_wrapper import ControlEnv
+    def __init__(self, bddl_file: str, cameras: dict[str, str], image_size: tuple[int, int],
+                 control_env=None) -> None:
+        if control_env is None:  # LIBERO's; LIBERO-Plus passes its own (same interface)
+            from libero.libero.envs.env_wrapper import ControlEnv as control_env
 
-        self.env = ControlEnv(bddl_file_name=bddl_file, use_camera_obs=False, has_offscreen_renderer=False)
+        self.env = control_env(bddl_file_name=bddl_file, use_camera_obs=False, has_offscreen_renderer=False)
         self.cameras, self.image_size = dict(cameras), tuple(image_size)
         self.instruction = self.env.language_instruction
         self._R = load_render_module()

@@ -296,6 +296,60 @@ def test_cache_corrupt_files_name_the_file(t5, tmp_path):
         TextEmbeddingCache.load(tmp_path / "nope.safetensors", t5)
 
 
+def _instructions(n):
+    """``n`` distinct instructions the tiny vocabulary knows (so their embeddings differ too)."""
+    return [f"{a} {b}" for a in WORDS for b in WORDS if a != b][:n]
+
+
+def test_cache_keeps_at_most_max_entries_least_recently_used(t5, monkeypatch):
+    calls: list[list[str]] = []
+    real = t5.encode
+    monkeypatch.setattr(t5, "encode", lambda texts: (calls.append(list(texts)), real(texts))[1])
+    texts = _instructions(10)
+    cache = TextEmbeddingCache(t5, max_entries=3)
+    for t in texts[:3]:
+        cache.get([t])
+    cache.get([texts[0]])  # a hit makes texts[0] the most recently used
+    cache.get([texts[3]])
+    assert set(cache.texts) == {texts[0], texts[2], texts[3]}  # texts[1] went first: texts[0] was used since
+    for t in texts[4:]:
+        emb, _ = cache.get([t])
+        assert torch.equal(emb, real([t])[0])
+    assert len(cache) == 3 and cache.n_evicted == 7 and cache.texts == texts[7:]
+    assert cache.n_encoded == 10 and texts[0] not in cache
+    emb, mask = cache.get([texts[0], texts[9], texts[0]])  # an evicted row is encoded again, the same
+    ref_emb, ref_mask = real([texts[0], texts[9], texts[0]])
+    assert torch.equal(emb, ref_emb) and torch.equal(mask, ref_mask) and cache.n_encoded == 11
+    many, _ = cache.get(texts)  # one call with more distinct texts than the cache keeps is served whole
+    assert torch.equal(many, real(texts)[0]) and len(cache) == 3
+    row = 20 * 32 * 4 + 20  # one emb row (max_tokens 20, dim 32, float32) and its bool mask
+    assert cache.nbytes == sum(row + len(t.encode()) for t in cache.texts)
+
+
+def test_cache_bytes_bound_and_pinned_rows(t5, tmp_path):
+    row = 20 * 32 * 4 + 20
+    texts = _instructions(8)
+    cache = TextEmbeddingCache(t5, max_bytes=2 * row + 2 * max(len(t) for t in texts))
+    cache.precompute(SENTENCES)  # pinned: a dataset's instructions are never evicted
+    for t in texts:
+        cache.get([t])
+    assert cache.pinned == SENTENCES and len(cache) == len(SENTENCES) + 2 and cache.n_evicted == 6
+    assert cache.texts[len(SENTENCES):] == texts[-2:]
+    huge = "open " * 20_000  # 100 kB of instruction: its row alone exceeds max_bytes, so it is not kept
+    with pytest.warns(TextTruncationWarning):
+        assert torch.equal(cache.get([huge])[0], t5.encode([huge])[0]) and huge not in cache
+    assert cache.nbytes <= sum(row + len(t) for t in SENTENCES) + cache.max_bytes
+    cache.set_limits(max_entries=0, max_bytes=cache.max_bytes)  # shrinking evicts at once, pinned rows stay
+    assert cache.texts == SENTENCES
+    path = tmp_path / "text.safetensors"
+    cache.save(path)
+    loaded = TextEmbeddingCache.load(path, t5, max_entries=1)
+    loaded.get(texts[:4])
+    assert loaded.pinned == SENTENCES and loaded.texts == SENTENCES + texts[3:4]
+    with pytest.raises(ValueError, match="max_entries must be an int >= 0"):
+        TextEmbeddingCache(t5, max_entries=-1)
+
+
 # ------------------------------------------------------------------------------------------ factory
 
 

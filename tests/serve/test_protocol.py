@@ -46,7 +46,8 @@ def test_decoding_refuses_anything_but_plain_arrays():
     with pytest.raises(TypeError, match="cannot travel"):
         P.pack({"x": np.array([object()])})
     bad = [({"__ndarray__": 1, "dtype": "object", "shape": [1], "data": b"x"}, 422, "dtype 'object'"),
-           ({"__ndarray__": 1, "dtype": "uint8", "shape": [2, -1], "data": b""}, 400, "non-negative"),
+           ({"__ndarray__": 1, "dtype": "uint8", "shape": [2, -1], "data": b""}, 400, r"ints in \[0, 2147483647\]"),
+           ({"__ndarray__": 1, "dtype": "uint8", "shape": [0, 2**40], "data": b""}, 400, r"ints in \[0, 2147483647\]"),
            ({"__ndarray__": 1, "dtype": "uint8", "shape": [1] * 9, "data": b"x"}, 400, "at most 8"),
            ({"__ndarray__": 1, "dtype": "float32", "shape": [3], "data": b"1234"}, 400, "do not match"),
            ({"__ndarray__": 1, "dtype": "uint8", "shape": [3], "data": 12}, 400, "must be bytes")]

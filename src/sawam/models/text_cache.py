@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -21,12 +22,23 @@ from .text import TextEncoder, _check_texts, build_text_encoder
 # cache
 
 
+DEFAULT_MAX_ENTRIES = 4096
+DEFAULT_MAX_BYTES = 256 << 20
+
+
 class TextEmbeddingCache:
     """Embeds each distinct instruction once and keeps ``(emb, mask)`` rows in memory, on CPU.
 
     ``get(texts)`` returns ``emb (N, max_tokens, dim) float32`` and ``mask (N, max_tokens) bool`` in the
     order of ``texts`` (duplicates allowed); only instructions not yet cached reach ``encoder.encode``.
     ``n_encoded`` counts the instructions this cache has sent to the encoder.
+
+    Bounded: rows read by :meth:`load` or encoded by :meth:`precompute` (a dataset's instructions) are
+    *pinned*, never evicted, so a policy whose instructions are all cached never loads its encoder. Rows
+    that :meth:`get` adds for new instructions (e.g. a server's clients) live in an LRU of at most
+    ``max_entries`` rows and ``max_bytes`` (embedding + mask + UTF-8 instruction bytes); past either the
+    least recently used go (``n_evicted`` counts them) and are re-encoded if asked for again. ``nbytes``:
+    the bytes of all rows held.
 
     On disk (``save``/``load``): one safetensors file with tensors ``emb (K, max_tokens, dim)`` float32 and
     ``mask (K, max_tokens)`` bool for the ``K`` cached instructions, and string metadata ``format``,
@@ -37,14 +49,26 @@ class TextEmbeddingCache:
     FORMAT = "sawam.text_embedding_cache"
     VERSION = "1"
 
-    def __init__(self, encoder: TextEncoder) -> None:
+    def __init__(self, encoder: TextEncoder, *, max_entries: int = DEFAULT_MAX_ENTRIES,
+                 max_bytes: int = DEFAULT_MAX_BYTES) -> None:
         if not callable(getattr(encoder, "encode", None)):
             raise TypeError(f"{type(encoder).__name__} has no encode(); expected a TextEncoder")
         self.encoder = encoder
-        self.n_encoded = 0
-        self._rows: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        self.n_encoded = self.n_evicted = self.nbytes = 0
+        self._rows: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}  # insertion (= file row) order
+        self._lru: OrderedDict[str, int] = OrderedDict()  # unpinned rows -> bytes, least recent first
+        self._lru_bytes = 0
+        self.set_limits(max_entries, max_bytes)
         # fingerprint of a loaded file, checked against a lazy encoder only once it must encode
         self._file_fingerprint: str | None = None
+
+    def set_limits(self, max_entries: int, max_bytes: int) -> None:
+        """Bound the unpinned rows (see class docstring); evicts at once when over the new bounds."""
+        for name, v in (("max_entries", max_entries), ("max_bytes", max_bytes)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"TextEmbeddingCache {name} must be an int >= 0, got {v!r}")
+        self.max_entries, self.max_bytes = max_entries, max_bytes
+        self._evict()
 
     @property
     def fingerprint(self) -> str:
@@ -63,12 +87,42 @@ class TextEmbeddingCache:
         """Cached instructions in insertion (= file row) order."""
         return list(self._rows)
 
+    @property
+    def pinned(self) -> list[str]:
+        """Instructions that are never evicted (loaded or precomputed), in insertion order."""
+        return [t for t in self._rows if t not in self._lru]
+
     def precompute(self, texts: Sequence[str]) -> int:
-        """Encode the distinct ``texts`` not cached yet; returns how many were encoded."""
+        """Encode the distinct ``texts`` not cached yet and pin all of them; returns how many were encoded."""
         texts = _check_texts(texts)
         todo = [t for t in dict.fromkeys(texts) if t not in self._rows]
+        for text in dict.fromkeys(texts):
+            if text in self._lru:  # already held by the LRU: pin it
+                self._lru_bytes -= self._lru.pop(text)
+        self._keep(self._encode(todo), pinned=True)
+        return len(todo)
+
+    def get(self, texts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """``emb (N, max_tokens, dim) float32``, ``mask (N, max_tokens) bool`` for ``texts`` in order
+        (fresh tensors: modifying them does not touch the cache)."""
+        texts = _check_texts(texts)
+        if not texts:
+            return (torch.zeros(0, self.encoder.max_tokens, self.encoder.dim, dtype=torch.float32),
+                    torch.zeros(0, self.encoder.max_tokens, dtype=torch.bool))
+        rows = {t: self._rows[t] for t in dict.fromkeys(texts) if t in self._rows}
+        for t in rows:
+            if t in self._lru:
+                self._lru.move_to_end(t)
+        new = self._encode([t for t in dict.fromkeys(texts) if t not in rows])
+        rows.update(new)  # this call is served even when the bounds cannot keep all of its rows
+        self._keep(new, pinned=False)
+        picked = [rows[t] for t in texts]
+        return torch.stack([r[0] for r in picked]), torch.stack([r[1] for r in picked])
+
+    def _encode(self, todo: list[str]) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+        """``{text: (emb max_tokens,dim, mask max_tokens)}`` for ``todo`` (each row its own storage)."""
         if not todo:
-            return 0
+            return {}
         if self._file_fingerprint is not None and self._file_fingerprint != self.encoder.fingerprint:
             raise ValueError(f"cached text embeddings were computed by encoder fingerprint {self._file_fingerprint!r}, "
                              f"the current encoder's is {self.encoder.fingerprint!r}: they cannot be mixed")
@@ -80,22 +134,28 @@ class TextEmbeddingCache:
         if tuple(mask.shape) != (len(todo), t) or mask.dtype != torch.bool:
             raise RuntimeError(f"{type(self.encoder).__name__}.encode returned mask {tuple(mask.shape)} "
                                f"{mask.dtype}, expected {(len(todo), t)} bool")
-        emb, mask = emb.detach().cpu(), mask.cpu()
-        for i, text in enumerate(todo):
-            self._rows[text] = (emb[i], mask[i])
         self.n_encoded += len(todo)
-        return len(todo)
+        emb, mask = emb.detach().cpu(), mask.cpu()
+        # clones: a row view would keep its whole batch alive after the other rows are evicted
+        return {text: (emb[i].clone(), mask[i].clone()) for i, text in enumerate(todo)}
 
-    def get(self, texts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        """``emb (N, max_tokens, dim) float32``, ``mask (N, max_tokens) bool`` for ``texts`` in order
-        (fresh tensors: modifying them does not touch the cache)."""
-        texts = _check_texts(texts)
-        self.precompute(texts)
-        if not texts:
-            return (torch.zeros(0, self.encoder.max_tokens, self.encoder.dim, dtype=torch.float32),
-                    torch.zeros(0, self.encoder.max_tokens, dtype=torch.bool))
-        rows = [self._rows[t] for t in texts]
-        return torch.stack([r[0] for r in rows]), torch.stack([r[1] for r in rows])
+    def _keep(self, rows: dict[str, tuple[torch.Tensor, torch.Tensor]], pinned: bool) -> None:
+        for text, (emb, mask) in rows.items():
+            size = _row_bytes(text, emb, mask)
+            self._rows[text] = (emb, mask)
+            self.nbytes += size
+            if not pinned:
+                self._lru[text] = size
+                self._lru_bytes += size
+        self._evict()
+
+    def _evict(self) -> None:
+        while self._lru and (len(self._lru) > self.max_entries or self._lru_bytes > self.max_bytes):
+            text, size = self._lru.popitem(last=False)
+            del self._rows[text]
+            self._lru_bytes -= size
+            self.nbytes -= size
+            self.n_evicted += 1
 
     def save(self, path: str | os.PathLike) -> None:
         """Write all cached rows to one safetensors file, atomically (see class docstring)."""
@@ -112,8 +172,10 @@ class TextEmbeddingCache:
         write_safetensors(path, {"emb": emb, "mask": mask}, metadata=metadata)
 
     @classmethod
-    def load(cls, path: str | os.PathLike, encoder: TextEncoder) -> "TextEmbeddingCache":
-        """Read a file written by :meth:`save` for use with ``encoder``.
+    def load(cls, path: str | os.PathLike, encoder: TextEncoder, *, max_entries: int = DEFAULT_MAX_ENTRIES,
+             max_bytes: int = DEFAULT_MAX_BYTES) -> "TextEmbeddingCache":
+        """Read a file written by :meth:`save` for use with ``encoder`` (its rows pinned; the bounds are for
+        the rows :meth:`get` adds later).
 
         Raises:
             FileNotFoundError: no file at ``path``.
@@ -161,11 +223,14 @@ class TextEmbeddingCache:
                              f"{(k, t)} bool, found {got}")
         if emb.masked_fill(mask[..., None], 0.0).any():
             raise ValueError(f"text embedding cache {str(path)!r}: padded positions are not zero (corrupt)")
-        cache = cls(encoder)
+        cache = cls(encoder, max_entries=max_entries, max_bytes=max_bytes)
         cache._file_fingerprint = theirs
-        for i, text in enumerate(texts):
-            cache._rows[text] = (emb[i], mask[i])
+        cache._keep({text: (emb[i], mask[i]) for i, text in enumerate(texts)}, pinned=True)
         return cache
+
+
+def _row_bytes(text: str, emb: torch.Tensor, mask: torch.Tensor) -> int:
+    return len(text.encode("utf-8", "surrogatepass")) + emb.nelement() * emb.element_size() + mask.nelement()
 
 
 class LazyTextEncoder:
@@ -220,5 +285,7 @@ class InstructionEmbedder:
             self.cache.save(path)
 
     def load(self, path: str | os.PathLike) -> None:
-        self.cache = TextEmbeddingCache.load(path, self.cache.encoder)
+        """Replace the cache by the file's (same bounds)."""
+        old = self.cache
+        self.cache = TextEmbeddingCache.load(path, old.encoder, max_entries=old.max_entries, max_bytes=old.max_bytes)
 

@@ -8,7 +8,7 @@ Nothing is imported here: ``sawam.serve.cli`` loads without the ``serve`` extra 
 httpx), and the server's torch/fastapi load on first use of ``create_app``.
 """
 _LAZY = {"PROTOCOL_VERSION": "protocol", "PolicyMetadata": "protocol", "ProtocolError": "protocol",
-         "create_app": "server", "ServerThread": "server", "PolicyClient": "client", "PolicyServerError": "client",
+         "create_app": "server", "ServerThread": "server", "ServerLimits": "limits", "PolicyClient": "client", "PolicyServerError": "client",
          "WaypointPolicy": "keystep", "partial_credit": "keystep", "postprocess_waypoints": "keystep"}
 
 
@@ -26,6 +26,7 @@ __all__ = [
     "PolicyMetadata",
     "PolicyServerError",
     "ProtocolError",
+    "ServerLimits",
     "ServerThread",
     "WaypointPolicy",
     "create_app",

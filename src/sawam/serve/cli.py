@@ -1,10 +1,13 @@
 """``sawam serve``: run the policy server (wired into ``sawam.cli`` through :func:`register`).
 
     sawam serve --policy DIR [--host 127.0.0.1] [--port 8777] [--token T | $SAWAM_SERVE_TOKEN]
-                [--max-body-mb 32] [--device cpu|cuda] [--max-sessions 64] [--allow-resize]
+                [--device cpu|cuda] [--allow-resize] [limits: --max-body-mb 32 --max-batch 16 --max-sessions 64
+                 --request-timeout 30 ... (every field of sawam.serve.limits.ServerLimits, defaults there)]
     sawam serve --preset tiny                 a freshly initialised preset (random weights: to try the wire)
 
 Binds to loopback by default. A non-loopback ``--host`` without a token is refused unless ``--insecure``.
+Every limit and the port are checked before the policy loads: a bad value stops it with a message naming
+the flag (``--max-sessions 0``, ``--max-body-mb nan``).
 """
 from __future__ import annotations
 
@@ -12,6 +15,24 @@ import argparse
 import ipaddress
 import os
 import sys
+from dataclasses import fields
+
+from .limits import FLAGS, MIB, MIB_FIELDS, ServerLimits, from_flags
+
+LIMIT_HELP = {
+    "max_body_bytes": "request size limit in MiB", "max_batch": "observations per request",
+    "max_num_steps": "denoising steps a request may ask for", "max_instruction_chars": "characters per instruction",
+    "max_sessions": "open sessions", "session_ttl_s": "seconds before an idle session expires",
+    "session_min_idle_s": "a full session table evicts its least recently used session only after this many idle "
+                          "seconds (else new sessions get 503)",
+    "max_pending": "requests waiting for the model (then 503)", "max_connections": "open connections (then 503)",
+    "header_timeout_s": "seconds for a connection to deliver its request headers (then 408, closed)",
+    "idle_timeout_s": "seconds an idle keep-alive connection stays open",
+    "body_timeout_s": "seconds for the request body to arrive after the headers (then 408)",
+    "request_timeout_s": "seconds from headers to response, model included (then 504; the model stops)",
+    "text_cache_entries": "instruction embeddings kept beyond the policy's cached ones (LRU)",
+    "text_cache_bytes": "MiB of those instruction embeddings",
+}
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -20,14 +41,18 @@ def register(subparsers) -> argparse.ArgumentParser:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--policy", help="a saved policy folder (SAWAMPolicy.save_pretrained)")
     src.add_argument("--preset", help="serve a freshly initialised preset instead (random weights)")
+    p.add_argument("--from-scratch", action="store_true",
+                   help="with --preset: allow the published architectures (2B DiT, Wan2.1 VAE) with random weights")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default: loopback only)")
     p.add_argument("--port", type=int, default=8777)
     p.add_argument("--token", default=None, help="bearer token clients must send (default: $SAWAM_SERVE_TOKEN)")
-    p.add_argument("--max-body-mb", type=float, default=32.0, help="request size limit in MiB")
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
-    p.add_argument("--max-sessions", type=int, default=64)
-    p.add_argument("--session-ttl", type=float, default=600.0, help="seconds before an idle session expires")
-    p.add_argument("--max-batch", type=int, default=16)
+    defaults = ServerLimits()
+    for f in fields(ServerLimits):
+        value = getattr(defaults, f.name)
+        kind = float if f.name in MIB_FIELDS or isinstance(value, float) else int
+        default = value / MIB if f.name in MIB_FIELDS else value
+        p.add_argument(FLAGS[f.name], type=kind, default=default, help=f"{LIMIT_HELP[f.name]} (default: {default:g})")
     p.add_argument("--allow-resize", action="store_true",
                    help="accept images of any size (the policy resizes); default: exactly the policy's size")
     p.add_argument("--insecure", action="store_true", help="allow a non-loopback host without a token")
@@ -58,6 +83,9 @@ def load_policy(args):
     from ..synthetic import synthetic_observation
 
     cfg = preset(args.preset)
+    if getattr(args, "from_scratch", False):
+        cfg = cfg.replace(from_scratch=True)
+    cfg.require_pretrained()  # a paper preset needs dit_weights / tokenizer.weights, or --from-scratch
     codec = None
     if cfg.policy.with_depth:
         sample = synthetic_observation(cfg, seed=1000, batch=4)["depth"]
@@ -73,21 +101,27 @@ def build_app(args):
     if not _is_loopback(args.host) and not token and not args.insecure:
         raise ValueError(f"refusing to serve on {args.host!r} without a token: set --token (or $SAWAM_SERVE_TOKEN), "
                          "bind to 127.0.0.1, or pass --insecure on a trusted network")
-    if args.max_body_mb <= 0:
-        raise ValueError("--max-body-mb must be positive")
+    limits = limits_from_args(args)
     policy = load_policy(args)
-    return create_app(policy, token=token, max_body_bytes=int(args.max_body_mb * (1 << 20)),
-                      max_sessions=args.max_sessions, session_ttl_s=args.session_ttl, max_batch=args.max_batch,
-                      allow_resize=args.allow_resize)
+    return create_app(policy, token=token, limits=limits, allow_resize=args.allow_resize)
+
+
+def limits_from_args(args) -> ServerLimits:
+    """The parsed flags as :class:`ServerLimits`, checked (a ``ValueError`` names the bad flag)."""
+    if not 0 <= args.port <= 65535:
+        raise ValueError(f"--port must be in [0, 65535], got {args.port}")
+    return from_flags({name: getattr(args, flag[2:].replace("-", "_")) for name, flag in FLAGS.items()})
 
 
 def cmd_serve(args) -> int:
     import uvicorn
+
+    from .server import uvicorn_config
 
     app = build_app(args)
     meta = app.state.service.meta
     print(f"sawam serve: {meta.preset} cameras={','.join(meta.cameras)} image={meta.image_size[0]}x"
           f"{meta.image_size[1]} depth={meta.with_depth} chunk={meta.action_horizon}/{meta.n_exec} "
           f"action={meta.action_dim}-D {meta.action_space} on http://{args.host}:{args.port}", file=sys.stderr)
-    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, access_log=False)
+    uvicorn.Server(uvicorn_config(app, args.host, args.port, args.log_level)).run()
     return 0

@@ -13,14 +13,17 @@ Observations follow :mod:`sawam.batch` (numpy arrays; torch tensors are converte
 unit: ``obs["depth_unit"]`` when given, else ``"mm"`` for uint16 maps and ``"m"`` for float ones (real RGB-D
 cameras such as RealSense and Orbbec give uint16 millimetres: pass them as they are). Results are numpy:
 ``future_depth`` is float32 metres whatever unit it travelled in. Each client is one server session (its
-own action queue and noise stream); ``session=`` names it (default: a random id). This module needs
-numpy, msgpack and httpx only -- never torch -- so it runs in a simulator's environment with other pins.
-Server-side refusals raise :class:`PolicyServerError` with the HTTP status and the server's message.
+own action queue and noise stream): the server issues its id (``POST /session``) on the client's first call
+that needs one (``reset``, ``select_action``, ``predict_chunk`` without ``seed``); ``session=`` resumes an
+id a server issued before. ``close()`` closes the session it opened. A session the server expired or evicted
+makes the next ``select_action`` / ``predict_chunk`` raise :class:`PolicyServerError` (status 410, the
+message says why); ``reset`` then opens a new session, since a reset discards the old state anyway. This
+module needs numpy, msgpack and httpx only -- never torch -- so it runs in a simulator's environment with
+other pins. Server-side refusals raise :class:`PolicyServerError` with the HTTP status and the server's message.
 """
 from __future__ import annotations
 
 import os
-import uuid
 from collections.abc import Mapping
 from typing import Any
 
@@ -89,9 +92,10 @@ class PolicyClient:
         if wire not in ("msgpack", "json"):
             raise ValueError(f"wire must be 'msgpack' or 'json', got {wire!r}")
         self.ctype = MSGPACK if wire == "msgpack" else JSON
-        self.session = session or uuid.uuid4().hex
+        self.session: str | None = session
+        self._opened = False  # this client opened self.session (and closes it)
         token = token if token is not None else os.environ.get("SAWAM_SERVE_TOKEN")
-        headers = {"Content-Type": self.ctype, "Accept": self.ctype, SESSION_HEADER: self.session}
+        headers = {"Content-Type": self.ctype, "Accept": self.ctype}
         if token:
             headers["Authorization"] = f"Bearer {token}"
         self._own = http_client is None
@@ -109,11 +113,28 @@ class PolicyClient:
                 raise PolicyServerError(r.status_code, r.text[:500]) from None
         return r
 
-    def _post(self, path: str, payload: dict) -> dict:
-        r = self._check(self.http.post(path, content=pack(payload, self.ctype), headers=self.headers))
+    def _post(self, path: str, payload: dict, session: str | None = None) -> dict:
+        headers = self.headers if session is None else {**self.headers, SESSION_HEADER: session}
+        r = self._check(self.http.post(path, content=pack(payload, self.ctype), headers=headers))
         return unpack(r.content, self.ctype)
 
+    def _open(self, seed: int | None = None) -> str:
+        """A new server-issued session (its noise stream seeded with ``seed`` or the config's)."""
+        self.session = self._post("/session", {"v": PROTOCOL_VERSION, "seed": seed})["session"]
+        self._opened = True
+        return self.session
+
+    def _session(self) -> str:
+        return self.session if self.session is not None else self._open()
+
     def close(self) -> None:
+        """Close the session this client opened (best effort) and the HTTP client it opened."""
+        if self._opened and self.session is not None:
+            try:
+                self._check(self.http.delete("/session", headers={**self.headers, SESSION_HEADER: self.session}))
+            except (httpx.HTTPError, PolicyServerError):
+                pass  # expired, evicted or unreachable: nothing left to free
+            self.session, self._opened = None, False
         if self._own:
             self.http.close()
 
@@ -145,7 +166,8 @@ class PolicyClient:
         for bit. Without ``seed`` the noise comes from this client's session stream (see :meth:`reset`)."""
         out = self._post("/act", {"v": PROTOCOL_VERSION, "mode": "chunk", "obs": encode_observation(obs),
                                   "seed": seed, "return_future": return_future, "num_steps": num_steps,
-                                  "future_depth_unit": future_depth_unit})
+                                  "future_depth_unit": future_depth_unit},
+                         session=self._session() if seed is None else self.session)
         if out.pop("future_depth_unit", "m") == "mm":
             out["future_depth"] = {c: d.astype(np.float32) * np.float32(0.001) for c, d in out["future_depth"].items()}
         self.last_timing = out.pop("timing", None)
@@ -155,13 +177,23 @@ class PolicyClient:
 
     def select_action(self, obs: Mapping[str, Any]) -> np.ndarray:
         """``B,D``: the next action of this session; the server predicts a new chunk every ``n_exec`` calls."""
-        out = self._post("/act", {"v": PROTOCOL_VERSION, "mode": "step", "obs": encode_observation(obs)})
+        out = self._post("/act", {"v": PROTOCOL_VERSION, "mode": "step", "obs": encode_observation(obs)},
+                         session=self._session())
         self.last_timing = out.get("timing")
         return out["action"]
 
     def reset(self, seed: int | None = None) -> None:
-        """Clear this session's action queue; restart its noise stream (``seed`` or the policy config's)."""
-        self._post("/reset", {"v": PROTOCOL_VERSION, "seed": seed})
+        """Clear this session's action queue; restart its noise stream (``seed`` or the policy config's).
+        Without a session, or when the server expired / evicted it (404 / 410), a new session is opened."""
+        if self.session is None:
+            self._open(seed)
+            return
+        try:
+            self._post("/reset", {"v": PROTOCOL_VERSION, "seed": seed}, session=self.session)
+        except PolicyServerError as e:
+            if e.status not in (404, 410):
+                raise
+            self._open(seed)
 
 
 __all__ = ["DEFAULT_URL", "PolicyClient", "PolicyServerError", "encode_observation"]

@@ -1,13 +1,14 @@
-"""The sawam policy-server wire protocol, version 1 (numpy + msgpack only; no torch, no pickle).
+"""The sawam policy-server wire protocol, version 2 (numpy + msgpack only; no torch, no pickle).
 
 Bodies are msgpack (``application/x-msgpack``, preferred) or JSON (``application/json``); a response
 uses the request's encoding. An n-d array is a tagged map, little-endian, C order::
 
     {"__ndarray__": 1, "dtype": "uint8", "shape": [1, 3, 224, 224], "data": <bytes>}   (JSON: base64 text)
 
-dtypes: bool uint8 uint16 int32 int64 float16 float32 float64. ``POST /act`` request::
+dtypes: bool uint8 uint16 int32 int64 float16 float32 float64. Bodies nest at most ``MAX_DEPTH`` levels and
+hold at most ``MAX_NODES`` values, map keys are strings (else 400). ``POST /act`` request::
 
-    {"v": 1, "mode": "chunk" | "step", "session": "robot-1" (optional; or header X-Sawam-Session),
+    {"v": 2, "mode": "chunk" | "step", "session": id from POST /session (optional; or header X-Sawam-Session),
      "seed": int | null, "return_future": bool, "num_steps": int | null, "future_depth_unit": "m" | "mm",
      "obs": {"rgb":   {camera: uint8 B,3,H,W (or B,H,W,3)},
              "depth": {camera: float32 B,H,W metres | uint16 B,H,W millimetres},    (depth policies)
@@ -18,8 +19,13 @@ dtypes: bool uint8 uint16 int32 int64 float16 float32 float64. ``POST /act`` req
 B,3,H,W}, "future_depth": {cam: B,H,W in future_depth_unit}, "future_depth_unit", "future_proprio": B,P],
 "timing": {"wait_ms", "model_ms"}}``. ``mode="step"``: the session's next action (``SAWAMPolicy.select_action``
 semantics: a new chunk every ``n_exec`` steps): ``{"v", "session", "action": B,D, "new_chunk": bool,
-"queued": int, "timing"}``. ``POST /reset`` ``{"v": 1, "session", "seed"}``. Errors (4xx/5xx) are JSON:
-``{"error": {"status", "message", "field"}}``. ``GET /metadata``: :class:`PolicyMetadata` as JSON.
+"queued": int, "timing"}``. Sessions (version 2): ``POST /session`` ``{"v": 2, "seed"}`` opens one and answers
+``{"v", "session", "seed", "ttl_s"}``: the id is issued by the server (unguessable), so no client can reset or
+evict another's. ``POST /reset`` ``{"v": 2, "session", "seed"}``; ``DELETE /session`` (header) closes it. A request
+naming an unknown id gets 404, an evicted or expired one 410 (the message says which). A chunk request without
+a session is stateless (noise from ``seed``, else from the config's seed); ``mode="step"`` needs a session.
+Errors (4xx/5xx) are JSON: ``{"error": {"status", "message", "field"}}``. ``GET /metadata``:
+:class:`PolicyMetadata` as JSON.
 """
 from __future__ import annotations
 
@@ -34,7 +40,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 MSGPACK, JSON = "application/x-msgpack", "application/json"
 SESSION_HEADER = "X-Sawam-Session"
 ARRAY_TAG = "__ndarray__"
@@ -43,15 +49,25 @@ DEPTH_UNITS = {"m": "float32 metres", "mm": "uint16 millimetres"}
 MAX_PLAUSIBLE_METRES = 100.0  # = sawam.depth.MAX_PLAUSIBLE_METRES (not imported: that module needs torch)
 UNIT_SLACK = 10.0  # depth whose median is 10x outside the policy's bounds was sent in the wrong unit
 MAX_NDIM = 8
-SESSION_RE = re.compile(r"^[A-Za-z0-9_.:-]{1,128}$")
+MAX_DIM = 2**31 - 1  # per array axis
+MAX_DEPTH = 32  # nesting of maps / lists in a body (an observation needs 4)
+MAX_NODES = 100_000  # maps, lists and their items in a body (an observation needs ~50); bounds decoding memory
+MAX_CONTAINER = 4096  # items in one map / list
+MAX_SEED = 2**63 - 1
+SESSION_RE = re.compile(r"^[A-Za-z0-9_-]{1,128}$")
 OBS_KEYS = ("rgb", "depth", "depth_unit", "proprio", "instruction")
 
 
 class ProtocolError(ValueError):
-    """A request the server refuses: ``status`` (400 undecodable, 401, 413, 422 invalid, 503 busy) and
-    the offending ``field`` (e.g. ``obs.depth/front``)."""
+    """A request the server refuses: ``status`` (400 undecodable, 401, 404 / 410 unknown / gone session, 408 slow,
+    413 too large, 422 invalid, 503 busy, 504 past the deadline) and the offending ``field`` (e.g.
+    ``obs.depth/front``); the message is capped at ``MAX_MESSAGE`` characters whatever the client sent."""
+
+    MAX_MESSAGE = 1000  # characters: a message quoting client input never grows with it
 
     def __init__(self, message: str, status: int = 422, field: str | None = None) -> None:
+        message = message if len(message) <= self.MAX_MESSAGE else message[: self.MAX_MESSAGE - 3] + "..."
+        field = field if field is None or len(field) <= 200 else field[:197] + "..."
         super().__init__(message)
         self.status, self.message, self.field = status, message, field
 
@@ -74,9 +90,9 @@ def decode_array(d: Mapping, where: str = "array") -> np.ndarray:
     if dtype not in DTYPES:
         raise ProtocolError(f"{where}: dtype {dtype!r} is not one of {', '.join(DTYPES)}", 422, where)
     if (not isinstance(shape, list) or len(shape) > MAX_NDIM
-            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape)):
-        raise ProtocolError(f"{where}: shape must be a list of at most {MAX_NDIM} non-negative ints, got {shape!r}",
-                            400, where)
+            or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= MAX_DIM for s in shape)):
+        raise ProtocolError(f"{where}: shape must be a list of at most {MAX_NDIM} ints in [0, {MAX_DIM}], got "
+                            f"{shape!r}", 400, where)
     if isinstance(data, str):
         try:
             data = base64.b64decode(data, validate=True)
@@ -106,13 +122,26 @@ def to_wire(tree: Any, binary: bool = True) -> Any:
     return tree
 
 
-def from_wire(tree: Any, where: str = "") -> Any:
+def _child(where: str, key: str, depth: int) -> str:
+    """Field names as validation gives them: ``obs``, ``obs.rgb``, ``obs.rgb/front``."""
+    return key if not where else f"{where}.{key}" if depth == 1 else f"{where}/{key}"
+
+
+def from_wire(tree: Any, where: str = "", depth: int = 0) -> Any:
+    """Tagged maps -> numpy arrays; refuses (400, naming the path) string-less keys and nesting past ``MAX_DEPTH``."""
+    if depth > MAX_DEPTH:
+        raise ProtocolError(f"{where or 'body'}: nested deeper than {MAX_DEPTH} levels", 400, where or "body")
     if isinstance(tree, dict):
         if ARRAY_TAG in tree:
             return decode_array(tree, where or "array")
-        return {k: from_wire(v, f"{where}/{k}" if where else str(k)) for k, v in tree.items()}
+        out = {}
+        for k, v in tree.items():
+            if not isinstance(k, str):
+                raise ProtocolError(f"{where or 'body'}: map key {k!r} is not a string", 400, where or "body")
+            out[k] = from_wire(v, _child(where, k[:64], depth), depth + 1)
+        return out
     if isinstance(tree, list):
-        return [from_wire(v, f"{where}[{i}]") for i, v in enumerate(tree)]
+        return [from_wire(v, f"{where}[{i}]", depth + 1) for i, v in enumerate(tree)]
     return tree
 
 
@@ -126,15 +155,35 @@ def pack(obj: Any, content_type: str = MSGPACK) -> bytes:
     return msgpack.packb(to_wire(obj, binary=True), use_bin_type=True)
 
 
+class _NodeBudget:
+    """Counts the maps and lists msgpack builds (and their items); past ``MAX_NODES`` decoding stops."""
+
+    def __init__(self) -> None:
+        self.left = MAX_NODES
+
+    def __call__(self, container):
+        self.left -= 1 + len(container)
+        if self.left < 0:
+            raise ProtocolError(f"body holds more than {MAX_NODES} values", 400, "body")
+        return container
+
+
 def unpack(body: bytes, content_type: str = MSGPACK) -> Any:
-    """Decode a body; anything undecodable is a 400 ``ProtocolError``."""
+    """Decode a body; anything undecodable, too deep or too large in values is a 400 ``ProtocolError``."""
+    kind = "JSON" if content_type == JSON else "msgpack"
     try:
         if content_type == JSON:
+            # every JSON value past the first follows a ',' or opens with '[' / '{' (base64 has none of the three)
+            if body.count(b",") + body.count(b"[") + body.count(b"{") > MAX_NODES:
+                raise ProtocolError(f"body holds more than {MAX_NODES} values", 400, "body")
             obj = json.loads(body)
         else:
-            obj = msgpack.unpackb(body, raw=False, ext_hook=_no_ext, strict_map_key=True)
+            budget = _NodeBudget()
+            obj = msgpack.unpackb(body, raw=False, ext_hook=_no_ext, strict_map_key=True, list_hook=budget,
+                                  object_hook=budget, max_array_len=MAX_CONTAINER, max_map_len=MAX_CONTAINER)
+    except ProtocolError:
+        raise
     except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, RecursionError) as e:
-        kind = "JSON" if content_type == JSON else "msgpack"
         raise ProtocolError(f"body is not valid {kind}: {e}", 400, "body") from None
     return from_wire(obj)
 
@@ -173,6 +222,9 @@ class PolicyMetadata:
     allow_resize: bool = False
     max_batch: int = 16
     max_body_bytes: int = 0
+    max_num_steps: int = 32
+    max_instruction_chars: int = 1000
+    request_timeout_s: float = 30.0
     preset: str = ""
     protocol_version: int = PROTOCOL_VERSION
 
@@ -195,16 +247,37 @@ def _opt_int(d: Mapping, key: str, lo: int, hi: int | None = None) -> int | None
     if v is None:
         return None
     if isinstance(v, bool) or not isinstance(v, int) or v < lo or (hi is not None and v > hi):
-        raise ProtocolError(f"{key} must be an int in [{lo}, {hi if hi is not None else 'inf'}] or null, got {v!r}",
-                            422, key)
+        raise ProtocolError(f"{key} must be an int in [{lo}, {hi if hi is not None else 'inf'}] or null, got {v!r}"
+                            [:300], 422, key)
     return v
 
 
 def request_session(d: Mapping, header: str | None = None) -> str | None:
-    s = d.get("session", None) or header
+    """The session id of a request (body ``session``, else the header), format-checked; ``None`` when absent."""
+    s = d.get("session")
+    s = header if s is None else s
     if s is not None and (not isinstance(s, str) or not SESSION_RE.match(s)):
-        raise ProtocolError(f"session must be 1-128 characters of [A-Za-z0-9_.:-], got {s!r}", 422, "session")
+        raise ProtocolError(f"session must be an id issued by POST /session (1-128 characters of [A-Za-z0-9_-]), "
+                            f"got {s!r}"[:300], 422, "session")
     return s
+
+
+def _known_fields(d: Mapping, allowed: tuple[str, ...]) -> None:
+    unknown = sorted(set(d) - set(allowed))
+    if unknown:
+        raise ProtocolError(f"unknown request fields {unknown} (expected {list(allowed)})", 422, unknown[0])
+
+
+def parse_reset(d: Any, session_header: str | None = None, *, need_session: bool = True) -> tuple[str | None, int | None]:
+    """``(session, seed)`` of a ``/reset`` body (``need_session``) or a ``POST /session`` body (no session)."""
+    d = check_version(d)
+    _known_fields(d, ("v", "session", "seed") if need_session else ("v", "seed"))
+    seed = _opt_int(d, "seed", 0, MAX_SEED)
+    sid = request_session(d, session_header) if need_session else None
+    if need_session and sid is None:
+        raise ProtocolError(f"/reset needs a session (body 'session' or header {SESSION_HEADER}); open one with "
+                            "POST /session", 422, "session")
+    return sid, seed
 
 
 def check_version(d: Any) -> Mapping:
@@ -229,28 +302,28 @@ class ActRequest:
     @classmethod
     def from_wire(cls, d: Any, session_header: str | None = None, max_num_steps: int = 64) -> "ActRequest":
         d = check_version(d)
-        unknown = sorted(set(d) - {"v", "obs", "mode", "session", "seed", "return_future", "num_steps",
-                                   "future_depth_unit"})
-        if unknown:
-            raise ProtocolError(f"unknown request fields {unknown}", 422, unknown[0])
+        _known_fields(d, ("v", "obs", "mode", "session", "seed", "return_future", "num_steps", "future_depth_unit"))
         if not isinstance(d.get("obs"), dict):
             raise ProtocolError("request has no 'obs' map (the observation)", 422, "obs")
         mode = d.get("mode", "chunk")
-        if mode not in ("chunk", "step"):
-            raise ProtocolError(f"mode must be 'chunk' or 'step', got {mode!r}", 422, "mode")
+        if not isinstance(mode, str) or mode not in ("chunk", "step"):
+            raise ProtocolError(f"mode must be 'chunk' or 'step', got {mode!r}"[:300], 422, "mode")
         future = d.get("return_future", False)
         if not isinstance(future, bool):
-            raise ProtocolError(f"return_future must be a bool, got {future!r}", 422, "return_future")
+            raise ProtocolError(f"return_future must be a bool, got {future!r}"[:300], 422, "return_future")
         unit = d.get("future_depth_unit", "m")
-        if unit not in DEPTH_UNITS:
-            raise ProtocolError(f"future_depth_unit must be one of {list(DEPTH_UNITS)}, got {unit!r}", 422,
+        if not isinstance(unit, str) or unit not in DEPTH_UNITS:
+            raise ProtocolError(f"future_depth_unit must be one of {list(DEPTH_UNITS)}, got {unit!r}"[:300], 422,
                                 "future_depth_unit")
         req = cls(obs=d["obs"], mode=mode, session=request_session(d, session_header),
-                  seed=_opt_int(d, "seed", 0, 2**63 - 1), return_future=future,
+                  seed=_opt_int(d, "seed", 0, MAX_SEED), return_future=future,
                   num_steps=_opt_int(d, "num_steps", 1, max_num_steps), future_depth_unit=unit)
         if mode == "step" and (req.seed is not None or future or req.num_steps is not None):
             raise ProtocolError("mode 'step' takes no seed/return_future/num_steps (it follows the session's "
                                 "stream, as select_action does; seed the stream with /reset)", 422, "mode")
+        if mode == "step" and req.session is None:
+            raise ProtocolError(f"mode 'step' needs a session (its action queue): open one with POST /session and "
+                                f"send its id as 'session' or header {SESSION_HEADER}", 422, "session")
         return req
 
 
@@ -291,18 +364,22 @@ def validate_observation(obs: Mapping, meta: PolicyMetadata) -> dict:
         if x.ndim != 4 or 3 not in (x.shape[1], x.shape[3]):
             raise ProtocolError(f"{where}: expected shape B,3,H,W (or B,H,W,3), got {x.shape}", 422, where)
         hw = x.shape[2:] if x.shape[1] == 3 else x.shape[1:3]
+        if min(hw) < 1:
+            raise ProtocolError(f"{where}: images need at least 1x1 pixels, got shape {x.shape}", 422, where)
         if not meta.allow_resize and hw != (h, w):
             raise ProtocolError(f"{where}: expected {h}x{w} images (B,3,{h},{w}), got {x.shape}; resize on the "
                                 "client or start the server with --allow-resize", 422, where)
         sizes[cam] = hw
         _batch(where, x.shape[0], seen)
         out["rgb"][cam] = x
+    b = next(iter(seen.values()))
+    if b < 1 or b > meta.max_batch:
+        raise ProtocolError(f"batch size {b} is outside [1, {meta.max_batch}]", 422, "obs")
     if meta.with_depth:
         out["depth"] = _depth(obs, meta, sizes, seen)
     p = _array(obs.get("proprio"), "obs.proprio") if "proprio" in obs else None
     if p is None:
         raise ProtocolError(f"observation has no 'proprio' (expected float32 B,{meta.proprio_dim})", 422, "obs.proprio")
-    b = next(iter(seen.values()))
     if not np.issubdtype(p.dtype, np.floating):
         raise ProtocolError(f"obs.proprio: expected float32, got {p.dtype}", 422, "obs.proprio")
     if p.shape != (b, meta.proprio_dim):
@@ -316,10 +393,22 @@ def validate_observation(obs: Mapping, meta: PolicyMetadata) -> dict:
     if not isinstance(texts, list) or len(texts) not in (1, b) or not all(isinstance(t, str) and t for t in texts):
         raise ProtocolError(f"obs.instruction: expected one non-empty string or a list of {b}, got {text!r}"[:300],
                             422, "obs.instruction")
+    for i, t in enumerate(texts):
+        _check_instruction(t, f"obs.instruction[{i}]" if isinstance(text, list) else "obs.instruction",
+                           meta.max_instruction_chars)
     out["instruction"] = text if isinstance(text, str) else list(texts) * (b if len(texts) == 1 else 1)
-    if b < 1 or b > meta.max_batch:
-        raise ProtocolError(f"batch size {b} is outside [1, {meta.max_batch}]", 422, "obs")
     return out
+
+
+def _check_instruction(t: str, where: str, limit: int) -> None:
+    if len(t) > limit:
+        raise ProtocolError(f"{where}: {len(t)} characters, at most {limit} allowed (the server's "
+                            "--max-instruction-chars)", 422, "obs.instruction")
+    try:
+        t.encode("utf-8")
+    except UnicodeEncodeError as e:
+        raise ProtocolError(f"{where}: not valid Unicode text ({e.reason} at character {e.start})", 422,
+                            "obs.instruction") from None
 
 
 def _depth(obs: Mapping, meta: PolicyMetadata, sizes: dict, seen: dict[str, int]) -> dict[str, np.ndarray]:
@@ -327,9 +416,9 @@ def _depth(obs: Mapping, meta: PolicyMetadata, sizes: dict, seen: dict[str, int]
     if not isinstance(depth, dict):
         raise ProtocolError(f"obs.depth must map camera -> B,H,W depth (this policy uses depth for "
                             f"{list(meta.cameras)})", 422, "obs.depth")
-    if unit not in DEPTH_UNITS:
+    if not isinstance(unit, str) or unit not in DEPTH_UNITS:
         raise ProtocolError(f"obs.depth_unit must be declared: 'm' (float32 metres) or 'mm' (uint16 millimetres), "
-                            f"got {unit!r}", 422, "obs.depth_unit")
+                            f"got {unit!r}"[:300], 422, "obs.depth_unit")
     out = {}
     for cam in meta.cameras:
         where = f"obs.depth/{cam}"

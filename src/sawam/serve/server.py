@@ -1,26 +1,39 @@
 """The policy server: FastAPI app around one :class:`~sawam.policy.SAWAMPolicy` (wire format: :mod:`.protocol`).
 
-    POST /act       observation -> action chunk (+ future RGB-D) or, in ``mode="step"``, the session's next action
-    POST /reset     clear a session's action queue, restart its noise stream (``seed`` or the config's)
-    GET  /health    liveness and counters (no token needed)
-    GET  /metadata  cameras, image size, depth bounds/units, action/proprio dims and units, chunk length, n_exec
+    POST   /act       observation -> action chunk (+ future RGB-D) or, in ``mode="step"``, the session's next action
+    POST   /session   open a session: the server issues its id (``{"v": 2, "seed"}`` -> ``{"session", ...}``)
+    POST   /reset     clear a session's action queue, restart its noise stream (``seed`` or the config's)
+    DELETE /session   close the session named by the ``X-Sawam-Session`` header
+    GET    /health    liveness and counters (no token needed)
+    GET    /metadata  cameras, image size, depth bounds/units, action/proprio dims and units, chunk length, limits
 
 Guarantees: every model call runs on one worker thread, in arrival order, so concurrent clients never
-interleave; at most ``max_pending`` requests wait (then 503). Each session (the request's ``session`` or the
-``X-Sawam-Session`` header; ``default`` when absent) is an independent copy of the local policy's inference
-state: its own action queue and noise stream, so ``step`` requests reproduce ``select_action`` exactly and a
-chunk with ``seed`` reproduces ``policy.predict_chunk(obs, seed=seed)`` bit for bit. Sessions idle for
-``session_ttl_s`` expire; past ``max_sessions`` the least recently used one is dropped. Bodies over
-``max_body_bytes`` get 413, a wrong bearer token 401, undecodable bodies 400, invalid observations 422 (the
-message names the field and the expected shape / dtype / unit); all are checked before the model is called.
-Waypoint policies (``action_space == "abs_eef_waypoint"``) get :func:`.keystep.postprocess_waypoints` on
-every chunk. Bind to loopback unless a token is set and the network is trusted.
+interleave; at most ``max_pending`` requests wait (then 503). A session is an independent copy of the local
+policy's inference state (its own action queue and noise stream), so ``step`` requests reproduce
+``select_action`` exactly and a chunk with ``seed`` reproduces ``policy.predict_chunk(obs, seed=seed)`` bit for
+bit. Session ids are issued by the server (``secrets.token_urlsafe``), so a client can only use, reset or close
+sessions it opened. Sessions idle for ``session_ttl_s`` expire; a full table evicts its least recently used
+session only once that one has been idle ``session_min_idle_s`` (else 503), so a burst of new sessions cannot
+flush active ones; a request on an expired or evicted session gets 410 saying which. An aborted request
+(deadline, refused observation) leaves its session as it was.
+
+Every bound a client could push is in :class:`~.limits.ServerLimits`: body size (413), headers / body / whole
+request time (408, 408, 504; the model stops at its next denoising step), open connections, pending requests,
+batch, denoising steps and instruction length (422), sessions, and the instruction-embedding cache. Undecodable
+bodies get 400, a wrong bearer token 401, invalid observations 422 (the message names the field and the
+expected shape / dtype / unit); all are checked before the model is called. Waypoint policies
+(``action_space == "abs_eef_waypoint"``) get :func:`.keystep.postprocess_waypoints` on every chunk. Run it with
+:func:`uvicorn_config` (its HTTP protocol enforces the connection limits). Bind to loopback unless a token is
+set and the network is trusted.
 """
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import hmac
+import json
 import logging
+import secrets
 import threading
 import time
 from collections import OrderedDict
@@ -29,12 +42,15 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from typing import Any
 
+import h11
 import numpy as np
 import torch
+import uvicorn
 from fastapi import FastAPI, Request, Response
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
+from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from .keystep import (
     WAYPOINT_NAMES,
@@ -42,6 +58,7 @@ from .keystep import (
     is_waypoint_policy,
     postprocess_waypoints,
 )
+from .limits import ServerLimits
 from .protocol import (
     JSON,
     MSGPACK,
@@ -50,20 +67,29 @@ from .protocol import (
     ActRequest,
     PolicyMetadata,
     ProtocolError,
-    check_version,
     content_type_of,
     pack,
+    parse_reset,
     request_session,
     unpack,
     validate_observation,
 )
 
 log = logging.getLogger("sawam.serve")
-DEFAULT_MAX_BODY_BYTES = 32 << 20
-DEFAULT_SESSION = "default"
+DEFAULT_MAX_BODY_BYTES = ServerLimits.max_body_bytes
+CLOSE = {"Connection": "close"}  # on 408 / 413: the rest of the request is not read
 
 
-def metadata_for(policy, *, allow_resize: bool = False, max_batch: int = 16, max_body_bytes: int = 0) -> PolicyMetadata:
+class DeadlineExceeded(ProtocolError):
+    """Raised on the worker thread (before a model call or a denoising step) once a request's deadline passed."""
+
+    def __init__(self, timeout_s: float) -> None:
+        super().__init__(f"request exceeded its deadline of {timeout_s:g} s (the server's --request-timeout): the "
+                         "model was stopped; its session is unchanged", 504, None)
+
+
+def metadata_for(policy, *, allow_resize: bool = False, limits: ServerLimits | None = None) -> PolicyMetadata:
+    limits = limits or ServerLimits()
     cfg, pc = policy.cfg, policy.cfg.policy
     waypoint = is_waypoint_policy(cfg)
     units = ("x,y,z metres (base frame); qx,qy,qz,qw unit quaternion, qw >= 0; gripper 0 open .. 1 closed"
@@ -75,63 +101,142 @@ def metadata_for(policy, *, allow_resize: bool = False, max_batch: int = 16, max
         action_space=pc.action_space, with_value=pc.with_value, num_steps=cfg.diffusion.num_steps,
         action_names=WAYPOINT_NAMES if waypoint else (), action_units=units,
         proprio_units=", ".join(f"{n} {u}" for n, u in zip(WAYPOINT_NAMES, WAYPOINT_UNITS))
-        if waypoint and pc.proprio_dim == len(WAYPOINT_NAMES) else "dataset units", depth_mode=pc.depth_mode, allow_resize=allow_resize, max_batch=max_batch,
-        max_body_bytes=max_body_bytes, preset=cfg.name)
+        if waypoint and pc.proprio_dim == len(WAYPOINT_NAMES) else "dataset units", depth_mode=pc.depth_mode,
+        allow_resize=allow_resize, max_batch=limits.max_batch, max_body_bytes=limits.max_body_bytes,
+        max_num_steps=limits.max_num_steps, max_instruction_chars=limits.max_instruction_chars,
+        request_timeout_s=limits.request_timeout_s, preset=cfg.name)
 
 
 @dataclass
 class _Session:
     generator: torch.Generator
-    last_used: float
+    last_used: float  # time.monotonic()
     queue: torch.Tensor | None = None
     chunks: int = 0
+
+
+def _generator(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(int(seed))
 
 
 class PolicyService:
     """Sessions and the single model worker. Methods named ``_in_worker_*`` run on the worker thread only."""
 
-    def __init__(self, policy, meta: PolicyMetadata, *, max_sessions: int = 64, session_ttl_s: float = 600.0,
-                 max_pending: int = 64, max_num_steps: int = 64) -> None:
-        self.policy, self.meta = policy, meta
+    def __init__(self, policy, meta: PolicyMetadata, limits: ServerLimits) -> None:
+        self.policy, self.meta, self.limits = policy, meta, limits
         self.waypoint = is_waypoint_policy(policy.cfg)
-        self.max_sessions, self.session_ttl_s = max_sessions, session_ttl_s
-        self.max_pending, self.max_num_steps = max_pending, max_num_steps
-        self.sessions: OrderedDict[str, _Session] = OrderedDict()
+        self.sessions: OrderedDict[str, _Session] = OrderedDict()  # least recently used first
+        self.gone: OrderedDict[str, str] = OrderedDict()  # recently expired / evicted id -> why (bounded)
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sawam-model")
         self.pending = 0
-        self.counts = {"requests": 0, "model_calls": 0, "errors_4xx": 0, "errors_5xx": 0}
+        self.counts = {"requests": 0, "model_calls": 0, "errors_4xx": 0, "errors_5xx": 0, "deadline_exceeded": 0,
+                       "sessions_opened": 0, "sessions_closed": 0, "sessions_evicted": 0, "sessions_expired": 0,
+                       "disconnects": 0, "header_timeouts": 0, "connections_refused": 0}
         self.started = time.time()
+        self._local = threading.local()  # the worker's current deadline
+        denoiser = getattr(policy, "denoiser", None)
+        self._hook = (denoiser.register_forward_pre_hook(self._check_deadline)
+                      if isinstance(denoiser, torch.nn.Module) else None)
 
-    async def run(self, fn, *args) -> Any:
-        if self.pending >= self.max_pending:
+    async def run(self, fn, *args, deadline: float) -> Any:
+        """``fn(*args)`` on the worker; 503 when ``max_pending`` wait already, 504 past ``deadline`` (monotonic):
+        a request still queued then never runs; a running one stops at its next denoising step (504), or, if
+        it finished in between, its result is returned (so a 504 always means the session is unchanged)."""
+        if self.pending >= self.limits.max_pending:
             raise ProtocolError(f"server busy: {self.pending} requests are waiting for the model", 503)
         self.pending += 1
         try:
-            return await asyncio.get_running_loop().run_in_executor(self.executor, fn, *args)
+            work = self.executor.submit(self._in_worker, deadline, fn, *args)
+            job = asyncio.wrap_future(work)
+            done, _ = await asyncio.wait({job}, timeout=max(0.0, deadline - time.monotonic()))
+            if not done and work.cancel():  # still queued: it never runs
+                raise DeadlineExceeded(self.limits.request_timeout_s)
+            return await job  # done, or running: it stops at its next denoising step
+        except DeadlineExceeded:
+            self.counts["deadline_exceeded"] += 1
+            raise DeadlineExceeded(self.limits.request_timeout_s) from None
         finally:
             self.pending -= 1
 
     def close(self) -> None:
         self.executor.shutdown(wait=True, cancel_futures=True)
+        if self._hook is not None:
+            self._hook.remove()
 
     # ------------------------------------------------------------------ worker thread
-    def _in_worker_session(self, sid: str, now: float) -> _Session:
-        for old in [k for k, s in self.sessions.items() if now - s.last_used > self.session_ttl_s and k != sid]:
-            del self.sessions[old]
+    def _check_deadline(self, module, args) -> None:
+        """Forward pre-hook of the policy's denoiser (called once per denoising step); other threads pass."""
+        deadline = getattr(self._local, "deadline", None)
+        if deadline is not None and time.monotonic() > deadline:
+            raise DeadlineExceeded(self.limits.request_timeout_s)
+
+    def _in_worker(self, deadline: float, fn, *args) -> Any:
+        if time.monotonic() > deadline:
+            raise DeadlineExceeded(self.limits.request_timeout_s)
+        self._local.deadline = deadline
+        try:
+            return fn(*args)
+        finally:
+            self._local.deadline = None
+
+    def _in_worker_drop(self, sid: str, why: str, counter: str) -> None:
+        del self.sessions[sid]
+        self.gone[sid] = why
+        self.counts[counter] += 1
+        while len(self.gone) > 4 * self.limits.max_sessions:
+            self.gone.popitem(last=False)
+
+    def _in_worker_expire(self, now: float) -> None:
+        ttl = self.limits.session_ttl_s
+        while self.sessions:
+            sid, sess = next(iter(self.sessions.items()))
+            if now - sess.last_used <= ttl:
+                break
+            self._in_worker_drop(sid, f"expired: idle for more than {ttl:g} s (the server's --session-ttl)",
+                                 "sessions_expired")
+
+    def _in_worker_open(self, seed: int | None) -> dict:
+        now = time.monotonic()
+        self._in_worker_expire(now)
+        lim = self.limits
+        if len(self.sessions) >= lim.max_sessions:
+            sid, lru = next(iter(self.sessions.items()))
+            idle = now - lru.last_used
+            if idle < lim.session_min_idle_s:
+                raise ProtocolError(
+                    f"all {lim.max_sessions} sessions are in use (the least recently used one was active {idle:.1f} s "
+                    f"ago; one is evicted only after {lim.session_min_idle_s:g} s idle): retry later, close finished "
+                    "sessions (DELETE /session) or raise the server's --max-sessions", 503, "session")
+            self._in_worker_drop(sid, f"evicted: the server holds at most {lim.max_sessions} sessions and this was "
+                                      f"the least recently used one (idle {idle:.1f} s) when a new one was opened",
+                                 "sessions_evicted")
+        sid = secrets.token_urlsafe(18)
+        self.sessions[sid] = _Session(_generator(self.policy.cfg.seed if seed is None else seed), now)
+        self.counts["sessions_opened"] += 1
+        return {"v": PROTOCOL_VERSION, "session": sid, "seed": seed, "ttl_s": lim.session_ttl_s}
+
+    def _in_worker_session(self, sid: str) -> _Session:
+        now = time.monotonic()
+        self._in_worker_expire(now)
         sess = self.sessions.get(sid)
         if sess is None:
-            while len(self.sessions) >= self.max_sessions:
-                self.sessions.popitem(last=False)
-            sess = _Session(torch.Generator().manual_seed(self.policy.cfg.seed), now)
-            self.sessions[sid] = sess
+            why = self.gone.get(sid)
+            if why is not None:
+                raise ProtocolError(f"session {sid!r} is gone, {why}; open a new one with POST /session", 410,
+                                    "session")
+            raise ProtocolError(f"unknown session {sid!r}: sessions are opened by POST /session, which issues the id",
+                                404, "session")
         sess.last_used = now
         self.sessions.move_to_end(sid)
         return sess
 
-    def _in_worker_predict(self, obs: dict, sess: _Session, seed: int | None, **kw) -> dict:
+    def _in_worker_predict(self, obs: dict, sess: _Session | None, seed: int | None, **kw) -> dict:
         """``policy.predict_chunk``; without a seed the noise comes from the session's stream, exactly as a local
-        policy draws from its own (we lend the session's generator to the policy for the call)."""
+        policy draws from its own (we lend the session's generator to the policy for the call), and without a
+        session from the config's seed (a freshly reset policy's first chunk)."""
         self.counts["model_calls"] += 1
+        if sess is None and seed is None:
+            seed = self.policy.cfg.seed
         if seed is not None or not hasattr(self.policy, "_generator"):
             if seed is None:  # a policy without a lendable stream: derive per-call seeds from the session's
                 seed = int(torch.randint(0, 2**62, (1,), generator=sess.generator))
@@ -146,40 +251,53 @@ class PolicyService:
             out = {**out, "actions": postprocess_waypoints(out["actions"])}
         return out
 
+    def _in_worker_step(self, obs: dict, sess: _Session, sid: str) -> dict:
+        b = obs["proprio"].shape[0]
+        new = sess.queue is None or sess.queue.shape[1] == 0
+        if new:
+            queue = self._in_worker_predict(obs, sess, None)["actions"][:, : self.meta.n_exec]
+            sess.chunks += 1
+        elif sess.queue.shape[0] != b:
+            raise ProtocolError(f"session {sid!r} holds a queued chunk for batch {sess.queue.shape[0]}, the "
+                                f"observation has batch {b}: /reset the session first", 422, "obs")
+        else:
+            queue = sess.queue
+        action, sess.queue = queue[:, 0], queue[:, 1:]
+        return {"action": _np(action), "new_chunk": new, "queued": int(sess.queue.shape[1])}
+
     def _in_worker_act(self, req: ActRequest, obs: dict, submitted: float) -> dict:
         start = time.perf_counter()
-        sid = req.session or DEFAULT_SESSION
-        sess = self._in_worker_session(sid, time.time())
+        sess = None if req.session is None else self._in_worker_session(req.session)
+        state = None if sess is None else sess.generator.get_state()
         try:
             if req.mode == "step":
-                b = obs["proprio"].shape[0]
-                new = sess.queue is None or sess.queue.shape[1] == 0
-                if new:
-                    sess.queue = self._in_worker_predict(obs, sess, None)["actions"][:, : self.meta.n_exec]
-                    sess.chunks += 1
-                elif sess.queue.shape[0] != b:
-                    raise ProtocolError(f"session {sid!r} holds a queued chunk for batch {sess.queue.shape[0]}, the "
-                                        f"observation has batch {b}: /reset the session first", 422, "obs")
-                action, sess.queue = sess.queue[:, 0], sess.queue[:, 1:]
-                out = {"action": _np(action), "new_chunk": new, "queued": int(sess.queue.shape[1])}
+                out = self._in_worker_step(obs, sess, req.session)
             else:
                 res = self._in_worker_predict(obs, sess, req.seed, return_future=req.return_future,
                                               num_steps=req.num_steps)
                 out = _chunk_to_wire(res, req.future_depth_unit)
-        except ProtocolError:
+        except BaseException as e:
+            if state is not None:  # an aborted request leaves its session's noise stream as it was
+                sess.generator.set_state(state)
+            if isinstance(e, (KeyError, ValueError, TypeError)) and not isinstance(e, ProtocolError):
+                # the policy's own checks (validation missed something)
+                raise ProtocolError(f"the policy rejected the observation: {e}", 422, "obs") from e
             raise
-        except (KeyError, ValueError, TypeError) as e:  # the policy's own checks (validation missed something)
-            raise ProtocolError(f"the policy rejected the observation: {e}", 422, "obs") from e
         done = time.perf_counter()
-        out.update(v=PROTOCOL_VERSION, session=sid, timing={"wait_ms": 1e3 * (start - submitted),
-                                                            "model_ms": 1e3 * (done - start)})
+        out.update(v=PROTOCOL_VERSION, session=req.session, timing={"wait_ms": 1e3 * (start - submitted),
+                                                                    "model_ms": 1e3 * (done - start)})
         return out
 
     def _in_worker_reset(self, sid: str, seed: int | None) -> dict:
-        sess = self._in_worker_session(sid, time.time())
+        sess = self._in_worker_session(sid)
         sess.queue = None
-        sess.generator = torch.Generator().manual_seed(self.policy.cfg.seed if seed is None else int(seed))
+        sess.generator = _generator(self.policy.cfg.seed if seed is None else seed)
         return {"v": PROTOCOL_VERSION, "session": sid, "seed": seed}
+
+    def _in_worker_close(self, sid: str) -> dict:
+        self._in_worker_session(sid)
+        self._in_worker_drop(sid, "closed by its client (DELETE /session)", "sessions_closed")
+        return {"v": PROTOCOL_VERSION, "session": sid, "closed": True}
 
 
 def _np(x) -> np.ndarray:
@@ -202,17 +320,21 @@ def _chunk_to_wire(res: dict, depth_unit: str) -> dict:
 
 
 def _error(e: ProtocolError) -> JSONResponse:
-    headers = {"WWW-Authenticate": "Bearer"} if e.status == 401 else None
+    headers = {"WWW-Authenticate": "Bearer"} if e.status == 401 else CLOSE if e.status in (408, 413) else None
     return JSONResponse(e.to_wire(), status_code=e.status, headers=headers)
 
 
-def create_app(policy, *, token: str | None = None, max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
-               max_sessions: int = 64, session_ttl_s: float = 600.0, max_batch: int = 16, max_pending: int = 64,
-               allow_resize: bool = False, max_num_steps: int = 64) -> FastAPI:
-    """The FastAPI app serving ``policy`` (``app.state.service`` is its :class:`PolicyService`)."""
-    meta = metadata_for(policy, allow_resize=allow_resize, max_batch=max_batch, max_body_bytes=max_body_bytes)
-    service = PolicyService(policy, meta, max_sessions=max_sessions, session_ttl_s=session_ttl_s,
-                            max_pending=max_pending, max_num_steps=max_num_steps)
+def create_app(policy, *, token: str | None = None, allow_resize: bool = False, limits: ServerLimits | None = None,
+               **overrides: Any) -> FastAPI:
+    """The FastAPI app serving ``policy`` (``app.state.service`` is its :class:`PolicyService`, ``app.state.limits``
+    its :class:`~.limits.ServerLimits`: ``limits`` with ``overrides`` of its fields, e.g. ``max_sessions=2``).
+    Bounds the policy's instruction-embedding cache to ``text_cache_entries`` / ``text_cache_bytes``."""
+    limits = dataclasses.replace(limits or ServerLimits(), **overrides).validate()
+    meta = metadata_for(policy, allow_resize=allow_resize, limits=limits)
+    service = PolicyService(policy, meta, limits)
+    cache = getattr(getattr(policy, "text", None), "cache", None)
+    if callable(getattr(cache, "set_limits", None)):
+        cache.set_limits(limits.text_cache_entries, limits.text_cache_bytes)
     expected = f"Bearer {token}".encode() if token else None
 
     @asynccontextmanager
@@ -222,7 +344,7 @@ def create_app(policy, *, token: str | None = None, max_body_bytes: int = DEFAUL
 
     app = FastAPI(title="sawam policy server", version=str(PROTOCOL_VERSION), lifespan=lifespan,
                   docs_url=None, redoc_url=None, openapi_url=None)
-    app.state.service = service
+    app.state.service, app.state.limits = service, limits
 
     def authorize(request: Request) -> None:
         if expected is not None:
@@ -231,31 +353,39 @@ def create_app(policy, *, token: str | None = None, max_body_bytes: int = DEFAUL
                 raise ProtocolError("missing or wrong bearer token (header 'Authorization: Bearer <token>')", 401,
                                     "authorization")
 
-    async def read_body(request: Request) -> bytes:
-        size = request.headers.get("content-length")
-        if size is not None and (not size.isdigit() or int(size) > max_body_bytes):
-            raise ProtocolError(f"request body of {size} bytes exceeds the limit of {max_body_bytes} bytes", 413,
-                                "body")
+    async def read_body(request: Request, deadline: float) -> bytes:
+        size, cap = request.headers.get("content-length"), limits.max_body_bytes
+        if size is not None and (not size.isdigit() or int(size) > cap):
+            raise ProtocolError(f"request body of {size[:30]} bytes exceeds the limit of {cap} bytes", 413, "body")
         body = bytearray()
-        async for part in request.stream():
-            body += part
-            if len(body) > max_body_bytes:
-                raise ProtocolError(f"request body exceeds the limit of {max_body_bytes} bytes", 413, "body")
+        wait = min(limits.body_timeout_s, deadline - time.monotonic())
+        try:
+            async with asyncio.timeout(wait):
+                async for part in request.stream():
+                    body += part
+                    if len(body) > cap:
+                        raise ProtocolError(f"request body exceeds the limit of {cap} bytes", 413, "body")
+        except TimeoutError:
+            of = f" of {size}" if size is not None else ""
+            raise ProtocolError(f"request body not received within {wait:.3g} s ({len(body)}{of} bytes arrived; the "
+                                "server's --body-timeout / --request-timeout)", 408, "body") from None
         return bytes(body)
 
     async def handle(request: Request, work) -> Response:
         service.counts["requests"] += 1
+        deadline = time.monotonic() + limits.request_timeout_s
         try:
             authorize(request)
             ctype = content_type_of(request.headers.get("content-type"))
-            body = await read_body(request)
-            out = await work(body, ctype, request.headers.get(SESSION_HEADER))
+            body = await read_body(request, deadline)
+            out = await work(body, ctype, request.headers.get(SESSION_HEADER), deadline)
             data = await run_in_threadpool(pack, out, ctype)
             return Response(data, media_type=ctype)
         except ProtocolError as e:
             service.counts["errors_4xx" if e.status < 500 else "errors_5xx"] += 1
             return _error(e)
         except ClientDisconnect:
+            service.counts["disconnects"] += 1
             log.info("client disconnected before sending its whole request")
             return Response(status_code=400)
         except Exception as e:  # noqa: BLE001 -- one bad request must not stop the server
@@ -264,24 +394,38 @@ def create_app(policy, *, token: str | None = None, max_body_bytes: int = DEFAUL
             return _error(ProtocolError(f"internal error: {type(e).__name__}: {e}", 500))
 
     def decode_act(body: bytes, ctype: str, header: str | None):
-        req = ActRequest.from_wire(unpack(body, ctype), header, service.max_num_steps)
+        req = ActRequest.from_wire(unpack(body, ctype), header, limits.max_num_steps)
         return req, validate_observation(req.obs, meta)
 
-    async def act_work(body: bytes, ctype: str, header: str | None) -> dict:
+    async def act_work(body: bytes, ctype: str, header: str | None, deadline: float) -> dict:
         req, obs = await run_in_threadpool(decode_act, body, ctype, header)
-        return await service.run(service._in_worker_act, req, obs, time.perf_counter())
+        return await service.run(service._in_worker_act, req, obs, time.perf_counter(), deadline=deadline)
 
-    async def reset_work(body: bytes, ctype: str, header: str | None) -> dict:
-        d = check_version(unpack(body, ctype)) if body else {}
-        seed = d.get("seed")
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
-            raise ProtocolError(f"seed must be a non-negative int or null, got {seed!r}", 422, "seed")
-        sid = request_session(d, header) or DEFAULT_SESSION
-        return await service.run(service._in_worker_reset, sid, seed)
+    async def reset_work(body: bytes, ctype: str, header: str | None, deadline: float) -> dict:
+        sid, seed = parse_reset(unpack(body, ctype) if body else {}, header)
+        return await service.run(service._in_worker_reset, sid, seed, deadline=deadline)
+
+    async def open_work(body: bytes, ctype: str, header: str | None, deadline: float) -> dict:
+        _, seed = parse_reset(unpack(body, ctype) if body else {}, need_session=False)
+        return await service.run(service._in_worker_open, seed, deadline=deadline)
+
+    async def close_work(body: bytes, ctype: str, header: str | None, deadline: float) -> dict:
+        sid = request_session({}, header)
+        if sid is None:
+            raise ProtocolError(f"DELETE /session needs the {SESSION_HEADER} header", 422, "session")
+        return await service.run(service._in_worker_close, sid, deadline=deadline)
 
     @app.post("/act")
     async def act(request: Request) -> Response:
         return await handle(request, act_work)
+
+    @app.post("/session")
+    async def open_session(request: Request) -> Response:
+        return await handle(request, open_work)
+
+    @app.delete("/session")
+    async def close_session(request: Request) -> Response:
+        return await handle(request, close_work)
 
     @app.post("/reset")
     async def reset(request: Request) -> Response:
@@ -304,21 +448,92 @@ def create_app(policy, *, token: str | None = None, max_body_bytes: int = DEFAUL
     return app
 
 
+# ---------------------------------------------------------------------------------------------- connections
+def _raw_error(status: int, message: str, field: str) -> bytes:
+    """A complete ``Connection: close`` HTTP/1.1 error response, written below h11 (no request was parsed)."""
+    body = json.dumps(ProtocolError(message, status, field).to_wire()).encode()
+    reason = {408: "Request Timeout", 503: "Service Unavailable"}[status]
+    head = (f"HTTP/1.1 {status} {reason}\r\ncontent-type: application/json\r\ncontent-length: {len(body)}\r\n"
+            "connection: close\r\n\r\n")
+    return head.encode() + body
+
+
+def guarded_protocol(limits: ServerLimits, counts: dict) -> type[H11Protocol]:
+    """uvicorn's h11 protocol plus two bounds: past ``max_connections`` open connections a new one is answered
+    503 and closed; a connection whose request headers are not complete ``header_timeout_s`` after it opened
+    (or after its previous response) is closed, with a 408 when it had sent part of them. ``counts``: the
+    service's counters (``connections_refused``, ``header_timeouts``). Uses H11Protocol's ``conn``, ``cycle``,
+    ``connections`` and ``on_response_complete`` (tests/serve/test_live.py covers them against the installed
+    uvicorn)."""
+
+    class GuardedH11Protocol(H11Protocol):
+        _header_timer: asyncio.TimerHandle | None = None
+        _got_bytes = False
+
+        def connection_made(self, transport) -> None:
+            super().connection_made(transport)
+            if len(self.connections) > limits.max_connections:
+                counts["connections_refused"] += 1
+                transport.write(_raw_error(503, f"the server holds at most {limits.max_connections} open connections "
+                                                "(its --max-connections): retry later", "connections"))
+                transport.close()
+                return
+            self._arm_header_timer()
+
+        def data_received(self, data: bytes) -> None:
+            self._got_bytes = True
+            super().data_received(data)
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            if not self.transport.is_closing():
+                self._arm_header_timer()
+
+        def connection_lost(self, exc) -> None:
+            if self._header_timer is not None:
+                self._header_timer.cancel()
+            super().connection_lost(exc)
+
+        def _arm_header_timer(self) -> None:
+            if self._header_timer is not None:
+                self._header_timer.cancel()
+            self._got_bytes = False
+            self._header_timer = self.loop.call_later(limits.header_timeout_s, self._header_timeout)
+
+        def _header_timeout(self) -> None:
+            self._header_timer = None
+            waiting = self.conn.their_state is h11.IDLE and (self.cycle is None or self.cycle.response_complete)
+            if self.transport.is_closing() or not waiting:
+                return
+            counts["header_timeouts"] += 1
+            if self._got_bytes:
+                self.transport.write(_raw_error(408, f"request headers not received within {limits.header_timeout_s:g}"
+                                                     " s (the server's --header-timeout)", "headers"))
+            self.transport.close()
+
+    return GuardedH11Protocol
+
+
+def uvicorn_config(app: FastAPI, host: str = "127.0.0.1", port: int = 0, log_level: str = "warning") -> uvicorn.Config:
+    """How to run an app of :func:`create_app`: its limits' connection bounds, keep-alive idle timeout, h11.
+
+    uvicorn binds the socket itself: asyncio then sets TCP_NODELAY on every connection (a socket made here
+    with proto 0 would not get it, and Nagle + delayed ACKs add ~40 ms to each response)."""
+    limits: ServerLimits = app.state.limits
+    return uvicorn.Config(app, host=host, port=port, log_level=log_level, access_log=False,
+                          http=guarded_protocol(limits, app.state.service.counts),
+                          timeout_keep_alive=limits.idle_timeout_s, timeout_graceful_shutdown=2)
+
+
 class ServerThread:
-    """Run an app under uvicorn in a background thread (tests, benchmarks, notebooks)::
+    """Run an app of :func:`create_app` under uvicorn in a background thread (tests, benchmarks, notebooks)::
 
         with ServerThread(create_app(policy)) as srv:
             client = PolicyClient(srv.url)
     """
 
     def __init__(self, app, host: str = "127.0.0.1", port: int = 0, log_level: str = "warning") -> None:
-        import uvicorn
-
-        # uvicorn binds the socket itself: asyncio then sets TCP_NODELAY on every connection (a socket made
-        # here with proto 0 would not get it, and Nagle + delayed ACKs add ~40 ms to each response)
-        config = uvicorn.Config(app, host=host, port=port, log_level=log_level, access_log=False,
-                                timeout_graceful_shutdown=2)
-        self.server = uvicorn.Server(config)
+        self.server = uvicorn.Server(uvicorn_config(app, host, port, log_level))
         self.host, self.port = host, port
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
@@ -341,4 +556,5 @@ class ServerThread:
         self.thread.join(timeout=10)
 
 
-__all__ = ["DEFAULT_MAX_BODY_BYTES", "JSON", "MSGPACK", "PolicyService", "ServerThread", "create_app", "metadata_for"]
+__all__ = ["DEFAULT_MAX_BODY_BYTES", "JSON", "MSGPACK", "DeadlineExceeded", "PolicyService", "ServerLimits",
+           "ServerThread", "create_app", "guarded_protocol", "metadata_for", "uvicorn_config"]
