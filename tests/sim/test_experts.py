@@ -30,3 +30,31 @@ def test_seeded_reset_is_deterministic(lift_env):
     assert not np.allclose(a, lift_env.get_state())
     lift_env.reset(seed=11)
     np.testing.assert_array_equal(a, lift_env.get_state())
+
+
+@pytest.mark.parametrize("task", ["Lift", "Stack", "PickPlaceCan"])
+@pytest.mark.parametrize("axis", ["robot_init", "layout"])
+def test_expert_solves_perturbed_initial_states(task, axis):
+    """The robustness axes that move the initial state keep the task solvable: the privileged expert still
+    succeeds from the perturbed robot posture / object layout (so a policy's drop there is the policy's)."""
+    from sawam.sim.env import SimEnv
+    from sawam.sim.experts import make_expert
+    from sawam.sim.perturb import AXES, Perturbation, parse_perturbations
+
+    env = SimEnv(task, cameras=None)
+    expert = make_expert(task, noise=0.05)
+    try:
+        for i in range(2):
+            s = episode_seed(0, i)
+            Perturbation(parse_perturbations(AXES[axis]), s).reset_env(env)
+            expert.reset(seed=s)
+            expert.attach(env)
+            ok = False
+            for _ in range(env.horizon):
+                ok = env.step(expert.select_action())[2]
+                if ok:
+                    break
+            assert ok, f"{task} expert failed under {axis} on episode {i} (phase {expert.phase})"
+    finally:
+        env.close()
+

@@ -1,5 +1,6 @@
-"""LIBERO harness. Always: its protocol loop (fake env), and the sawam side of regeneration (rendered HDF5 ->
-dataset). With ``SAWAM_LIBERO_PYTHON`` (the LIBERO environment, scripts/libero/setup_env.sh): the real
+"""LIBERO harness. Always: its protocol loop (fake env), the sawam side of regeneration (rendered HDF5 ->
+dataset), and the RoboCasa and LIBERO-Plus protocols against stand-in environments (neither can run here: no
+distribution ships their assets). With ``SAWAM_LIBERO_PYTHON`` (the LIBERO environment, scripts/libero/setup_env.sh): the real
 RGB-D check and a one-trial protocol run. The full check is ``bash scripts/libero/smoke_test.sh``."""
 import importlib.util
 import json
@@ -107,3 +108,146 @@ def test_libero_rgbd_and_protocol_in_its_environment(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     res = json.loads((tmp_path / "libero_spatial.json").read_text())
     assert res["runs"]["195/0"]["trials"] == 1 and res["warmup_steps"] == 10
+
+
+# ------------------------------------------------------------------------------------------ RoboCasa
+class FakeRoboCasaEnv:
+    """Stand-in for a RoboCasa kitchen (RoboCasa cannot run here: no distribution ships its kitchen assets).
+    Records what the protocol does to it; its instruction exists only after the reset, as RoboCasa's."""
+
+    action_dim = 12
+
+    def __init__(self, kwargs, succeed_at=None):
+        self.kwargs, self.succeed_at, self.actions, self.resets, self.closed = kwargs, succeed_at, [], 0, False
+
+    @property
+    def instruction(self):
+        assert self.resets == 1, "instruction read before the reset"
+        return "open the drawer in kitchen {}-{}".format(*self.kwargs["layout_and_style_ids"][0])
+
+    def reset(self):
+        self.resets += 1
+
+    def step(self, action):
+        assert action.shape == (self.action_dim,)
+        self.actions.append(np.asarray(action))
+        return self.succeed_at is not None and len(self.actions) >= self.succeed_at
+
+    def observe(self):
+        return {"rgb": {"wrist": np.zeros((8, 8, 3), np.uint8)}, "depth": {"wrist": np.ones((8, 8), np.float32)},
+                "proprio": np.zeros(9, np.float32)}
+
+    def close(self):
+        self.closed = True
+
+
+class RecordingPolicy:
+    """Chunks of the 7-D action [0.1 .. 0.7]; records the instructions it was shown and its reset seeds."""
+
+    def __init__(self, horizon=4):
+        self.horizon, self.instructions, self.seeds = horizon, [], []
+
+    def reset(self, seed=None):
+        self.seeds.append(seed)
+
+    def predict_chunk(self, obs, **kw):
+        self.instructions.append(obs["instruction"])
+        return {"actions": np.tile(np.arange(1, 8) / 10, (1, self.horizon, 1))}
+
+
+def test_robocasa_protocol_scenes_seeds_settle_and_budget():
+    rc = _load("robocasa_eval")
+    assert len(rc.ATOMIC_TASKS) == 24 and rc.ROBOCASA_VERSION == "0.2.0"
+    assert rc.TASK_MAX_STEPS["OpenDoubleDoor"] == 1000 and rc.TASK_MAX_STEPS["CoffeePressButton"] == 300
+    assert rc.TASK_MAX_STEPS["PnPCounterToSink"] == 700 and rc.DEFAULT_SEEDS == (195, 196, 197)
+    envs = []
+
+    def make_env(kwargs):
+        envs.append(FakeRoboCasaEnv(kwargs))
+        return envs[-1]
+
+    pol = RecordingPolicy()
+    run = rc.evaluate_task(make_env, pol, "OpenDrawer", seed=196, trials=23, n_exec=4, with_depth=True,
+                           max_steps=6)
+    assert run["successes"] == 0 and run["trials"] == 23 and run["max_steps"] == 6
+    assert [e.kwargs["layout_and_style_ids"] for e in envs[::10]] == [((1, 1),), ((2, 2),), ((4, 4),)]
+    assert [e.kwargs["seed"] for e in envs[:3]] == [0, 196 * 256, 196 * 512]  # seed * trial * 256
+    assert all(e.kwargs["obj_instance_split"] == "B" and e.kwargs["robots"] == "PandaMobile"
+               and not e.kwargs["randomize_cameras"] for e in envs)
+    assert all(e.resets == 1 and e.closed for e in envs)  # a fresh env per trial, reset once
+    first = envs[0].actions
+    assert len(first) == 10 + 6 and all(not a.any() for a in first[:10])  # settle: 10 all-zero 12-D actions
+    np.testing.assert_allclose(first[10], [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0, 0, 0, 0, -1])
+    assert pol.instructions[0] == "open the drawer in kitchen 1-1" and len(pol.instructions) == 23 * 2
+    assert len(set(pol.seeds)) == 23  # the noise stream restarts per trial, from (seed, task, trial)
+    assert run["successes_per_scene"] == {"1-1": 0, "2-2": 0, "4-4": 0}
+
+    envs.clear()
+
+    def winning_env(kwargs):
+        envs.append(FakeRoboCasaEnv(kwargs, succeed_at=10 + 3))
+        return envs[-1]
+
+    run = rc.evaluate_task(winning_env, RecordingPolicy(), "CoffeePressButton", 195, 2, 4, True)
+    assert run["successes"] == 2 and run["mean_length"] == 3 and run["max_steps"] == 300
+    res = rc.E.summarize({"runs": {"195/OpenDrawer": run, "196/OpenDrawer": {**run, "seed": 196, "successes": 0}}})
+    assert res["per_seed"]["195"]["success_rate"] == 1.0 and res["mean_over_seeds"] == 0.5
+    with pytest.raises(ValueError, match="unknown RoboCasa atomic task 'PickPlaceCounterToCabinet'"):
+        rc.env_kwargs("PickPlaceCounterToCabinet", 195, 0)
+    with pytest.raises(ValueError, match=r"shape \(6,\).*12-D"):
+        rc.full_action(np.zeros(6), 12)
+
+
+# ------------------------------------------------------------------------------------------ LIBERO-Plus
+BOWL = "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate"
+
+
+def test_liberoplus_categories_from_task_names():
+    lp = _load("liberoplus_eval")
+    cases = {f"{BOWL}_view_0_0_100_0_0_initstate_0_noise_3": "Noise", f"{BOWL}_view_15_0_100_0_0_initstate_0": "Camera",
+             f"{BOWL}_view_0_0_100_0_0_initstate_4": "Robot", f"{BOWL}_language_12": "Language",
+             f"{BOWL}_light_3": "Light", f"{BOWL}_table_7": "Background", f"{BOWL}_tb_2": "Background",
+             f"{BOWL}_add_10": "Layout", f"{BOWL}_level2": "Layout", BOWL: "Unperturbed",
+             f"{BOWL}_view_0_0_100_0_0_initstate_0": "Unperturbed"}
+    assert {n: lp.category(n) for n in cases} == cases
+    assert [lp.noise_function(n) for n in (1, 10, 11, 27, 33, 50)] == [
+        ("motion_blur", 1), ("motion_blur", 10), ("gaussian_blur", 1), ("zoom_blur", 7), ("fog", 3),
+        ("glass_blur", 10)]
+    with pytest.raises(ValueError, match="outside LIBERO-Plus's 1..50"):
+        lp.noise_function(51)
+
+
+def test_liberoplus_noise_on_the_agentview_rgb_and_per_category_results():
+    from types import SimpleNamespace
+
+    lp = _load("liberoplus_eval")
+    calls = []
+
+    def fog(img, severity):
+        calls.append(severity)
+        return np.asarray(img, np.float32) * 0.5 + 300.0  # out of range: clipped to uint8
+
+    rgb = np.full((4, 4, 3), 100, np.uint8)
+    assert lp.apply_noise(rgb, 0, SimpleNamespace()) is rgb
+    out = lp.apply_noise(rgb, 34, SimpleNamespace(fog=fog))
+    assert calls == [4] and out.dtype == np.uint8 and (out == 255).all()
+
+    class Env(FakeLiberoEnv):
+        def seed(self, s):
+            self.seeded = s
+
+        def close(self):
+            pass
+
+    names = [f"{BOWL}_light_1", f"{BOWL}_light_2", f"{BOWL}_view_0_0_100_0_0_initstate_0_noise_5"]
+    tasks = [(i, n, "put the bowl on the plate") for i, n in enumerate(names)]
+    wins = {0: 10 + 2, 1: None, 2: 10 + 1}
+    runs = lp.evaluate_tasks(lambda i: Env(succeed_at=wins[i]), RecordingPolicy(), tasks, lambda i: [None],
+                             seed=195, max_steps=5, n_exec=4, with_depth=True, runs={})
+    res = lp.summarize({"runs": runs})
+    assert res["per_category"]["Light"]["success_rate"] == 0.5 and res["per_category"]["Noise"]["successes"] == 1
+    assert res["per_category"]["Total"]["trials"] == 3 and res["per_category"]["Total"]["successes"] == 2
+    assert list(res["per_category"]) == ["Light", "Noise", "Total"]
+    again = lp.evaluate_tasks(lambda i: pytest.fail("resumed task re-run"), RecordingPolicy(), tasks,
+                              lambda i: [None], 195, 5, 4, True, runs=dict(runs))
+    assert again == runs

@@ -5,6 +5,7 @@
     plot_roc(roc report, path)                           ROC curve with AUC and the operating point
     plot_error_box(errors, success, path)                object-region 3D error, successes vs failures
     save_prediction_grid(rows, path)                     true / predicted RGB, true / predicted depth, |error|
+    plot_robustness(table, path)                         success per axis and policy, Wilson 95% bars
 """
 from __future__ import annotations
 
@@ -166,4 +167,37 @@ def save_prediction_grid(rows: Sequence[Mapping[str, Any]], path, title: str | N
                 ax.set_ylabel(str(r["label"]), fontsize=7)
     if title:
         fig.suptitle(title, fontsize=9)
+    return _save(fig, path)
+
+
+def plot_robustness(table: Mapping[str, Any], path) -> Path:
+    """Grouped bars of a :mod:`~sawam.analysis.robustness` table: one group per axis (nominal first), one bar
+    per policy with its Wilson 95% interval; a skipped cell (a policy that ignores the instruction) is marked
+    ``n/a``; each policy's nominal rate is a dotted line in its colour."""
+    axes, names = list(table["axes"]), list(table["policies"])
+    by = {(c["axis"], c["policy"]): c for c in table["cells"]}
+    width = 0.8 / max(len(names), 1)
+    fig = _figure(1.5 + 0.7 * len(axes) * (0.5 + 0.25 * len(names)), 3.6)
+    ax = fig.add_subplot(1, 1, 1)
+    for j, name in enumerate(names):
+        x = np.arange(len(axes)) + (j - (len(names) - 1) / 2) * width
+        rate, lo, hi = (np.full(len(axes), np.nan) for _ in range(3))
+        for i, a in enumerate(axes):
+            c = by.get((a, name))
+            if c is not None and "success_rate" in c:
+                rate[i], (lo[i], hi[i]) = c["success_rate"], c["ci95"]
+            elif c is not None:
+                ax.text(x[i], 0.02, "n/a", ha="center", va="bottom", fontsize=7, rotation=90, color=f"C{j}")
+        ok = np.isfinite(rate)
+        ax.bar(x[ok], 100 * rate[ok], width * 0.9, color=f"C{j}", label=name,
+               yerr=100 * np.stack([rate[ok] - lo[ok], hi[ok] - rate[ok]]), capsize=2, error_kw={"lw": 0.8})
+        if ok[0]:
+            ax.axhline(100 * rate[0], color=f"C{j}", ls=":", lw=0.8)
+    ax.set_xticks(np.arange(len(axes)), axes, rotation=20, ha="right")
+    ax.set_xlim(-0.5, len(axes) - 0.5)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success [%] (Wilson 95%)")
+    ax.set_title(f"{table['task']}: {table['episodes']} episodes per cell", fontsize=9)
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     return _save(fig, path)

@@ -9,6 +9,9 @@ Wire into the main parser with ``sawam.sim.cli.register(subparsers)``; each comm
                [--failure-records DIR [--failure-camera wrist]] [--monitor 0.02]
     sawam regenerate --source data/lift --out data/lift_224 --image-size 224 [--mode states|actions]
     sawam libero-eval --suite libero_spatial --policy-url http://127.0.0.1:8777 --libero-python .venv-libero/bin/python
+    sawam robustness --policy sawam=DIR --policy rgb_only=DIR2 --task Lift --episodes 10 --out results/rob \
+               [--axes camera,lighting,appearance,sensor,robot_init,layout,language] [--axis NAME:SPEC] \
+               [--seed 100] [--horizon N] [--threads 1]
 """
 from __future__ import annotations
 
@@ -106,6 +109,45 @@ def cmd_libero_eval(args) -> int:
     return subprocess.call(cmd)
 
 
+def _named_policies(values: list[str]) -> dict[str, str]:
+    """``NAME=SPEC`` or ``SPEC`` (named by its folder: ``.../sawam/policy`` -> ``sawam``) -> {name: spec}."""
+    out: dict[str, str] = {}
+    for v in values:
+        name, sep, spec = v.partition("=")
+        if not sep:
+            path = Path(v.rstrip("/"))
+            name, spec = (path.parent.name if path.name == "policy" else path.name) or v, v
+        if name in out:
+            raise ValueError(f"--policy: two policies named {name!r}; name them with NAME=SPEC")
+        out[name] = spec
+    return out
+
+
+def _axis_specs(values: list[str]) -> dict[str, str]:
+    """``NAME:key=value,...`` -> {name: perturbation}."""
+    out = {}
+    for v in values:
+        name, sep, spec = v.partition(":")
+        if not sep or not name or not spec:
+            raise ValueError(f"--axis expects NAME:key=value[,key=value], got {v!r}")
+        out[name.strip()] = spec
+    return out
+
+
+def cmd_robustness(args) -> int:
+    from ..analysis.robustness import RobustnessConfig, markdown_table, run_robustness
+
+    cfg = RobustnessConfig(task=args.task, policies=_named_policies(args.policy), out=args.out,
+                           axes=_cams(args.axes), axis_specs=_axis_specs(args.axis), episodes=args.episodes,
+                           seed=args.seed, horizon=args.horizon, threads=args.threads, workers=args.workers,
+                           progress=not args.quiet)
+    table = run_robustness(cfg)
+    print(markdown_table(table))
+    print(f"results: {Path(args.out) / 'robustness.json'}, robustness.md, robustness.png "
+          f"({table['cells_reused']} cells reused, {table['wall_s']:.0f} s)")
+    return 0
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("collect", help="scripted-expert demonstrations -> a LeRobot v3 dataset (RGB-D)")
     p.add_argument("--task", required=True)
@@ -136,7 +178,8 @@ def register(subparsers) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel episode processes")
     p.add_argument("--threads", type=int, help="torch threads per worker (same value: identical results)")
     p.add_argument("--perturb", help="e.g. depth_holes=0.05,rgb_noise=0.02,depth_noise=0.01,camera_pos=0.01,"
-                                     "camera_rot=2,light=0.5")
+                                     "camera_rot=2,light=0.5,appearance=0.6,robot_init=0.15,layout=0.06,language=1 "
+                                     "(docs/simulation.md, Perturbations)")
     p.add_argument("--videos", type=int, default=0, help="rollout videos for the first N episodes of each seed")
     p.add_argument("--out", help="folder for eval_TASK.json and videos/")
     p.add_argument("--failure-records", metavar="DIR",
@@ -159,6 +202,24 @@ def register(subparsers) -> None:
     p.add_argument("--rgb-storage", choices=("video", "image"), default="video")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(fn=cmd_regenerate)
+
+    p = subparsers.add_parser("robustness", help="policies x perturbation axes (LIBERO-Plus style) on the same "
+                                                 "episodes: success table (markdown, JSON) and bar plot")
+    p.add_argument("--policy", action="append", required=True, metavar="[NAME=]SPEC",
+                   help="policy folder, expert[:NOISE], random or http://server; repeat for several")
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, default=10, help="episodes per (axis, policy) cell")
+    p.add_argument("--seed", type=int, default=100, help="run seed of the episodes (disjoint from collection's 0)")
+    p.add_argument("--axes", help="comma-separated axes besides nominal (default: all: camera, lighting, "
+                                  "appearance, sensor, robot_init, layout, language)")
+    p.add_argument("--axis", action="append", default=[], metavar="NAME:SPEC",
+                   help="define or override an axis, e.g. camera:camera_pos=0.05,camera_rot=5")
+    p.add_argument("--horizon", type=int, help="max steps (default: the task's)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (same value: identical results)")
+    p.add_argument("--workers", type=int, default=1, help="parallel episode processes per cell")
+    p.add_argument("--out", required=True, help="folder for robustness.json/.md/.png and cells/")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(fn=cmd_robustness)
 
     p = subparsers.add_parser("libero-eval", help="LIBERO protocol in its own environment, as a policy-server client")
     p.add_argument("--suite", required=True, help="libero_spatial | libero_object | libero_goal | libero_10")

@@ -123,6 +123,7 @@ class SimEnv:
         self._renderer: CameraRenderer | None = None
         self._obs: dict[str, np.ndarray] | None = None
         self._labels: np.ndarray | None = None
+        self._groups: list[str | None] | None = None
         self.steps = 0
 
     # ------------------------------------------------------------------ simulation
@@ -147,12 +148,26 @@ class SimEnv:
         h.update(f"{m.nq},{m.nv},{m.nu},{m.ngeom}".encode())
         return h.hexdigest()[:16]
 
-    def reset(self, seed: int | None = None) -> dict[str, np.ndarray]:
-        """Reset to a seeded initial state (None: continue robosuite's generator)."""
+    def reset(self, seed: int | None = None, joint_offset: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Reset to a seeded initial state (None: continue robosuite's generator). ``joint_offset`` (radians,
+        one per arm joint) shifts the robot's nominal joint positions for this reset only, before robosuite
+        adds its own initialisation noise: the generator's draws, so the objects' placement, are unchanged and
+        the controller starts from the shifted posture (the robot-initial-state robustness axis)."""
         if seed is not None:
             self.env.rng.bit_generator.state = np.random.default_rng(int(seed)).bit_generator.state
-        with contextlib.redirect_stdout(io.StringIO()):
-            self._obs = self.env.reset()
+        robot = self.env.robots[0]
+        nominal = robot.init_qpos
+        if joint_offset is not None:
+            offset = np.asarray(joint_offset, dtype=np.float64).reshape(-1)
+            if offset.shape != (len(nominal),) or not np.isfinite(offset).all():
+                raise ValueError(f"joint_offset: expected {len(nominal)} finite radians (one per arm joint), "
+                                 f"got {np.shape(joint_offset)}")
+            robot.init_qpos = np.asarray(nominal, dtype=np.float64) + offset
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):
+                self._obs = self.env.reset()
+        finally:
+            robot.init_qpos = nominal
         self.steps = 0
         return self._obs
 
@@ -224,19 +239,109 @@ class SimEnv:
                       for c, rc in self.cameras.items()}
         return Frame(rgb, depth, ext, self.proprio(), self.get_state(), masks=labels)
 
+    # ------------------------------------------------------------------ initial-state perturbations
+    def arm_qpos(self) -> np.ndarray:
+        """The arm's joint positions (radians, robosuite's joint order)."""
+        return np.array(self.data.qpos[self.env.robots[0]._ref_joint_pos_indexes], dtype=np.float64)
+
+    def arm_joint_range(self) -> np.ndarray:
+        """``J,2`` joint limits (radians) of the arm's joints."""
+        robot = self.env.robots[0]
+        return np.array([self.model.jnt_range[self.model.joint(j).id] for j in robot.robot_joints], np.float64)
+
+    def nominal_arm_qpos(self) -> np.ndarray:
+        """The robot's nominal initial joint positions (before robosuite's initialisation noise)."""
+        return np.array(self.env.robots[0].init_qpos, dtype=np.float64)
+
+    def init_noise(self) -> dict:
+        """robosuite's initialisation noise of the arm (``{"magnitude": radians, "type": gaussian|uniform}``)."""
+        return dict(self.env.robots[0].initialization_noise)
+
+    def robot_contacts(self) -> int:
+        """Contacts now between a robot geom (arm, gripper, mount) and anything else."""
+        m, d = self.model, self.data
+        robot = m.body_rootid[m.geom_bodyid] == self._robot_root()
+        return int(sum(robot[c.geom1] != robot[c.geom2] for c in d.contact[: d.ncon]))
+
+    def _robot_root(self) -> int:
+        import mujoco
+
+        return int(mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, self.env.robots[0].robot_model.root_body))
+
+    def layout_reference(self) -> np.ndarray:
+        """World point (m) the task's layout ranges are relative to (:attr:`LayoutRange.reference`)."""
+        layout = self.spec.layout
+        if layout is None:
+            raise ValueError(f"task {self.spec.name!r} has no layout ranges (TaskSpec.layout)")
+        return np.array(getattr(self.env, layout.reference), dtype=np.float64).reshape(-1)[:3]
+
+    def object_positions(self, names) -> dict[str, np.ndarray]:
+        """World positions (m) of the named objects' free joints now."""
+        return {n: np.array(self.env.sim.data.get_joint_qpos(self.mujoco_object(n).joints[0])[:3]) for n in names}
+
+    def move_objects(self, positions: Mapping[str, np.ndarray]) -> None:
+        """Put each named object's free joint at a world position (orientation kept, velocity zeroed), then
+        recompute kinematics and observations. Only for the initial state: it writes the simulator."""
+        sim = self.env.sim
+        for name, pos in positions.items():
+            pos = np.asarray(pos, dtype=np.float64).reshape(-1)
+            if pos.shape != (3,) or not np.isfinite(pos).all():
+                raise ValueError(f"move_objects: {name!r} needs a finite (x, y, z) position, got {pos}")
+            joint = self.mujoco_object(name).joints[0]
+            qpos = np.array(sim.data.get_joint_qpos(joint), dtype=np.float64)
+            qpos[:3] = pos
+            sim.data.set_joint_qpos(joint, qpos)
+            sim.data.set_joint_qvel(joint, np.zeros(6))
+        sim.forward()
+        self._obs = self.env._get_observations(force_update=True)
+
+    # ------------------------------------------------------------------ appearance
+    def appearance_groups(self) -> list[str | None]:
+        """Per model geom, the appearance group the appearance axis recolours as one (None: untouched).
+        ``floor`` (world planes), ``walls`` (other world geoms), the arena's table / bins and each object by
+        its root body name; the robot (its root body's subtree: arm, gripper, mount) and mocap markers are
+        never touched."""
+        if self._groups is not None:
+            return list(self._groups)
+        m = self.model
+        robot, out = self._robot_root(), []
+        for g in range(m.ngeom):
+            root = int(m.body_rootid[m.geom_bodyid[g]])
+            if root == robot or m.body_mocapid[root] >= 0:
+                out.append(None)
+            elif root == 0:
+                out.append("floor" if m.geom_type[g] == 0 else "walls")  # mjGEOM_PLANE == 0
+            else:
+                out.append(m.body(root).name)
+        self._groups = out
+        return list(out)
+
+    def texture_materials(self) -> list[int]:
+        """Model materials with a colour texture that belong to no robot geom (the appearance axis's pool)."""
+        m = self.model
+        groups = self.appearance_groups()
+        robot_mats = {int(m.geom_matid[g]) for g in range(m.ngeom) if groups[g] is None}
+        rgb_role = 1  # mjTEXROLE_RGB
+        return [i for i in range(m.nmat) if m.mat_texid[i][rgb_role] >= 0 and i not in robot_mats]
+
     # ------------------------------------------------------------------ segmentation
-    def target_body(self) -> str:
-        """Root body name of the task's target object (:attr:`TaskSpec.target`)."""
-        name, env = self.spec.target, self.env
-        if not name:
-            raise ValueError(f"task {self.spec.name!r} names no target object (TaskSpec.target)")
+    def mujoco_object(self, name: str):
+        """The robosuite MujocoObject ``name``: an attribute of the env (``cube``, ``cubeA``) or the name of
+        one of ``env.objects`` (``Can``)."""
+        env = self.env
         obj = getattr(env, name, None)
         if obj is None or not hasattr(obj, "root_body"):
             found = [o for o in getattr(env, "objects", ()) if getattr(o, "name", None) == name]
             if not found:
-                raise KeyError(f"{self.spec.name}: no target object {name!r} in the robosuite env")
+                raise KeyError(f"{self.spec.name}: no object {name!r} in the robosuite env")
             obj = found[0]
-        return obj.root_body
+        return obj
+
+    def target_body(self) -> str:
+        """Root body name of the task's target object (:attr:`TaskSpec.target`)."""
+        if not self.spec.target:
+            raise ValueError(f"task {self.spec.name!r} names no target object (TaskSpec.target)")
+        return self.mujoco_object(self.spec.target).root_body
 
     def target_position(self) -> np.ndarray:
         """World position (m) of the target object's root body now."""

@@ -30,9 +30,9 @@ import os
 import pickle
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -173,26 +173,32 @@ class EpisodeRunner:
             name = str(policy_spec) if isinstance(policy_spec, (str, os.PathLike)) else type(self.policy).__name__
             self.probe = FailureProbe(cfg, self.env, self.policy, {"spec": name}, self.chunked)
 
-    def _observe(self, pert: Perturbation | None, masks: bool = False, for_policy: bool = True):
-        """``(clean frame, policy frame)``: the render, and (``for_policy``) the render with pixel perturbations
-        applied (their random stream advances only for frames the policy or the video gets)."""
+    def _observe(self, pert: Perturbation | None, step: int, masks: bool = False, for_policy: bool = True):
+        """``(clean frame, policy frame)``: the render, and (``for_policy``) the render with the pixel
+        perturbations of env step ``step`` applied (drawn per step, so the same for every policy)."""
         hook = pert.scene_hook if pert is not None and pert.needs_scene_hook else None
         frame = self.env.observe(scene_hook=hook, masks=masks)
         if not for_policy:
             return frame, None
-        return frame, (frame if pert is None else pert.apply(frame))
+        return frame, (frame if pert is None else pert.apply(frame, step=step))
 
-    def run(self, seed: int, index: int) -> dict[str, Any]:
+    def run(self, seed: int, index: int, perturb: PerturbationSpec | None = None) -> dict[str, Any]:
+        """Play episode ``index`` of run seed ``seed`` under ``perturb`` (None: ``cfg.perturb``)."""
         from .video import RolloutVideo
 
         cfg, env, policy = self.cfg, self.env, self.policy
+        spec = cfg.perturb if perturb is None else perturb
         s = episode_seed(seed, index)
         t0 = time.perf_counter()
-        env.reset(seed=s)
+        pert = Perturbation(spec, s, env=env) if spec.active else None
+        if pert is not None:
+            pert.reset_env(env)  # the seeded reset, plus the robot-initial-state / object-layout perturbations
+        else:
+            env.reset(seed=s)
+        instruction = pert.instruction(env.spec) if pert is not None else env.instruction
         policy.reset(seed=s)
         if hasattr(policy, "attach"):
             policy.attach(env)
-        pert = Perturbation(cfg.perturb, s) if cfg.perturb.active else None
         chunked, probe = self.chunked, self.probe
         if probe is not None:
             probe.reset(seed, index, s)
@@ -214,11 +220,11 @@ class EpisodeRunner:
             probe_due = probe is not None and probe.due(t)
             wants = (video is not None and live) or (self.needs_obs and not (chunked and queue))
             if wants or probe_due:
-                clean, frame = self._observe(pert, masks=probe_due, for_policy=wants)
+                clean, frame = self._observe(pert, t, masks=probe_due, for_policy=wants)
                 renders += int(wants and live)
                 if probe_due:
                     probe.on_frame(t, clean)
-            obs = frame.policy_obs(env.instruction) if frame is not None else None
+            obs = frame.policy_obs(instruction) if frame is not None else None
             if chunked:
                 if not queue:
                     out = policy.predict_chunk(obs, return_future=video is not None or (probe is not None
@@ -234,7 +240,7 @@ class EpisodeRunner:
             else:
                 action = to_numpy(policy.select_action(obs)).reshape(-1)
             if probe is not None and probe.on_action(t, action):  # static predictor: the frame at the grasp
-                probe.on_frame(t, clean if probe_due else self._observe(pert, masks=True, for_policy=False)[0])
+                probe.on_frame(t, clean if probe_due else self._observe(pert, t, masks=True, for_policy=False)[0])
             if video is not None and live:
                 due = [k for k in futures if k <= t]
                 if due:
@@ -252,6 +258,8 @@ class EpisodeRunner:
         rec = {"seed": int(seed), "index": int(index), "episode_seed": s, "success": bool(success),
                "length": length, "renders": renders, "final_state": final, "wall_s": time.perf_counter() - t0,
                "video": str(path) if path else None}
+        if pert is not None and pert.initial:
+            rec["perturbation"] = dict(pert.initial)  # the episode's instruction / joint offset / object centres
         if probe is not None:
             rec.update(probe.finish(success, length))
         return rec
@@ -277,8 +285,9 @@ def _init_worker(cfg: EvalConfig, spec: Any, threads: int | None) -> None:
     _RUNNER = EpisodeRunner(cfg, spec)
 
 
-def _work(job: tuple[int, int]) -> dict[str, Any]:
-    return _RUNNER.run(*job)
+def _work(item: tuple[int, tuple]) -> tuple[int, dict[str, Any]]:
+    position, job = item
+    return position, _RUNNER.run(*job)
 
 
 def summarize(records: list[dict], cfg: EvalConfig) -> dict[str, Any]:
@@ -298,39 +307,37 @@ def summarize(records: list[dict], cfg: EvalConfig) -> dict[str, Any]:
             "mean_length": float(np.mean([r["length"] for r in records])), "per_seed": per_seed}
 
 
-def evaluate(policy: Any, cfg: EvalConfig) -> dict[str, Any]:
-    """Run ``cfg.episodes`` x ``len(cfg.seeds)`` episodes; returns (and with ``cfg.out`` writes) the report."""
-    jobs = [(seed, i) for seed in cfg.seeds for i in range(cfg.episodes)]
-    t0 = time.perf_counter()
-    bar = _progress(len(jobs), cfg)
-    records: list[dict] = []
+Job = tuple[int, int, "PerturbationSpec | None"]  # (run seed, episode index, perturbation or None: cfg's)
+
+
+def _play(policy: Any, cfg: EvalConfig, jobs: Sequence[Job], on_record: Callable[[int, dict], None]) -> None:
+    """Play ``jobs`` with one runner (``cfg.workers <= 1``) or a pool of spawned workers; calls
+    ``on_record(position of the job, record)`` as each episode finishes (in any order with workers)."""
     if cfg.workers <= 1:
         with _torch_threads(cfg.threads):
             runner = EpisodeRunner(cfg, policy)
             try:
-                for job in jobs:
-                    records.append(runner.run(*job))
-                    _tick(bar, records)
+                for position, job in enumerate(jobs):
+                    on_record(position, runner.run(*job))
             finally:
                 runner.close()
-    else:
-        import multiprocessing as mp
+        return
+    import multiprocessing as mp
 
-        try:
-            pickle.dumps(policy)
-        except Exception as e:
-            raise TypeError(f"workers > 1 needs a picklable policy spec (a folder, 'expert', a factory); "
-                            f"got {type(policy).__name__} ({e})") from e
-        threads = cfg.threads if cfg.threads is not None else 1
-        with mp.get_context("spawn").Pool(cfg.workers, _init_worker, (cfg, policy, threads)) as pool:
-            for rec in pool.imap_unordered(_work, jobs):
-                records.append(rec)
-                _tick(bar, records)
-    if bar is not None:
-        bar.close()
+    try:
+        pickle.dumps(policy)
+    except Exception as e:
+        raise TypeError(f"workers > 1 needs a picklable policy spec (a folder, 'expert', a factory); "
+                        f"got {type(policy).__name__} ({e})") from e
+    threads = cfg.threads if cfg.threads is not None else 1
+    with mp.get_context("spawn").Pool(cfg.workers, _init_worker, (cfg, policy, threads)) as pool:
+        for position, rec in pool.imap_unordered(_work, list(enumerate(jobs))):
+            on_record(position, rec)
+
+
+def _report(policy: Any, cfg: EvalConfig, records: list[dict], wall: float) -> dict[str, Any]:
     order = {s: i for i, s in enumerate(cfg.seeds)}
-    records.sort(key=lambda r: (order[r["seed"]], r["index"]))
-    wall = time.perf_counter() - t0
+    records = sorted(records, key=lambda r: (order[r["seed"]], r["index"]))
     cfg_d = {k: v for k, v in asdict(cfg).items() if k not in ("progress", "out", "perturb")}
     report = {"task": cfg.task, "policy": policy if isinstance(policy, str) else type(policy).__name__,
               "config": cfg_d, "perturbations": cfg.perturb.to_dict(), **summarize(records, cfg),
@@ -340,9 +347,67 @@ def evaluate(policy: Any, cfg: EvalConfig) -> dict[str, Any]:
         from .probe import probe_summary
 
         report.update(probe_summary(records, cfg))
+    return report
+
+
+def evaluate(policy: Any, cfg: EvalConfig) -> dict[str, Any]:
+    """Run ``cfg.episodes`` x ``len(cfg.seeds)`` episodes; returns (and with ``cfg.out`` writes) the report."""
+    jobs = [(seed, i, None) for seed in cfg.seeds for i in range(cfg.episodes)]
+    t0 = time.perf_counter()
+    bar = _progress(len(jobs), cfg)
+    records: list[dict] = []
+
+    def on_record(_: int, rec: dict) -> None:
+        records.append(rec)
+        _tick(bar, records)
+
+    try:
+        _play(policy, cfg, jobs, on_record)
+    finally:
+        if bar is not None:
+            bar.close()
+    report = _report(policy, cfg, records, time.perf_counter() - t0)
     if cfg.out:
         _write_json(cfg.out, report)
     return report
+
+
+def evaluate_perturbations(policy: Any, cfg: EvalConfig, perturbs: Mapping[str, PerturbationSpec | str],
+                           on_report: Callable[[str, dict], None] | None = None) -> dict[str, dict[str, Any]]:
+    """:func:`evaluate` under each of several perturbations (name -> spec) with one env and one policy load
+    (one runner, or one worker pool): the same episodes of ``cfg.seeds`` for every name. Returns name ->
+    report (as :func:`evaluate`'s, with ``cfg.perturb`` replaced; ``wall_s`` is the sum of its episodes'
+    wall times); ``on_report(name, report)`` is called as soon as a name's episodes are all done (with one
+    worker: one name after the other, in order). Videos and failure records are not offered here."""
+    if cfg.video_dir or cfg.failure_records or cfg.monitor is not None or cfg.out:
+        raise ValueError("evaluate_perturbations: videos, failure records, the monitor and out are per "
+                         "evaluation; use evaluate() for them")
+    specs = {name: parse_perturbations(p) if isinstance(p, str) else p for name, p in perturbs.items()}
+    episodes = [(seed, i) for seed in cfg.seeds for i in range(cfg.episodes)]
+    jobs = [(seed, i, spec) for spec in specs.values() for seed, i in episodes]
+    names = [name for name in specs for _ in episodes]
+    bar = _progress(len(jobs), cfg)
+    done: dict[str, list[dict]] = {name: [] for name in specs}
+    reports: dict[str, dict[str, Any]] = {}
+    every: list[dict] = []
+
+    def on_record(position: int, rec: dict) -> None:
+        name = names[position]
+        done[name].append(rec)
+        every.append(rec)
+        _tick(bar, every)
+        if len(done[name]) == len(episodes):
+            sub = replace(cfg, perturb=specs[name], progress=False)
+            reports[name] = _report(policy, sub, done[name], float(sum(r["wall_s"] for r in done[name])))
+            if on_report is not None:
+                on_report(name, reports[name])
+
+    try:
+        _play(policy, cfg, jobs, on_record)
+    finally:
+        if bar is not None:
+            bar.close()
+    return {name: reports[name] for name in specs}
 
 
 def _progress(total: int, cfg: EvalConfig):

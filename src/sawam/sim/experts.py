@@ -8,7 +8,8 @@ for the 7-D action units) plus Gaussian noise of std ``noise`` on the six arm di
 to [-1, 1]; the recorded actions are the noisy ones that were executed.
 
 Policy protocol (what :mod:`sawam.sim.evaluate` calls): ``attach(env)`` once per episode (privileged
-access), ``reset(seed)``, ``select_action(obs) -> (7,)``. :class:`RandomPolicy` ignores everything.
+access), ``reset(seed)``, ``select_action(obs) -> (7,)``. :class:`RandomPolicy` ignores everything. Neither
+reads the instruction (``conditions_on_text = False``: the language robustness axis does not apply).
 """
 from __future__ import annotations
 
@@ -108,6 +109,7 @@ class ExpertPolicy:
     """Phase-machine expert for ``task``; ``noise``: action noise std on the arm dimensions."""
 
     needs_observation = False  # privileged: reads the simulator, never the cameras
+    conditions_on_text = False  # the task is built in: the instruction is ignored
 
     def __init__(self, task: str, noise: float = 0.05, seed: int = 0, gain: float = 1.5):
         self.task, self.noise, self.gain = task, float(noise), float(gain)
@@ -216,6 +218,7 @@ class RandomPolicy:
     """Uniform random actions in [-1, 1]^7 (a floor for success rates)."""
 
     needs_observation = False
+    conditions_on_text = False
 
     def __init__(self, seed: int = 0, action_dim: int = 7):
         self.action_dim = action_dim

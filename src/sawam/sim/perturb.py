@@ -1,9 +1,11 @@
-"""Sensor perturbations for robustness checks (LIBERO-Plus-style sensor noise), seeded per episode.
+"""Robustness perturbations (LIBERO-Plus's axes on the robosuite tasks), seeded per episode.
 
     spec = parse_perturbations("depth_holes=0.05,rgb_noise=0.03,camera_pos=0.01")
-    p = Perturbation(spec, seed=episode_seed)       # one per episode
-    frame = env.observe(scene_hook=p.scene_hook)    # pose jitter / lighting act inside the renderer
-    frame = p.apply(frame)                          # pixel noise / depth noise / holes act on the arrays
+    p = Perturbation(spec, seed=episode_seed, env=env)   # one per episode
+    p.reset_env(env)                                 # seeded reset (+ robot initial state / object layout)
+    frame = env.observe(scene_hook=p.scene_hook)     # pose jitter / lighting / appearance act in the renderer
+    frame = p.apply(frame, step=t)                   # pixel noise / depth noise / holes act on the arrays
+    text = p.instruction(env.spec)                   # the instruction (paraphrased by ``language``)
 
 Keys (all default 0 = off):
     rgb_noise     Gaussian pixel noise, std as a fraction of 255 (RGB only: depth has its own noise)
@@ -13,18 +15,46 @@ Keys (all default 0 = off):
     camera_rot    camera orientation jitter, std in degrees, drawn once per episode and camera
     light         lighting change: every light's diffuse/ambient scaled by 1 + light * U(-1, 1) and its
                   direction tilted by up to ``light`` * 30 degrees, drawn once per episode
+    appearance    in [0, 1]: the colour of the table / bins, floor, walls and every object is blended towards
+                  a random colour by this fraction, and with this probability each of them gets another of the
+                  scene's textured materials (or none); drawn once per episode and group
+    robot_init    radians: every arm joint starts offset by ``robot_init * U(0.5, 1)`` with a random sign, on top
+                  of robosuite's initialisation noise (std 0.02 rad in training); redrawn (same stream) while
+                  the robot would start in contact with something
+    layout        metres: each object of the task's layout range starts with its centre outside the training
+                  range by a Chebyshev distance in [layout / 2, layout], inside the task's valid region
+                  (:class:`~sawam.sim.tasks.LayoutRange`), orientation as robosuite drew it
+    language      in [0, 1]: the probability that the episode's instruction is one of the task's paraphrases
+                  (uniformly chosen) instead of the training instruction
 
-Pose jitter moves the GL camera before drawing, so RGB and depth see the same moved camera (the
-reported extrinsics stay the nominal ones, as a policy would believe); lighting changes RGB only.
-Nothing here writes to the simulator: the state, the model and the episode's physics are untouched.
+Sensor perturbations (the first six keys and ``appearance``) never write to the simulator: pose jitter moves the
+GL camera (RGB and depth see the same moved camera; the reported extrinsics stay the nominal ones, as a policy
+would believe), lighting and appearance change RGB only (geometry untouched, so depth is bit-identical).
+``robot_init`` and ``layout`` change the episode's initial state (and only that) in :meth:`Perturbation.reset_env`.
+Every draw comes from the episode seed in its own stream, so a perturbation is the same for every policy.
 """
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
+from typing import Any
 
 import numpy as np
 
 from .env import Frame
+
+# The robustness axes of ``sawam robustness``: name -> perturbation (docs/simulation.md, "Robustness").
+AXES: dict[str, str] = {
+    "camera": "camera_pos=0.03,camera_rot=3",
+    "lighting": "light=0.6",
+    "appearance": "appearance=0.6",
+    "sensor": "rgb_noise=0.03,depth_noise=0.01,depth_holes=0.05",
+    "robot_init": "robot_init=0.15",
+    "layout": "layout=0.06",
+    "language": "language=1",
+}
+
+_STREAMS = {"pixels": 1, "camera": 2, "light": 3, "appearance": 4, "robot": 5, "layout": 6, "language": 7}
+_MAX_DRAWS = 1000
 
 
 @dataclass(frozen=True)
@@ -35,18 +65,28 @@ class PerturbationSpec:
     camera_pos: float = 0.0
     camera_rot: float = 0.0
     light: float = 0.0
+    appearance: float = 0.0
+    robot_init: float = 0.0
+    layout: float = 0.0
+    language: float = 0.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and v >= 0):
-                raise ValueError(f"perturbation {f.name} must be a number >= 0, got {v!r}")
-        if self.depth_holes > 1:
-            raise ValueError(f"depth_holes is a fraction in [0, 1], got {self.depth_holes}")
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise ValueError(f"perturbation {f.name} must be a finite number >= 0, got {v!r}")
+        for name in ("depth_holes", "appearance", "language"):
+            if getattr(self, name) > 1:
+                raise ValueError(f"{name} is a fraction in [0, 1], got {getattr(self, name)}")
 
     @property
     def active(self) -> bool:
         return any(getattr(self, f.name) > 0 for f in fields(self))
+
+    @property
+    def modifies_state(self) -> bool:
+        """Whether the episode's initial state differs from the nominal one (robot_init, layout)."""
+        return self.robot_init > 0 or self.layout > 0
 
     def to_dict(self) -> dict[str, float]:
         return {k: v for k, v in asdict(self).items() if v}
@@ -62,7 +102,10 @@ def parse_perturbations(text: str | None) -> PerturbationSpec:
         key, sep, value = part.strip().partition("=")
         if not sep or key not in names:
             raise ValueError(f"bad perturbation {part!r}: expected key=value with key in {sorted(names)}")
-        kwargs[key] = float(value)
+        try:
+            kwargs[key] = float(value)
+        except ValueError:
+            raise ValueError(f"bad perturbation {part!r}: {key} expects a number, got {value!r}") from None
     return PerturbationSpec(**kwargs)
 
 
@@ -76,28 +119,145 @@ def _small_rotation(rng: np.random.Generator, std_rad: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
 
 
-class Perturbation:
-    """The perturbations of one episode; every draw comes from ``seed`` in a fixed order."""
+def sample_layout(rng: np.random.Generator, layout, strength: float) -> dict[str, np.ndarray]:
+    """Centres ``(x, y)`` (relative to the layout reference) of ``layout.objects``, each outside the training
+    box by a Chebyshev distance in ``[strength / 2, strength]``, inside ``layout.limit`` and at least
+    ``layout.min_distance`` from the ones drawn before (rejection sampling, ``_MAX_DRAWS`` tries per object)."""
+    train, limit = np.asarray(layout.train, np.float64), np.asarray(layout.limit, np.float64)
+    if strength / 2 > float(np.max(limit - train)):
+        raise ValueError(f"layout={strength:g} m: no placement lies {strength / 2:g} m or more outside the training "
+                         f"range {tuple(train)} within the valid region {tuple(limit)}")
+    box = np.minimum(train + strength, limit)
+    out: dict[str, np.ndarray] = {}
+    for name in layout.objects:
+        for _ in range(_MAX_DRAWS):
+            xy = rng.uniform(-box, box)
+            d = layout.outside_distance(xy)
+            if strength / 2 <= d <= strength and all(np.linalg.norm(xy - o) >= layout.min_distance
+                                                     for o in out.values()):
+                out[name] = xy
+                break
+        else:
+            raise ValueError(f"layout={strength:g} m: could not place {name!r} outside the training range "
+                             f"{tuple(train)} within {tuple(limit)} in {_MAX_DRAWS} draws")
+    return out
 
-    def __init__(self, spec: PerturbationSpec, seed: int) -> None:
+
+class Perturbation:
+    """The perturbations of one episode; every draw comes from ``seed`` in its own stream.
+
+    ``env`` (a :class:`~sawam.sim.env.SimEnv`) is needed for ``appearance`` (the scene's geom groups and
+    materials); ``robot_init`` / ``layout`` act in :meth:`reset_env`, ``language`` in :meth:`instruction`."""
+
+    def __init__(self, spec: PerturbationSpec, seed: int, env: Any = None) -> None:
         self.spec = spec
         self.seed = int(seed)
-        self._pixel_rng = np.random.default_rng([self.seed, 1])
+        self._pixel_rng = np.random.default_rng([self.seed, _STREAMS["pixels"]])
         self._pose: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        light_rng = np.random.default_rng([self.seed, 3])
+        light_rng = np.random.default_rng([self.seed, _STREAMS["light"]])
         self._light_scale = 1.0 + spec.light * light_rng.uniform(-1.0, 1.0)
         self._light_rot = _small_rotation(light_rng, np.deg2rad(30.0) * spec.light / np.sqrt(3))
+        self._looks: dict[str, tuple[np.ndarray, int | None]] = {}
+        self._groups: list[str | None] = []
+        self._materials: list[int] = []
+        if spec.appearance > 0:
+            if env is None:
+                raise ValueError("the appearance perturbation needs the SimEnv (Perturbation(spec, seed, env=env))")
+            import mujoco
 
+            self._groups, self._materials = env.appearance_groups(), env.texture_materials()
+            self._geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
+        self.initial: dict[str, Any] = {}  # what reset_env did (joint offset, object centres)
+
+    # ------------------------------------------------------------------ initial state
+    def joint_offset(self, env) -> np.ndarray | None:
+        """The arm's joint offset (radians) of draw ``0`` of this episode (None without ``robot_init``)."""
+        return self._joint_offsets(env)[0] if self.spec.robot_init > 0 else None
+
+    def _joint_offsets(self, env):
+        rng = np.random.default_rng([self.seed, _STREAMS["robot"]])
+        n, m = len(env.nominal_arm_qpos()), self.spec.robot_init
+        return [rng.choice([-1.0, 1.0], n) * m * rng.uniform(0.5, 1.0, n) for _ in range(_MAX_DRAWS // 50)]
+
+    def reset_env(self, env) -> dict:
+        """Reset ``env`` to this episode's seed, then apply ``robot_init`` and ``layout``; returns the low-dim
+        observation. Without them this is ``env.reset(seed)``."""
+        s = self.spec
+        self.initial = {}
+        if s.robot_init > 0:
+            obs = self._reset_robot(env)
+        else:
+            obs = env.reset(seed=self.seed)
+        if s.layout > 0:
+            obs = self._place_objects(env)
+        return obs
+
+    def _reset_robot(self, env) -> dict:
+        nominal, limits = env.nominal_arm_qpos(), env.arm_joint_range()
+        margin = 0.05  # radians kept from every joint limit
+        for offset in self._joint_offsets(env):
+            q = nominal + offset
+            if np.any(q < limits[:, 0] + margin) or np.any(q > limits[:, 1] - margin):
+                continue
+            obs = env.reset(seed=self.seed, joint_offset=offset)
+            if env.robot_contacts() == 0:
+                self.initial["joint_offset"] = [float(x) for x in offset]
+                return obs
+        raise ValueError(f"robot_init={self.spec.robot_init:g} rad: every drawn start posture of episode seed "
+                         f"{self.seed} is in contact or past a joint limit; use a smaller strength")
+
+    def _place_objects(self, env) -> dict:
+        layout = env.spec.layout
+        if layout is None:
+            raise ValueError(f"task {env.spec.name!r} has no layout ranges (TaskSpec.layout): the layout "
+                             f"perturbation is not offered there")
+        rng = np.random.default_rng([self.seed, _STREAMS["layout"]])
+        ref = env.layout_reference()
+        now = env.object_positions(layout.objects)
+        xy = sample_layout(rng, layout, self.spec.layout)
+        target = {n: np.array([ref[0] + xy[n][0], ref[1] + xy[n][1], now[n][2]]) for n in layout.objects}
+        env.move_objects(target)
+        self.initial["objects"] = {n: [float(v) for v in p] for n, p in target.items()}
+        return env.raw_obs
+
+    # ------------------------------------------------------------------ language
+    def instruction(self, task) -> str:
+        """The episode's instruction for a :class:`~sawam.sim.tasks.TaskSpec`: with probability ``language``
+        one of its paraphrases, else its instruction."""
+        p = self.spec.language
+        if p <= 0:
+            return task.instruction
+        if not task.paraphrases:
+            raise ValueError(f"task {task.name!r} has no paraphrases (TaskSpec.paraphrases) for the language "
+                             f"perturbation")
+        rng = np.random.default_rng([self.seed, _STREAMS["language"]])
+        pick = int(rng.integers(len(task.paraphrases)))
+        text = task.paraphrases[pick] if rng.random() < p else task.instruction
+        self.initial["instruction"] = text
+        return text
+
+    # ------------------------------------------------------------------ rendering
     def _camera_offset(self, camera: str) -> tuple[np.ndarray, np.ndarray]:
         if camera not in self._pose:
             # one stream per camera name, so the offsets do not depend on the order cameras are drawn
-            rng = np.random.default_rng([self.seed, 2, *camera.encode()])
+            rng = np.random.default_rng([self.seed, _STREAMS["camera"], *camera.encode()])
             self._pose[camera] = (rng.normal(0.0, self.spec.camera_pos, 3),
                                   _small_rotation(rng, np.deg2rad(self.spec.camera_rot)))
         return self._pose[camera]
 
+    def _look(self, group: str) -> tuple[np.ndarray, int | None]:
+        """(colour RGB in [0, 1], replacement material id or -1 for none, or None to keep) of one group."""
+        if group not in self._looks:
+            rng = np.random.default_rng([self.seed, _STREAMS["appearance"], *group.encode()])
+            colour = rng.uniform(0.0, 1.0, 3)
+            swap = rng.random() < self.spec.appearance
+            pool = [*self._materials, -1]
+            material = int(pool[rng.integers(len(pool))])
+            self._looks[group] = (colour, material if swap else None)
+        return self._looks[group]
+
     def scene_hook(self, scene, camera: str) -> None:
-        """Edit the GL scene of ``camera`` (pose jitter, lighting); only the render scene changes."""
+        """Edit the GL scene of ``camera`` (pose jitter, lighting, appearance); only the render scene changes."""
         s = self.spec
         if s.camera_pos > 0 or s.camera_rot > 0:
             dpos, rot = self._camera_offset(camera)
@@ -111,17 +271,35 @@ class Perturbation:
                 light.diffuse[:] = np.clip(np.asarray(light.diffuse) * self._light_scale, 0.0, 1.0)
                 light.ambient[:] = np.clip(np.asarray(light.ambient) * self._light_scale, 0.0, 1.0)
                 light.dir[:] = self._light_rot @ np.asarray(light.dir)
+        if s.appearance > 0:
+            self._recolour(scene)
+
+    def _recolour(self, scene) -> None:
+        geom_type, a = self._geom_type, self.spec.appearance
+        for i in range(scene.ngeom):
+            g = scene.geoms[i]
+            if g.objtype != geom_type or not 0 <= g.objid < len(self._groups) or self._groups[g.objid] is None:
+                continue
+            colour, material = self._look(self._groups[g.objid])
+            rgba = np.asarray(g.rgba, dtype=np.float64)
+            g.rgba[:3] = (1.0 - a) * rgba[:3] + a * colour  # alpha kept: what is drawn (so depth) is unchanged
+            if material is not None:
+                g.matid = material
 
     @property
     def needs_scene_hook(self) -> bool:
         s = self.spec
-        return s.camera_pos > 0 or s.camera_rot > 0 or s.light > 0
+        return s.camera_pos > 0 or s.camera_rot > 0 or s.light > 0 or s.appearance > 0
 
-    def apply(self, frame: Frame) -> Frame:
-        """A new :class:`Frame` with pixel noise, depth noise and holes applied (the input is not modified)."""
-        s, rng = self.spec, self._pixel_rng
+    def apply(self, frame: Frame, step: int | None = None) -> Frame:
+        """A new :class:`Frame` with pixel noise, depth noise and holes applied (the input is not modified).
+        ``step``: draw the noise of env step ``step`` (one stream per step and camera, so every policy that
+        observes step ``t`` gets the same noise); None: the next draws of one per-episode stream."""
+        s = self.spec
         rgb, depth = dict(frame.rgb), dict(frame.depth)
         for cam in sorted(frame.rgb):
+            rng = self._pixel_rng if step is None else \
+                np.random.default_rng([self.seed, _STREAMS["pixels"], int(step), *cam.encode()])
             if s.rgb_noise > 0:
                 noisy = rgb[cam].astype(np.float32) + rng.normal(0.0, 255.0 * s.rgb_noise, rgb[cam].shape)
                 rgb[cam] = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)

@@ -1,0 +1,277 @@
+"""``sawam robustness``: policies x LIBERO-Plus-style perturbation axes on the same seeded episodes.
+
+    from sawam.analysis.robustness import RobustnessConfig, run_robustness
+    table = run_robustness(RobustnessConfig(task="Lift", policies={"sawam": "runs/sawam/policy"},
+                                            episodes=10, out="results/robustness_lift"))
+
+Every policy plays episodes ``0 .. episodes-1`` of run seed ``seed`` on the nominal task and under each axis
+(:data:`sawam.sim.perturb.AXES`, or ``axis_specs``); episode ``i`` resets the env, the policy and the
+perturbation from ``episode_seed(seed, i)``, so each cell of one axis sees the same initial states, camera
+offsets, lights, colours and instructions for every policy (checked: ``identical_episodes``). The
+language axis is skipped for a policy that ignores its instruction (``conditions_on_text = False``: the
+scripted expert, the random policy) and reported as such.
+
+Output folder: ``robustness.json`` (format ``sawam-robustness-v1``: the config, the policies, the axes and
+one cell per (axis, policy): successes, Wilson 95% interval, drop from nominal in percentage points, every
+episode), ``robustness.md`` (the table) and ``robustness.png`` (bars with the intervals). Each finished cell
+is also written to ``cells/POLICY__AXIS.json`` as it completes; a rerun with the same settings reuses
+matching cells (an interrupted run resumes) and recomputes those whose settings differ.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..sim.evaluate import EvalConfig, evaluate_perturbations, load_policy, wilson_interval
+from ..sim.perturb import AXES, parse_perturbations
+
+FORMAT = "sawam-robustness-v1"
+NOMINAL = "nominal"
+
+
+@dataclass
+class RobustnessConfig:
+    """``policies``: name -> policy spec (a folder, ``expert[:NOISE]``, ``random``, ``http://...``);
+    ``axes``: axis names evaluated besides nominal (default: all of :data:`AXES`); ``axis_specs``: name ->
+    perturbation string, overriding or adding axes; ``episodes`` per cell, from run seed ``seed``;
+    ``horizon``: step budget (None: the task's); ``threads``: torch threads (same value: identical results)."""
+
+    task: str
+    policies: Mapping[str, Any]
+    out: str
+    axes: Sequence[str] | None = None
+    axis_specs: Mapping[str, str] = field(default_factory=dict)
+    episodes: int = 10
+    seed: int = 100
+    horizon: int | None = None
+    threads: int | None = 1
+    workers: int = 1
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.policies:
+            raise ValueError("robustness needs at least one policy")
+        for name in self.policies:
+            if not name or "/" in name or "__" in name or name != name.strip():
+                raise ValueError(f"policy name {name!r}: expected a short name without '/', '__' or spaces")
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        known = {**AXES, **dict(self.axis_specs)}
+        axes = list(self.axes) if self.axes is not None else list(known)
+        unknown = [a for a in axes if a not in known]
+        if unknown:
+            raise ValueError(f"unknown robustness axes {unknown}; known: {sorted(known)} (add one with axis_specs)")
+        if NOMINAL in axes or NOMINAL in self.axis_specs:
+            raise ValueError(f"{NOMINAL!r} is always evaluated and cannot be redefined")
+        self.axes = list(dict.fromkeys(axes))
+        for a in self.axes:  # fail now, not after an hour of rollouts
+            if not parse_perturbations(known[a]).active:
+                raise ValueError(f"axis {a!r}: perturbation {known[a]!r} perturbs nothing")
+
+    def axis_table(self) -> dict[str, dict[str, float]]:
+        """Axis name -> perturbation (``{}`` for nominal), in evaluation order."""
+        known = {**AXES, **dict(self.axis_specs)}
+        return {NOMINAL: {}, **{a: parse_perturbations(known[a]).to_dict() for a in self.axes}}
+
+
+def conditions_on_text(policy: Any) -> bool:
+    """Whether a policy reads the instruction: its ``conditions_on_text`` attribute if it has one, else False
+    for policies that observe nothing (``needs_observation = False``) and True otherwise (a SAWAMPolicy
+    embeds it; a policy server receives it)."""
+    flag = getattr(policy, "conditions_on_text", None)
+    if flag is not None:
+        return bool(flag)
+    return bool(getattr(policy, "needs_observation", True))
+
+
+def _spec_name(spec: Any) -> str:
+    return str(spec) if isinstance(spec, (str, os.PathLike)) else type(spec).__name__
+
+
+def _cell_key(cfg: RobustnessConfig, policy: str, axis: str, perturb: Mapping[str, float]) -> dict[str, Any]:
+    return {"task": cfg.task, "policy": policy, "spec": _spec_name(cfg.policies[policy]), "axis": axis,
+            "perturbations": dict(perturb), "episodes": cfg.episodes, "seed": cfg.seed, "horizon": cfg.horizon,
+            "threads": cfg.threads}
+
+
+def _write_json(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+def _cached_cell(path: Path, key: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The stored cell at ``path`` if it was made with exactly ``key``'s settings, else None."""
+    if not path.is_file():
+        return None
+    try:
+        cell = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None  # a damaged file is recomputed (and replaced atomically)
+    return cell if cell.get("key") == json.loads(json.dumps(key)) else None
+
+
+def _episode_rows(report: Mapping[str, Any]) -> list[dict[str, Any]]:
+    keep = ("index", "episode_seed", "success", "length", "perturbation")
+    return [{k: r[k] for k in keep if k in r} for r in report["episodes_detail"]]
+
+
+def _cell(report: Mapping[str, Any]) -> dict[str, Any]:
+    return {"successes": int(sum(r["success"] for r in report["episodes_detail"])), "episodes": report["episodes"],
+            "mean_length": report["mean_length"], "wall_s": report["wall_s"],
+            "episodes_detail": _episode_rows(report)}
+
+
+def _policy_cells(cfg: RobustnessConfig, name: str, axes: Mapping[str, Mapping[str, float]],
+                  out: Path) -> tuple[dict[str, Any], dict[str, dict[str, Any]], int]:
+    """``(policy info, axis -> cell, cells reused)`` of one policy: stored cells whose settings match are
+    reused, the language cell of a policy that ignores its instruction is skipped, the rest are evaluated with
+    one policy load (:func:`~sawam.sim.evaluate.evaluate_perturbations`) and each is written as it finishes."""
+    spec = cfg.policies[name]
+    policy = load_policy(spec, cfg.task)  # once: what it reads, and (one worker) the object that plays
+    text = conditions_on_text(policy)
+    info = {"spec": _spec_name(spec), "conditions_on_text": text}
+    cells: dict[str, dict[str, Any]] = {}
+    keys = {axis: _cell_key(cfg, name, axis, perturb) for axis, perturb in axes.items()}
+    path = {axis: out / "cells" / f"{name}__{axis}.json" for axis in axes}
+    todo, reused = {}, 0
+    for axis, perturb in axes.items():
+        cached = _cached_cell(path[axis], keys[axis])
+        if cached is not None:
+            cells[axis], reused = cached, reused + 1
+        elif perturb.get("language", 0) > 0 and not text:
+            cells[axis] = {"key": keys[axis], "skipped": "the policy ignores the instruction"}
+            _write_json(path[axis], cells[axis])
+        else:
+            todo[axis] = ",".join(f"{k}={v}" for k, v in perturb.items())
+
+    def finished(axis: str, report: Mapping[str, Any]) -> None:
+        cells[axis] = {"key": keys[axis], **_cell(report)}
+        _write_json(path[axis], cells[axis])
+        if cfg.progress:
+            print(f"robustness {cfg.task}: {name} / {axis}: {_cell_text(cells[axis])}", flush=True)
+
+    if todo:
+        ecfg = EvalConfig(task=cfg.task, episodes=cfg.episodes, seeds=(cfg.seed,), horizon=cfg.horizon,
+                          workers=cfg.workers, threads=cfg.threads, progress=cfg.progress)
+        evaluate_perturbations(policy if cfg.workers <= 1 else spec, ecfg, todo, on_report=finished)
+    elif hasattr(policy, "close"):
+        policy.close()
+    return info, {a: cells[a] for a in axes}, reused
+
+
+def run_robustness(cfg: RobustnessConfig) -> dict[str, Any]:
+    """Evaluate every (axis, policy) cell (reusing finished ones), write the JSON / markdown / plot; returns
+    the table (see the module docstring)."""
+    out = Path(cfg.out)
+    axes = cfg.axis_table()
+    t0 = time.perf_counter()
+    cells: list[dict[str, Any]] = []
+    policies: dict[str, dict[str, Any]] = {}
+    reused = 0
+    for name in cfg.policies:
+        policies[name], by_axis, n = _policy_cells(cfg, name, axes, out)
+        reused += n
+        cells += [{"axis": a, "policy": name, **{k: v for k, v in c.items() if k != "key"}} for a, c in by_axis.items()]
+    table = build_table(cfg, axes, policies, cells)
+    table["wall_s"] = time.perf_counter() - t0
+    table["cells_reused"] = reused
+    write_outputs(table, out)
+    return table
+
+
+def build_table(cfg: RobustnessConfig, axes: Mapping[str, Mapping[str, float]], policies: Mapping[str, Any],
+                cells: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Add rate, Wilson 95% interval and drop from nominal (percentage points, positive = worse) to every
+    evaluated cell, and per axis whether all policies played identical episodes."""
+    nominal = {c["policy"]: c["successes"] / c["episodes"] for c in cells if c["axis"] == NOMINAL and "successes" in c}
+    rows = []
+    for c in cells:
+        row = dict(c)
+        if "successes" in c:
+            k, n = int(c["successes"]), int(c["episodes"])
+            row["success_rate"] = k / n
+            row["ci95"] = list(wilson_interval(k, n))
+            base = nominal.get(c["policy"])
+            row["drop_pp"] = None if base is None else 100.0 * (base - k / n)
+        rows.append(row)
+    same = {}
+    for axis in axes:
+        plays = [[(e["episode_seed"], json.dumps(e.get("perturbation"), sort_keys=True)) for e in r["episodes_detail"]]
+                 for r in rows if r["axis"] == axis and "episodes_detail" in r]
+        same[axis] = all(p == plays[0] for p in plays)
+    return {"format": FORMAT, "task": cfg.task, "episodes": cfg.episodes, "seed": cfg.seed, "horizon": cfg.horizon,
+            "threads": cfg.threads, "policies": dict(policies), "axes": {a: dict(p) for a, p in axes.items()},
+            "identical_episodes": same, "cells": rows}
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.0f}%"
+
+
+def _cell_text(c: Mapping[str, Any]) -> str:
+    if "skipped" in c:
+        return f"n/a ({c['skipped']})"
+    k, n = int(c["successes"]), int(c["episodes"])
+    lo, hi = wilson_interval(k, n)
+    return f"{_pct(k / n)} [{_pct(lo)}, {_pct(hi)}] ({k}/{n})"
+
+
+def _axis_text(perturb: Mapping[str, float]) -> str:
+    return ", ".join(f"{k}={v:g}" for k, v in perturb.items()) or "-"
+
+
+def markdown_table(table: Mapping[str, Any]) -> str:
+    """The table as markdown: one row per axis; per policy its success [Wilson 95%] (k/n) and the drop."""
+    names = list(table["policies"])
+    by = {(c["axis"], c["policy"]): c for c in table["cells"]}
+    horizon = table["horizon"] if table["horizon"] is not None else "the task's"
+    lines = [f"# Robustness: {table['task']}",
+             "",
+             f"{table['episodes']} episodes per cell (run seed {table['seed']}, the same episodes for every policy), "
+             f"step budget {horizon}, torch threads {table['threads']}. Success [Wilson 95% interval] (successes/"
+             f"episodes); drop = nominal minus perturbed success in percentage points (positive = worse).",
+             "",
+             "| axis | perturbation | " + " | ".join(f"{n} | {n} drop" for n in names) + " |",
+             "|---|---|" + "---|---|" * len(names)]
+    for axis, perturb in table["axes"].items():
+        parts = []
+        for n in names:
+            c = by.get((axis, n))
+            if c is None:
+                parts += ["-", "-"]
+                continue
+            drop = c.get("drop_pp")
+            parts += [_cell_text(c), "-" if axis == "nominal" or drop is None else f"{drop:+.0f} pp"]
+        lines.append(f"| {axis} | {_axis_text(perturb)} | " + " | ".join(parts) + " |")
+    lines.append("")
+    for n, p in table["policies"].items():
+        lines.append(f"- `{n}`: `{p['spec']}`" + ("" if p["conditions_on_text"] else
+                                                  " (ignores the instruction: no language cell)"))
+    bad = [a for a, ok in table["identical_episodes"].items() if not ok]
+    if bad:
+        lines.append(f"- WARNING: the policies did not play identical episodes on axes {bad}")
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(table: Mapping[str, Any], out: str | os.PathLike) -> dict[str, Path]:
+    """``robustness.json``, ``robustness.md`` and ``robustness.png`` in ``out`` (each written atomically)."""
+    from .plots import plot_robustness
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"json": out / "robustness.json", "markdown": out / "robustness.md", "plot": out / "robustness.png"}
+    _write_json(paths["json"], table)
+    tmp = out / ".robustness.md.tmp"
+    tmp.write_text(markdown_table(table))
+    os.replace(tmp, paths["markdown"])
+    tmp = out / ".robustness.png.tmp"
+    plot_robustness(table, tmp)
+    os.replace(tmp, paths["plot"])
+    return paths

@@ -1,0 +1,130 @@
+"""``sawam robustness``: the table's arithmetic, its validation, and the command end to end on the shipped Lift
+SA-WAM checkpoint and the scripted expert (1 episode per cell, short horizon)."""
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before robosuite imports mujoco
+pytest.importorskip("robosuite")
+
+from sawam.analysis.robustness import RobustnessConfig, build_table, markdown_table  # noqa: E402
+from sawam.sim.evaluate import wilson_interval  # noqa: E402
+from sawam.sim.perturb import AXES  # noqa: E402
+from sawam.sim.tasks import TASKS  # noqa: E402
+
+SAWAM = Path(__file__).resolve().parents[2] / "src" / "sawam" / "assets" / "demo_lift" / "sawam" / "policy"
+
+
+def _episodes(seeds, perturbation=None):
+    return [{"index": i, "episode_seed": s, "success": True, "length": 10, "perturbation": perturbation}
+            for i, s in enumerate(seeds)]
+
+
+def test_table_rates_intervals_and_drops():
+    cfg = RobustnessConfig("Lift", {"a": "expert", "b": "random"}, out="unused", axes=["camera", "language"],
+                           episodes=10)
+    axes = cfg.axis_table()
+    assert list(axes) == ["nominal", "camera", "language"] and axes["camera"] == {"camera_pos": 0.03, "camera_rot": 3}
+    cells = [{"axis": "nominal", "policy": "a", "successes": 8, "episodes": 10, "episodes_detail": _episodes([1, 2])},
+             {"axis": "nominal", "policy": "b", "successes": 3, "episodes": 10, "episodes_detail": _episodes([1, 2])},
+             {"axis": "camera", "policy": "a", "successes": 5, "episodes": 10, "episodes_detail": _episodes([1, 2])},
+             {"axis": "camera", "policy": "b", "successes": 4, "episodes": 10, "episodes_detail": _episodes([1, 3])},
+             {"axis": "language", "policy": "a", "skipped": "the policy ignores the instruction"},
+             {"axis": "language", "policy": "b", "successes": 0, "episodes": 10,
+              "episodes_detail": _episodes([1, 2], {"instruction": "x"})}]
+    policies = {"a": {"spec": "expert", "conditions_on_text": False}, "b": {"spec": "random", "conditions_on_text": True}}
+    table = build_table(cfg, axes, policies, cells)
+    by = {(c["axis"], c["policy"]): c for c in table["cells"]}
+    assert by["camera", "a"]["drop_pp"] == pytest.approx(30.0) and by["camera", "b"]["drop_pp"] == pytest.approx(-10.0)
+    assert by["language", "b"]["drop_pp"] == pytest.approx(30.0) and by["nominal", "a"]["drop_pp"] == 0.0
+    assert by["camera", "a"]["ci95"] == pytest.approx(list(wilson_interval(5, 10)))
+    assert "success_rate" not in by["language", "a"]
+    assert table["identical_episodes"] == {"nominal": True, "camera": False, "language": True}
+    md = markdown_table(table)
+    assert "| camera | camera_pos=0.03, camera_rot=3 | 50% [24%, 76%] (5/10) | +30 pp | 40% [17%, 69%] (4/10) | -10 pp |" in md
+    assert "n/a (the policy ignores the instruction)" in md and "ignores the instruction: no language cell" in md
+    assert "WARNING" in md and "['camera']" in md
+
+
+def test_config_is_validated():
+    with pytest.raises(ValueError, match="unknown robustness axes"):
+        RobustnessConfig("Lift", {"a": "expert"}, out="x", axes=["weather"])
+    with pytest.raises(ValueError, match="perturbs nothing"):
+        RobustnessConfig("Lift", {"a": "expert"}, out="x", axis_specs={"camera": "camera_pos=0"})
+    with pytest.raises(ValueError, match="nominal"):
+        RobustnessConfig("Lift", {"a": "expert"}, out="x", axis_specs={"nominal": "light=0.2"})
+    with pytest.raises(ValueError, match="policy name"):
+        RobustnessConfig("Lift", {"a/b": "expert"}, out="x")
+    with pytest.raises(ValueError, match="at least one policy"):
+        RobustnessConfig("Lift", {}, out="x")
+    with pytest.raises(ValueError, match="bad perturbation"):
+        RobustnessConfig("Lift", {"a": "expert"}, out="x", axis_specs={"wind": "wind=3"})
+    cfg = RobustnessConfig("Lift", {"a": "expert"}, out="x", axes=["layout"], axis_specs={"layout": "layout=0.04"})
+    assert cfg.axis_table() == {"nominal": {}, "layout": {"layout": 0.04}}
+
+
+def test_cli_errors_name_the_option(tmp_path, capsys):
+    from sawam.cli import main
+
+    assert main(["robustness", "--policy", "expert", "--task", "Lift", "--axis", "camera", "--out",
+                 str(tmp_path)]) == 2
+    assert "--axis expects NAME:key=value" in capsys.readouterr().err
+    assert main(["robustness", "--policy", "expert", "--policy", "expert", "--task", "Lift", "--out",
+                 str(tmp_path)]) == 2
+    assert "two policies named 'expert'" in capsys.readouterr().err
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_robustness_end_to_end(tmp_path, capsys):
+    """Both kinds of policy on every axis: the same episodes for both, the language cell skipped for the
+    expert (it ignores text) and played with a paraphrase by SA-WAM, outputs written; a rerun reuses every
+    cell, and a changed axis is recomputed (and only it)."""
+    from PIL import Image
+
+    from sawam.cli import main
+
+    out = tmp_path / "rob"
+    args = ["robustness", "--policy", f"sawam={SAWAM}", "--policy", "expert", "--task", "Lift", "--episodes", "1",
+            "--horizon", "48", "--threads", "1", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    table = json.loads((out / "robustness.json").read_text())
+    assert table["format"] == "sawam-robustness-v1" and list(table["axes"]) == ["nominal", *AXES]
+    assert table["policies"]["sawam"]["conditions_on_text"] is True
+    assert table["policies"]["expert"]["conditions_on_text"] is False
+    by = {(c["axis"], c["policy"]): c for c in table["cells"]}
+    assert len(by) == 2 * len(table["axes"])
+    assert by["language", "expert"]["skipped"] and "successes" not in by["language", "expert"]
+    assert by["language", "sawam"]["episodes_detail"][0]["perturbation"]["instruction"] in TASKS["Lift"].paraphrases
+    assert by["nominal", "expert"]["successes"] == 1  # the expert lifts the cube in 42 steps
+    assert all(table["identical_episodes"].values())
+    lay = [by["layout", p]["episodes_detail"][0]["perturbation"]["objects"]["cube"] for p in ("sawam", "expert")]
+    assert lay[0] == lay[1]
+    ref = np.array([0.0, 0.0])  # Lift's table_offset (x, y)
+    assert TASKS["Lift"].layout.outside_distance(np.array(lay[0][:2]) - ref) >= 0.03
+    for c in table["cells"]:
+        if "successes" in c:
+            nominal = by["nominal", c["policy"]]["success_rate"]
+            assert c["drop_pp"] == pytest.approx(100 * (nominal - c["success_rate"]))
+            assert c["ci95"] == pytest.approx(list(wilson_interval(c["successes"], c["episodes"])))
+            assert c["episodes_detail"][0]["length"] <= 48
+    md = (out / "robustness.md").read_text()
+    for axis in table["axes"]:
+        assert f"| {axis} |" in md
+    with Image.open(out / "robustness.png") as img:
+        assert img.size[0] > 300 and img.size[1] > 200
+    assert sorted(p.name for p in (out / "cells").iterdir()) == sorted(f"{p}__{a}.json" for p in ("sawam", "expert")
+                                                                        for a in table["axes"])
+    capsys.readouterr()
+
+    assert main(args + ["--axis", "camera:camera_pos=0.05"]) == 0  # only the camera cells change settings
+    again = json.loads((out / "robustness.json").read_text())
+    assert again["cells_reused"] == 2 * len(table["axes"]) - 2
+    assert again["axes"]["camera"] == {"camera_pos": 0.05}
+    by2 = {(c["axis"], c["policy"]): c for c in again["cells"]}
+    for key, c in by.items():
+        if key[0] != "camera":
+            assert by2[key] == c, key
+    assert "cells reused" in capsys.readouterr().out
