@@ -5,8 +5,21 @@ The from-scratch path trains for 2 steps; the ablation reuses the demo's runs an
 import json
 import os
 
+import pytest
+
 from sawam.analysis.ablate import ablation_table, run_ablation, write_ablation
 from sawam.demo import DemoConfig, run_demo
+
+
+def _check_successes(ev: dict, episodes: int, horizon: int) -> int:
+    """The evaluation's success figures agree with its own episode records; returns the successful episodes."""
+    detail = ev["episodes_detail"]
+    wins = sum(bool(r["success"]) for r in detail)
+    assert ev["episodes"] == len(detail) == episodes
+    assert ev["per_seed"][0]["successes"] == wins and ev["success_rate"] == wins / episodes
+    lengths = [r["length"] for r in detail]
+    assert all(1 <= n <= horizon for n in lengths) and ev["mean_length"] == pytest.approx(sum(lengths) / episodes)
+    return wins
 
 
 def test_short_demo_end_to_end(tmp_path):
@@ -20,7 +33,8 @@ def test_short_demo_end_to_end(tmp_path):
         assert (cfg.out / name).stat().st_size > 1000, name
     for run in ("sawam", "rgb_only"):
         ev = json.loads((cfg.out / run / "eval.json").read_text())
-        assert ev["episodes"] == 2 and 0.0 <= ev["success_rate"] <= 1.0
+        wins = _check_successes(ev, episodes=2, horizon=20)
+        assert f"| {run} | {wins / 2:.0%} ({wins}/2) |" in text  # the report states the evaluation's figure
         assert (cfg.out / run / "policy" / "model.safetensors").is_file()
         assert any((cfg.out / "videos" / run).glob("*.mp4"))
     # a second run reuses data, caches and finished runs
@@ -35,9 +49,11 @@ def test_short_demo_end_to_end(tmp_path):
     assert (cfg.out / "sawam_linear" / "policy" / "depth_codec.json").is_file()
     codec = json.loads((cfg.out / "sawam_linear" / "policy" / "depth_codec.json").read_text())
     assert codec["mode"] == "linear"
-    assert rows["linear"]["metrics"]["step"] == 2 and rows["linear"]["eval"]["episodes"] == 2
+    assert rows["linear"]["metrics"]["step"] == 2
+    wins = _check_successes(rows["linear"]["eval"], episodes=2, horizon=20)
     table = write_ablation(cfg, rows).read_text()
-    assert table.count("\n| ") == 4 and "| linear | linear |" in table and "| rgb_only | none (RGB only) |" in table
+    assert table.count("\n| ") == 4 and "| rgb_only | none (RGB only) |" in table
+    assert f"| linear | linear | {wins / 2:.0%} ({wins}/2) |" in table
     assert ablation_table(rows) in table
 
 
@@ -58,4 +74,7 @@ def test_demo_evaluates_the_shipped_checkpoints(tmp_path):
         assert (run / "metrics.jsonl").read_text() == (CHECKPOINT_ASSET / name / "metrics.jsonl").read_text()
         policy = SAWAMPolicy.from_pretrained(run / "policy")
         assert policy.cfg.policy.with_depth is depth and policy.cfg.policy.cameras == ("wrist", "agentview")
-        assert json.loads((run / "eval.json").read_text())["config"]["seeds"] == [cfg.eval_seed]
+        ev = json.loads((run / "eval.json").read_text())
+        assert ev["config"]["seeds"] == [cfg.eval_seed]
+        wins = _check_successes(ev, episodes=1, horizon=10)
+        assert f"| {name} | {wins:.0%} ({wins}/1) |" in text

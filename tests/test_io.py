@@ -76,3 +76,47 @@ def test_recover_atomic_removes_temporaries_and_puts_back_an_orphaned_old(tmp_pa
     assert sorted(p.name for p in removed) == [".cfg.old", ".metrics.jsonl.99aa.tmp", ".step-00000006.1a2b3c4d.tmp"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cfg", "keep.json", "policy"]
     assert (tmp_path / "policy" / "config.json").read_text() == "{}"
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    from sawam.io import atomic_path
+
+    write_json(tmp_path / "a.json", {"v": 1})
+    with pytest.raises(RuntimeError, match="writer died"):
+        with atomic_path(tmp_path / "a.json") as tmp:
+            tmp.write_text('{"v": 2, "trunc')
+            raise RuntimeError("writer died")
+    assert read_json(tmp_path / "a.json") == {"v": 1}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]
+
+
+def test_a_failed_folder_write_leaves_the_old_folder_whole(tmp_path):
+    with atomic_dir(tmp_path / "policy") as tmp:
+        write_json(tmp / "config.json", {"step": 1})
+    with pytest.raises(RuntimeError, match="export died"):
+        with atomic_dir(tmp_path / "policy") as tmp:
+            write_json(tmp / "config.json", {"step": 2})
+            raise RuntimeError("export died")
+    assert read_json(tmp_path / "policy" / "config.json") == {"step": 1}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["policy"]
+
+
+def test_readers_name_the_file_and_what_is_wrong(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"absent\.json: no such file"):
+        read_json(tmp_path / "absent.json")
+    (tmp_path / "bad.json").write_text('{"a": ')
+    with pytest.raises(ValueError, match=r"bad\.json: not valid JSON"):
+        read_json(tmp_path / "bad.json")
+    (tmp_path / "w.safetensors").write_bytes(b"\x08\x00\x00\x00\x00\x00\x00\x00{}")
+    with pytest.raises(ValueError, match=r"w\.safetensors: not a readable safetensors file"):
+        read_safetensors(tmp_path / "w.safetensors")
+    with pytest.raises(FileNotFoundError, match=r"none\.safetensors: no such file"):
+        read_safetensors(tmp_path / "none.safetensors")
+
+
+def test_safetensors_takes_views_and_tensors_with_gradients(tmp_path):
+    w = torch.arange(12.0, requires_grad=True).view(3, 4)
+    write_safetensors(tmp_path / "w.safetensors", {"t": w.t(), "g": w * 2}, metadata={"format": "sawam"})
+    back = read_safetensors(tmp_path / "w.safetensors")
+    assert torch.equal(back["t"], w.detach().t()) and torch.equal(back["g"], w.detach() * 2)
+    assert not back["g"].requires_grad

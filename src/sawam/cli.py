@@ -15,35 +15,30 @@ import sys
 import time
 from collections.abc import Sequence
 
+from . import demo_cli
+from .analysis import cli as analysis_cli
+from .config import PRESETS, preset
+from .data import cache_cli
+from .data import cli as data_cli
+from .overrides import parse_overrides
+from .serve import cli as serve_cli
+from .sim import cli as sim_cli
 from .synthetic import synthetic_observation
 from .threads import apply_threads
+from .train import cli as train_cli
 
 QUIET_COMMANDS = ("presets", "config")  # no torch work: no thread choice to print
-
-
-def _parse_overrides(pairs: Sequence[str]) -> dict:
-    out = {}
-    for pair in pairs:
-        key, sep, raw = pair.partition("=")
-        if not sep:
-            raise SystemExit(f"--set expects key=value, got {pair!r}")
-        try:
-            out[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            out[key] = raw
-    return out
+# each area registers its own subcommands; their heavy imports happen inside the commands (sawam --help stays fast)
+COMMAND_MODULES = (demo_cli, data_cli, cache_cli, train_cli, sim_cli, serve_cli, analysis_cli)
+_parse_overrides = parse_overrides  # the old private name, still imported by benchmarks/bench_serve.py
 
 
 def _config(args):
-    from .config import preset
-
     cfg = preset(args.preset)
-    return cfg.replace(**_parse_overrides(args.set)) if args.set else cfg
+    return cfg.replace(**parse_overrides(args.set)) if args.set else cfg
 
 
 def cmd_presets(args) -> int:
-    from .config import PRESETS, preset
-
     for name in PRESETS:
         cfg = preset(name)
         p = cfg.policy
@@ -62,7 +57,7 @@ def cmd_config(args) -> int:
 def cmd_predict(args) -> int:
     import torch
 
-    from .depth import DepthCodec
+    from .depth_fit import depth_codec_for
     from .policy import SAWAMPolicy
 
     t0 = time.perf_counter()
@@ -71,10 +66,8 @@ def cmd_predict(args) -> int:
         cfg = policy.cfg
     else:
         cfg = _config(args)
-        codec = None
-        if cfg.policy.with_depth:
-            sample = synthetic_observation(cfg, seed=1000, batch=4)["depth"]
-            codec = DepthCodec.fit(sample, mode=cfg.policy.depth_mode, fill=cfg.policy.depth_fill)
+        codec = depth_codec_for(cfg, synthetic_observation(cfg, seed=1000, batch=4)["depth"]) \
+            if cfg.policy.with_depth else None
         policy = SAWAMPolicy.build(cfg, codec=codec)
     built = time.perf_counter() - t0
     obs = synthetic_observation(cfg, seed=args.seed)
@@ -118,16 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--future", action="store_true", help="also decode the predicted future RGB-D")
     p.add_argument("--save", help="save the policy folder here")
     p.set_defaults(fn=cmd_predict)
-    from . import demo
-    from .analysis import ablate
-    from .analysis import cli as analysis_cli
-    from .data import cache_cli
-    from .data import cli as data_cli
-    from .serve import cli as serve_cli
-    from .sim import cli as sim_cli
-    from .train import cli as train_cli
-
-    for module in (demo, data_cli, cache_cli, train_cli, sim_cli, serve_cli, analysis_cli, ablate):  # each area registers its own subcommands; heavy imports stay inside them
+    for module in COMMAND_MODULES:
         module.register(sub)
     return parser
 

@@ -176,3 +176,22 @@ def test_write_hdf5_is_atomic(tmp_path, eps):
     with pytest.raises(ValueError, match=r"out.hdf5: episode 1: actions has NaN/inf"):
         write_hdf5(out, bad)
     assert list(tmp_path.iterdir()) == []  # neither the file nor a temporary is left
+
+
+def test_the_mapping_module_is_what_reader_and_writer_share():
+    """HDF5Mapping and its conventions live in sawam.data.hdf5_mapping (reader and writer import them from there,
+    no cycle); sawam.data.hdf5 re-exports the public names."""
+    from sawam.data import hdf5, hdf5_mapping, hdf5_write
+
+    assert hdf5.HDF5Mapping is hdf5_mapping.HDF5Mapping is hdf5_write.HDF5Mapping
+    assert hdf5.PRESETS is hdf5_mapping.PRESETS and hdf5.write_hdf5 is hdf5_write.write_hdf5
+    frames = np.arange(2 * 3 * 4).reshape(2, 3, 4)
+    for mode, expect in (("vertical", frames[:, ::-1]), ("rot180", frames[:, ::-1, ::-1])):
+        m = HDF5Mapping(flip_images=True, flip_mode=mode)
+        flipped = hdf5_mapping.flip_frames(frames, m)
+        assert np.array_equal(flipped, expect) and flipped.flags["C_CONTIGUOUS"]
+        assert np.array_equal(hdf5_mapping.flip_frames(flipped, m), frames)  # an involution
+    assert hdf5_mapping.flip_frames(frames, HDF5Mapping()) is frames
+    names = ["demo_10", "demo_2", "extra", "demo_1"]
+    assert sorted(names, key=hdf5_mapping.demo_sort_key) == ["demo_1", "demo_2", "demo_10", "extra"]
+    assert [hdf5_mapping.text_value(v) for v in (b"lift", np.array("stack"), "x", 3)] == ["lift", "stack", "x", None]

@@ -145,7 +145,8 @@ def test_cache_command_builds_latents_codec_and_text(tmp_path, monkeypatch, caps
     monkeypatch.setattr(cache_cli, "open_source", lambda path, cameras=None, mapping=None: source)
     parser = argparse.ArgumentParser(prog="sawam")
     cache_cli.register(parser.add_subparsers(dest="command"))
-    sets = {"policy.image_size": [32, 32], "tokenizer.vae.base_dim": 4, "policy.action_horizon": 8, "policy.n_exec": 4}
+    sets = {"policy.image_size": [32, 32], "tokenizer.vae.base_dim": 4, "policy.action_horizon": 8, "policy.n_exec": 4,
+            "policy.depth_fill": "near"}
     argv = ["cache", "--preset", "tiny", "--data", "x", "--out", str(tmp_path / "c"), "--draws", "2", "--device", "cpu"]
     for k, v in sets.items():
         argv += ["--set", f"{k}={json.dumps(v)}"]
@@ -157,6 +158,7 @@ def test_cache_command_builds_latents_codec_and_text(tmp_path, monkeypatch, caps
     assert "fitting the depth codec" in out.out and "[sawam cache] episode 3/3" in out.err
     cfg = preset("tiny").replace(**sets)
     codec = DepthCodec.from_dict(json.loads((tmp_path / "c" / "manifest.json").read_text())["codec"])
+    assert (codec.mode, codec.fill) == ("log", "near")  # the config's (sawam.depth_fit), fill rule included
     exact = fit_codec(source)  # the command streams the percentiles: 0.025 % resolution
     assert all(np.allclose(codec.bounds[c], exact.bounds[c], rtol=1e-3) for c in source.cameras)
     cache = LatentCache.open(tmp_path / "c", source=source, tokenizer=build_tokenizer(cfg.tokenizer), codec=codec,

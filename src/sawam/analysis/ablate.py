@@ -1,9 +1,9 @@
 """``sawam ablate`` (paper Table I b): RGB-only vs RGB-D with each depth normalisation, same protocol.
 
-Every variant is trained by the demo's pipeline (:func:`sawam.demo.train_policy`: the ``tiny`` preset,
-wrist + agentview, the shipped frozen tokenizer, latent cache) on the same demonstrations with the same
-seed, steps and batch, then evaluated in closed loop on the same evaluation seeds. Runs and evaluations
-are resumable: an interrupted ablation picks up where it stopped, and variants can be trained by separate
+Every variant is trained by the demo's pipeline (:func:`sawam.pipeline.train_variant`, which builds the run as
+``sawam train`` does: the ``tiny`` preset, wrist + agentview, the shipped frozen tokenizer, latent cache) on the
+same demonstrations with the same seed, steps and batch, then evaluated in closed loop on the same evaluation
+seeds. The command is registered by :mod:`sawam.analysis.cli`. Runs and evaluations are resumable: an interrupted ablation picks up where it stopped, and variants can be trained by separate
 processes (``--variants``) and tabulated together afterwards.
 
     sawam ablate --out runs/ablate --steps 1000 --eval-episodes 20 [--data DATASET] [--variants rgb_only,log]
@@ -15,7 +15,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-VARIANTS: dict[str, str | None] = {"rgb_only": None, "linear": "linear", "inverse": "inverse", "log": "log"}
+from ..experiment import ABLATION_VARIANTS as VARIANTS
+from ..experiment import DemoConfig
+from ..pipeline import ensure_data, evaluate_policy, train_variant
 
 
 def _last_metrics(run: Path) -> dict:
@@ -34,13 +36,12 @@ def _last_metrics(run: Path) -> dict:
     return out
 
 
-def run_ablation(cfg, variants: list[str], data: Path | None = None, evaluate: bool = True) -> dict[str, dict]:
+def run_ablation(cfg: DemoConfig, variants: list[str], data: Path | None = None,
+                 evaluate: bool = True) -> dict[str, dict]:
     """Train (and evaluate) each variant; returns ``{variant: {"run", "eval", "metrics"}}``.
 
-    ``cfg`` is a :class:`sawam.demo.DemoConfig` (its ``out`` is the ablation folder).
+    ``cfg``'s ``out`` is the ablation folder.
     """
-    from ..demo import ensure_data, evaluate_policy, train_policy
-
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise ValueError(f"ablate: unknown variant(s) {unknown}; expected some of {list(VARIANTS)}")
@@ -48,7 +49,7 @@ def run_ablation(cfg, variants: list[str], data: Path | None = None, evaluate: b
     rows = {}
     for v in variants:
         mode = VARIANTS[v]
-        run, _ = train_policy(cfg, data, mode is not None, mode or "log")
+        run, _ = train_variant(cfg, data, mode is not None, mode or "log")
         rows[v] = {"run": str(run), "metrics": _last_metrics(run),
                    "eval": evaluate_policy(cfg, run) if evaluate else None}
     return rows
@@ -72,7 +73,7 @@ def ablation_table(rows: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def write_ablation(cfg, rows: dict[str, dict]) -> Path:
+def write_ablation(cfg: DemoConfig, rows: dict[str, dict]) -> Path:
     out = Path(cfg.out)
     table = ablation_table(rows)
     head = (f"# Ablation: depth normalisation ({cfg.task})\n\n"
@@ -88,24 +89,4 @@ def write_ablation(cfg, rows: dict[str, dict]) -> Path:
     return out / "ablation.md"
 
 
-def register(sub) -> None:
-    from ..demo import add_protocol_arguments
-
-    p = sub.add_parser("ablate", help="train and evaluate RGB-only and RGB-D with each depth normalisation")
-    p.add_argument("--out", default="runs/ablate")
-    p.add_argument("--data", default=None, help="a collected dataset (default: collect like sawam demo)")
-    p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
-    add_protocol_arguments(p, steps=1000)
-    p.add_argument("--no-eval", action="store_true", help="train only (tabulate later)")
-    p.set_defaults(fn=cmd_ablate)
-
-
-def cmd_ablate(a) -> int:
-    from ..demo import protocol_config
-
-    cfg = protocol_config(a, videos=0)
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    rows = run_ablation(cfg, [v for v in a.variants.split(",") if v], a.data, evaluate=not a.no_eval)
-    path = write_ablation(cfg, rows)
-    print(path.read_text())
-    return 0
+__all__ = ["VARIANTS", "ablation_table", "run_ablation", "write_ablation"]

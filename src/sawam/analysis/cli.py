@@ -1,4 +1,4 @@
-"""``sawam roundtrip | worldmodel | failure``: the paper's analyses, added to the CLI by :func:`register`.
+"""``sawam roundtrip | worldmodel | failure | attribution | ablate``: the paper's analyses, added to the CLI by :func:`register`.
 
     sawam roundtrip --data DATASET --tokenizer POLICY_DIR|VAE_DIR|WAN.pth|identity --out DIR [--frames 64]
                     [--modes linear,inverse,log] [--size HxW] [--reference clipped|input]
@@ -6,6 +6,7 @@
                      [--episodes 3,7] [--lpips-backbone alexnet-owt-*.pth --lpips-linear alex.pth]
     sawam failure --rollouts DIR_OR_FILE [...] --out DIR [--fpr 0.13] [--method pixel|chamfer|centroid]
     sawam attribution --policy DIR --task Lift --out DIR [--episodes 8] [--seed 100] [--steps 0,8,16]
+    sawam ablate --out runs/ablate --steps 1000 --eval-episodes 20 [--data DATASET] [--variants rgb_only,log]
 
 Each writes a report folder: ``summary.md``, PNG figures, ``results.json``. HDF5 datasets take the
 reading options of ``sawam stats`` (--mapping, --camera, ...). Heavy imports happen inside the commands.
@@ -15,6 +16,9 @@ from __future__ import annotations
 import json
 import math
 import sys
+
+from ..data.cli import add_read_options, open_from_args
+from ..experiment import ABLATION_VARIANTS, add_protocol_arguments, protocol_config
 
 
 def _size(text: str | None) -> tuple[int, int] | None:
@@ -35,8 +39,8 @@ def _ints(text: str | None) -> list[int] | None:
 def cmd_roundtrip(args) -> int:
     import torch
 
-    from ..data.cli import _open
     from ..data.stats import load_or_compute_stats
+    from ..depth_fit import fit_codec
     from . import plots
     from .report import Report
     from .roundtrip import (
@@ -53,8 +57,8 @@ def cmd_roundtrip(args) -> int:
     tok, info = load_tokenizer(args.tokenizer, args.vae_config)
     if hasattr(tok, "to"):
         tok = tok.to(args.device)
-    source = _open(args, args.data)
-    codec = load_or_compute_stats(source).depth_codec()
+    source = open_from_args(args, args.data)
+    codec = fit_codec(load_or_compute_stats(source))  # the dataset's P2/P98 bounds (each mode re-derived below)
     size = _size(args.size) or info.get("image_size")
     depths, picks = sample_depth_frames(source, args.frames, seed=args.seed, size=size)
     dtype = torch.float64 if args.dtype == "float64" else torch.float32
@@ -71,12 +75,10 @@ def cmd_roundtrip(args) -> int:
     rgb_table = ("| Camera | RGB PSNR [dB] |\n|---|---|\n"
                  + "".join(f"| {c} | {v:.2f} |\n" for c, v in rgb_psnr.items()))
     rep.section("RGB reconstruction (same frames)", rgb_table)
-    from ..depth import DepthCodec
-
     rows = []
     for cam, d in depths.items():
         for mode in modes:
-            c = DepthCodec(bounds=codec.bounds, mode=mode, fill=codec.fill)
+            c = fit_codec(codec, mode, codec.fill)
             rec = roundtrip_frames(d[:1], c, cam, tok, dtype=dtype)[0]
             rows.append({"label": f"{cam} {mode}", "true_depth": d[0], "pred_depth": rec, "bounds": codec.bounds[cam]})
     rep.image(plots.save_prediction_grid(rows, rep.path("examples.png"), "input vs round trip (first frame)"),
@@ -90,7 +92,6 @@ def cmd_roundtrip(args) -> int:
 
 # ---------------------------------------------------------------------------------------------- worldmodel
 def cmd_worldmodel(args) -> int:
-    from ..data.cli import _open
     from ..policy import SAWAMPolicy
     from .lpips import UNAVAILABLE_WHY, load_lpips
     from .report import Report
@@ -99,7 +100,7 @@ def cmd_worldmodel(args) -> int:
     names = args.name or []
     if names and len(names) != len(args.policy):
         raise ValueError(f"--name given {len(names)} times for {len(args.policy)} --policy")
-    source = _open(args, args.data)
+    source = open_from_args(args, args.data)
     lpips = load_lpips(args.lpips_backbone, args.lpips_linear, device=args.device)
     if lpips is None:
         print(UNAVAILABLE_WHY, file=sys.stderr)
@@ -219,10 +220,20 @@ def cmd_attribution(args) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- register
-def register(subparsers) -> None:
-    """Add ``roundtrip``, ``worldmodel``, ``failure`` and ``attribution`` to an ``argparse`` subparsers object."""
-    from ..data.cli import _add_read_options
+# ---------------------------------------------------------------------------------------------- ablate
+def cmd_ablate(args) -> int:
+    from .ablate import run_ablation, write_ablation
 
+    cfg = protocol_config(args, videos=0)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    rows = run_ablation(cfg, [v for v in args.variants.split(",") if v], args.data, evaluate=not args.no_eval)
+    print(write_ablation(cfg, rows).read_text())
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``roundtrip``, ``worldmodel``, ``failure``, ``attribution`` and ``ablate`` to an ``argparse``
+    subparsers object."""
     p = subparsers.add_parser("roundtrip", help="depth -> codec -> frozen tokenizer -> codec inverse (Table I a)")
     p.add_argument("--data", required=True, help="LeRobot v3 folder or .hdf5/.h5 file with depth")
     p.add_argument("--tokenizer", required=True,
@@ -238,7 +249,7 @@ def register(subparsers) -> None:
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
-    _add_read_options(p)
+    add_read_options(p)
     p.set_defaults(fn=cmd_roundtrip)
 
     p = subparsers.add_parser("worldmodel", help="predicted future RGB-D vs the true frame at t+H (Table II)")
@@ -255,7 +266,7 @@ def register(subparsers) -> None:
     p.add_argument("--examples", type=int, default=4, help="samples shown in the example figures")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
-    _add_read_options(p)
+    add_read_options(p)
     p.set_defaults(fn=cmd_worldmodel)
 
     p = subparsers.add_parser("failure", help="object-region 3D error vs rollout success: ROC, AUC (Fig. 5)")
@@ -278,3 +289,12 @@ def register(subparsers) -> None:
     p.add_argument("--n-exec", type=int, help="actions executed and compared per chunk (default: the policy's)")
     p.add_argument("--sampler-seed", type=int, default=0, help="sampler seed of the compared predictions")
     p.set_defaults(fn=cmd_attribution)
+
+    p = subparsers.add_parser("ablate", help="train and evaluate RGB-only and RGB-D with each depth normalisation")
+    p.add_argument("--out", default="runs/ablate")
+    p.add_argument("--data", default=None, help="a collected dataset (default: collect like sawam demo)")
+    p.add_argument("--variants", default=",".join(ABLATION_VARIANTS),
+                   help=f"comma list of {', '.join(ABLATION_VARIANTS)}")
+    add_protocol_arguments(p, steps=1000)
+    p.add_argument("--no-eval", action="store_true", help="train only (tabulate later)")
+    p.set_defaults(fn=cmd_ablate)

@@ -17,6 +17,8 @@ import json
 import time
 from pathlib import Path
 
+from ..overrides import parse_overrides
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("cache", help="pre-encode a dataset into a latent cache (+ text embeddings)")
@@ -53,8 +55,7 @@ def open_source(path: str, cameras=None, mapping: str | None = None):
 
 
 def _setup(args):
-    """(cfg, tokenizer, codec or None, text config) from --policy or --preset."""
-    from ..cli import _parse_overrides
+    """(cfg, tokenizer, codec or None) from --policy or --preset."""
     from ..config import SAWAMConfig, preset
     from ..depth import DepthCodec
     from ..io import read_json
@@ -67,29 +68,29 @@ def _setup(args):
             raise FileNotFoundError(f"{root}: not a sawam policy folder (no config.json)")
         cfg = SAWAMConfig.from_dict(read_json(root / "config.json"))
         if args.set:
-            cfg = cfg.replace(**_parse_overrides(args.set))
+            cfg = cfg.replace(**parse_overrides(args.set))
         codec = DepthCodec.load(root / "depth_codec.json") if (root / "depth_codec.json").is_file() else None
         return cfg, WanTokenizer.from_pretrained(root / "tokenizer"), codec
     from ..models.tokenizer import build_tokenizer
 
     cfg = preset(args.preset)
     if args.set:
-        cfg = cfg.replace(**_parse_overrides(args.set))
+        cfg = cfg.replace(**parse_overrides(args.set))
     cfg.require_pretrained(parts=("tokenizer",))  # latents of a random Wan2.1 VAE: only with from_scratch=true
     codec = DepthCodec.load(args.codec) if args.codec else None
     return cfg, build_tokenizer(cfg.tokenizer), codec
 
 
 def _fit_codec(source, cfg):
-    from ..depth import DepthCodec
+    """The config's depth codec, its bounds streamed over every episode of ``source`` (constant memory)."""
+    from ..depth_fit import depth_codec_for
 
     def depths(cam):
         for i in range(len(source)):
             yield source.episode(i).depth[cam]
 
     print(f"[sawam cache] fitting the depth codec ({cfg.policy.depth_mode}) on {len(source)} episodes")
-    return DepthCodec.fit({c: depths(c) for c in cfg.policy.cameras}, mode=cfg.policy.depth_mode,
-                          fill=cfg.policy.depth_fill)
+    return depth_codec_for(cfg, {c: depths(c) for c in cfg.policy.cameras})
 
 
 def cmd_cache(args) -> int:

@@ -24,7 +24,8 @@ MAPPING_PRESETS = ("robosuite", "libero", "robocasa")  # sawam.data.hdf5.PRESETS
 HDF5_SUFFIXES = (".hdf5", ".h5")
 
 
-def _add_read_options(p: argparse.ArgumentParser) -> None:
+def add_read_options(p: argparse.ArgumentParser) -> None:
+    """The HDF5 reading options (module docstring); :func:`open_from_args` reads a dataset with them."""
     g = p.add_argument_group("HDF5 reading (robomimic / LIBERO / RoboCasa)")
     g.add_argument("--mapping", choices=MAPPING_PRESETS, help="key-mapping preset, which may rename cameras "
                    "(default: the mapping a sawam-written file records, else each obs/<prefix>_image is a camera "
@@ -94,7 +95,8 @@ def _depth_notice(src) -> str | None:
             "scripts/libero/regenerate_libero.py first, see docs/simulation.md)")
 
 
-def _open(args, path: str, keep_names: bool = False):
+def open_from_args(args, path: str, keep_names: bool = False):
+    """The dataset at ``path`` read with the :func:`add_read_options` of ``args`` (HDF5: the mapping they give)."""
     from .stats import open_dataset
 
     cameras = tuple(c for c in args.cameras.split(",") if c) if args.cameras else None
@@ -135,7 +137,7 @@ def split_proprio_names(names) -> tuple[tuple[str, ...], tuple[int, ...]] | None
 def _hdf5_out_mapping(args, src, first):
     """The mapping a LeRobot/HDF5 source is written to HDF5 with: camera names kept (obs prefix = name)
     unless ``--mapping``/``--camera`` say otherwise; proprio split by its names (``key.i``), else one key."""
-    from .hdf5 import GENERIC_PROPRIO_KEY
+    from .hdf5_mapping import GENERIC_PROPRIO_KEY
 
     m = _mapping(args)
     explicit = bool(args.mapping or args.camera)
@@ -157,7 +159,7 @@ def cmd_convert(args) -> int:
     from ..io import atomic_dir
     from .stats import load_or_compute_stats
 
-    src = _open(args, args.src, keep_names=True)  # convert never renames a camera unless asked
+    src = open_from_args(args, args.src, keep_names=True)  # convert never renames a camera unless asked
     dst = Path(args.dst)
     to = args.to or ("hdf5" if dst.suffix.lower() in HDF5_SUFFIXES else "lerobot")
     if dst.exists() and not args.overwrite:
@@ -206,7 +208,7 @@ def cmd_stats(args) -> int:
     from .inspect import describe
     from .stats import load_or_compute_stats, stats_path
 
-    src = _open(args, args.path)
+    src = open_from_args(args, args.path)
     st = load_or_compute_stats(src, depth_mode=args.depth_mode, recompute=args.recompute)
     if args.json:
         print(json.dumps(st.to_dict(), indent=2))
@@ -220,7 +222,7 @@ def cmd_inspect(args) -> int:
     from .inspect import contact_sheet, describe
     from .stats import load_or_compute_stats
 
-    src = _open(args, args.path)
+    src = open_from_args(args, args.path)
     st = load_or_compute_stats(src)
     print(describe(src, st))
     for i in range(min(len(src), args.list)):
@@ -250,7 +252,7 @@ def register(subparsers) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing destination")
     p.add_argument("--no-stats", action="store_true", help="do not compute the statistics JSON afterwards")
     p.add_argument("--quiet", action="store_true")
-    _add_read_options(p)
+    add_read_options(p)
     p.set_defaults(fn=cmd_convert)
 
     p = subparsers.add_parser("stats", help="compute (or load) dataset statistics, saved next to the dataset")
@@ -258,7 +260,7 @@ def register(subparsers) -> None:
     p.add_argument("--recompute", action="store_true", help="ignore the saved statistics")
     p.add_argument("--depth-mode", choices=("log", "linear", "inverse"), default="log")
     p.add_argument("--json", action="store_true", help="print the statistics JSON")
-    _add_read_options(p)
+    add_read_options(p)
     p.set_defaults(fn=cmd_stats)
 
     p = subparsers.add_parser("inspect", help="print episodes, cameras, depth/action ranges; render a contact sheet")
@@ -267,5 +269,5 @@ def register(subparsers) -> None:
     p.add_argument("--episodes", default="0", help="comma-separated episodes for the sheet (default 0)")
     p.add_argument("--frames", type=int, default=4, help="steps per camera row in the sheet")
     p.add_argument("--list", type=int, default=10, help="how many episodes to list")
-    _add_read_options(p)
+    add_read_options(p)
     p.set_defaults(fn=cmd_inspect)

@@ -23,147 +23,30 @@ import json
 import os
 import re
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import h5py
 import numpy as np
 
 from .episode import Episode
+from .hdf5_mapping import (
+    GENERIC_PROPRIO_KEY,
+    PRESETS,
+    HDF5Mapping,
+    demo_sort_key,
+    flip_frames,
+    text_value,
+)
+from .hdf5_write import write_hdf5
 from .lerobot_frames import assert_metric_depth
 
-DEPTH_UNITS = ("m", "mm", "normalized-robosuite")
-GENERIC_PROPRIO_KEY = "proprio"  # write_hdf5's one key for proprio whose names name no obs keys
-MAPPING_ATTR = "sawam_mapping"  # data/ attribute: the HDF5Mapping (JSON) write_hdf5 wrote the file with
-FLIP_MODES = ("vertical", "rot180")
 __all__ = ["PRESETS", "HDF5Dataset", "HDF5Mapping", "instruction_from_filename", "write_hdf5"]
-COSMOS_PROPRIO = ("robot0_gripper_qpos", "robot0_eef_pos", "robot0_eef_quat")  # 2 + 3 + 4 = 9-D
-DEFAULT_INSTRUCTION_SOURCES = ("demo_attr:instruction", "demo_attr:ep_meta:lang",
-                               "file_attr:problem_info:language_instruction", "file_attr:instruction")
 ROBOSUITE_INSTRUCTIONS = {
     "Lift": "lift the cube", "Stack": "stack the red cube on the green cube", "Door": "open the door",
     "PickPlaceCan": "pick up the can and place it in its bin", "Wipe": "wipe the table",
     "NutAssemblySquare": "put the square nut on the square peg", "ToolHang": "hang the tool on the frame",
     "NutAssemblyRound": "put the round nut on the round peg", "TwoArmLift": "lift the pot with both arms",
 }
-
-
-@dataclass
-class HDF5Mapping:
-    """How a robomimic-style file maps onto :class:`Episode` (see the module docstring for the layout).
-
-    ``cameras``: sawam camera name -> obs key prefix. ``flip_images`` flips RGB and depth on read (and
-    back on write): ``flip_mode`` "vertical" (robosuite's OpenGL convention) or "rot180" (LIBERO, as
-    Cosmos-Policy/OpenVLA preprocess it). ``instruction_sources`` are tried in order:
-    ``demo_attr:NAME[:JSON_KEY...]``, ``file_attr:NAME[:JSON_KEY...]`` (on ``data`` then the file root),
-    ``filename`` (LIBERO file names) or ``env_name`` (robosuite ``env_args``); ``instruction`` is the
-    constant used when none yields text. ``proprio_dims`` split proprio back into keys when writing.
-    """
-
-    cameras: dict[str, str] = field(default_factory=lambda: {"wrist": "robot0_eye_in_hand", "agentview": "agentview"})
-    image_suffix: str = "_image"
-    depth_suffix: str = "_depth"
-    proprio_keys: tuple[str, ...] = COSMOS_PROPRIO
-    proprio_dims: tuple[int, ...] | None = (2, 3, 4)
-    action_key: str = "actions"
-    states_key: str | None = "states"
-    flip_images: bool = False
-    flip_mode: str = "vertical"
-    depth_unit: str = "m"
-    depth_near: float | None = None
-    depth_far: float | None = None
-    instruction_sources: tuple[str, ...] = DEFAULT_INSTRUCTION_SOURCES
-    instruction: str | None = None
-    fps: int | None = None  # None: env_args.env_kwargs.control_freq, else 20
-    filter_key: str | None = None  # e.g. "train": only the demos listed in mask/train
-
-    def __post_init__(self) -> None:
-        self.proprio_keys = tuple(self.proprio_keys)
-        self.instruction_sources = tuple(self.instruction_sources)
-        self.proprio_dims = tuple(self.proprio_dims) if self.proprio_dims is not None else None
-        if self.depth_unit not in DEPTH_UNITS:
-            raise ValueError(f"depth_unit must be one of {DEPTH_UNITS}, got {self.depth_unit!r}")
-        if self.flip_mode not in FLIP_MODES:
-            raise ValueError(f"flip_mode must be one of {FLIP_MODES}, got {self.flip_mode!r}")
-        if self.proprio_dims is not None and len(self.proprio_dims) != len(self.proprio_keys):
-            raise ValueError(f"proprio_dims {self.proprio_dims} must have one entry per proprio key "
-                             f"{self.proprio_keys}")
-        near, far = self.depth_near, self.depth_far
-        if near is not None and far is not None and not 0 < near < far:
-            raise ValueError(f"need 0 < depth_near < depth_far, got {near}, {far}")
-
-    @classmethod
-    def preset(cls, name: str, **overrides) -> HDF5Mapping:
-        if name not in PRESETS:
-            raise KeyError(f"HDF5 mapping preset {name!r} is unknown; presets: {sorted(PRESETS)}")
-        return replace(cls(**PRESETS[name]), **overrides)
-
-    def to_dict(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
-
-    @classmethod
-    def from_file(cls, path) -> HDF5Mapping | None:
-        """The mapping ``write_hdf5`` recorded in the file (``data.attrs["sawam_mapping"]``), or None."""
-        with h5py.File(path, "r") as f:
-            text = _text(f["data"].attrs.get(MAPPING_ATTR)) if "data" in f else None
-        if not text:
-            return None
-        try:
-            d = json.loads(text)
-            return cls(**{k: v for k, v in d.items() if k in {f.name for f in fields(cls)}})
-        except (ValueError, TypeError) as e:
-            raise ValueError(f"{path}: data attribute {MAPPING_ATTR!r} is not a valid mapping ({e})") from e
-
-    @classmethod
-    def keep_names(cls, path, base: HDF5Mapping | None = None) -> HDF5Mapping:
-        """``base`` with one camera per ``obs/<prefix><image_suffix>`` key of the first demo, named as
-        its prefix (no renaming); ``base`` unchanged when the file has no such key."""
-        base = base or cls()
-        with h5py.File(path, "r") as f:
-            demos = sorted(f["data"].keys(), key=_demo_sort_key) if "data" in f else []
-            obs = f["data"][demos[0]].get("obs") if demos else None
-            keys = sorted(obs.keys()) if obs is not None else []
-        sfx = base.image_suffix
-        cams = {k[:-len(sfx)]: k[:-len(sfx)] for k in keys if k.endswith(sfx) and len(k) > len(sfx)}
-        return replace(base, cameras=cams) if cams else base
-
-    def image_key(self, cam: str) -> str:
-        return self.cameras[cam] + self.image_suffix
-
-    def depth_key(self, cam: str) -> str:
-        return self.cameras[cam] + self.depth_suffix
-
-
-PRESETS: dict[str, dict] = {
-    "robosuite": dict(flip_images=True, flip_mode="vertical", depth_unit="normalized-robosuite",
-                      instruction_sources=DEFAULT_INSTRUCTION_SOURCES + ("env_name",)),
-    "libero": dict(cameras={"wrist": "eye_in_hand", "agentview": "agentview"}, image_suffix="_rgb",
-                   proprio_keys=("robot_states",), proprio_dims=(9,), flip_images=True, flip_mode="rot180",
-                   instruction_sources=DEFAULT_INSTRUCTION_SOURCES + ("filename",), fps=20),
-    "robocasa": dict(cameras={"wrist": "robot0_eye_in_hand", "left": "robot0_agentview_left",
-                              "right": "robot0_agentview_right"}, fps=20),
-}
-
-
-def _flip(arr: np.ndarray, mapping: HDF5Mapping) -> np.ndarray:
-    """Flip ``T,H,W[,C]`` frames (an involution: the same call undoes it)."""
-    if not mapping.flip_images:
-        return arr
-    out = arr[:, ::-1] if mapping.flip_mode == "vertical" else arr[:, ::-1, ::-1]
-    return np.ascontiguousarray(out)
-
-
-def _demo_sort_key(name: str) -> tuple:
-    m = re.search(r"(\d+)$", name)
-    return (0, int(m.group(1)), name) if m else (1, 0, name)
-
-
-def _text(value) -> str | None:
-    if isinstance(value, bytes):
-        value = value.decode("utf-8", "replace")
-    if isinstance(value, np.ndarray) and value.size == 1:
-        return _text(value.item())
-    return value if isinstance(value, str) else None
 
 
 class HDF5Dataset:
@@ -177,12 +60,12 @@ class HDF5Dataset:
         f = self._open()
         if "data" not in f:
             raise KeyError(f"{self.path}: no 'data' group (expected robomimic layout data/demo_<i>/...)")
-        demos = sorted(f["data"].keys(), key=_demo_sort_key)
+        demos = sorted(f["data"].keys(), key=demo_sort_key)
         if self.mapping.filter_key is not None:
             mask = f.get(f"mask/{self.mapping.filter_key}")
             if mask is None:
                 raise KeyError(f"{self.path}: filter key 'mask/{self.mapping.filter_key}' not found")
-            keep = {_text(x) for x in mask[()]}
+            keep = {text_value(x) for x in mask[()]}
             demos = [d for d in demos if d in keep]
         self.demos = demos
         cams = tuple(cameras) if cameras is not None else tuple(self.mapping.cameras)
@@ -284,7 +167,7 @@ class HDF5Dataset:
 
     def _control_freq(self) -> int | None:
         try:
-            env = json.loads(_text(self._open()["data"].attrs.get("env_args")) or "{}")
+            env = json.loads(text_value(self._open()["data"].attrs.get("env_args")) or "{}")
             return int(env.get("env_kwargs", {}).get("control_freq")) or None
         except (ValueError, TypeError):
             return None
@@ -341,14 +224,14 @@ class HDF5Dataset:
                         (None, None, 3))
             if img.dtype != np.uint8:
                 raise TypeError(f"{where}/obs/{m.image_key(cam)}: expected uint8 RGB, got {img.dtype}")
-            rgb[cam] = _flip(img, m)
+            rgb[cam] = flip_frames(img, m)
         for cam in self._depth_cams:
             key = m.depth_key(cam)
             raw = self._array(obs, key, rows, f"{where}/obs")
             if raw.ndim == 4 and raw.shape[-1] == 1:
                 raw = raw[..., 0]
             raw = steps(raw, f"obs/{key}", (None, None))
-            d = _flip(self._to_metres(raw), m)
+            d = flip_frames(self._to_metres(raw), m)
             assert_metric_depth(d, f"{where}/obs/{key}", f"read as depth_unit={m.depth_unit!r}; "
                                 "set depth_unit='mm' if the file stores millimetres")
             depth[cam] = d
@@ -363,7 +246,7 @@ class HDF5Dataset:
                 intr[cam] = np.asarray(c["intrinsics"][()], np.float64)
             if c is not None and "extrinsics" in c:
                 extr[cam] = steps(np.asarray(c["extrinsics"][rows], np.float64), f"camera/{cam}/extrinsics", (4, 4))
-        meta = json.loads(_text(g.attrs.get("sawam_meta")) or "{}")
+        meta = json.loads(text_value(g.attrs.get("sawam_meta")) or "{}")
         meta.setdefault("source", self.path)
         meta.setdefault("demo", name)
         read_names = [f"{k}.{i}" for k, p in zip(m.proprio_keys, parts) for i in range(p.shape[1])]
@@ -400,13 +283,13 @@ class HDF5Dataset:
             kind, _, rest = src.partition(":")
             text = None
             if kind == "demo_attr":
-                text = _attr_text(g.attrs, rest)
+                text = _attrtext_value(g.attrs, rest)
             elif kind == "file_attr":
-                text = _attr_text(f["data"].attrs, rest) or _attr_text(f.attrs, rest)
+                text = _attrtext_value(f["data"].attrs, rest) or _attrtext_value(f.attrs, rest)
             elif kind == "filename":
                 text = instruction_from_filename(self.file.name)
             elif kind == "env_name":
-                env = _attr_text(f["data"].attrs, "env_args:env_name")
+                env = _attrtext_value(f["data"].attrs, "env_args:env_name")
                 text = ROBOSUITE_INSTRUCTIONS.get(env, re.sub(r"(?<!^)(?=[A-Z])", " ", env).lower()) if env else None
             else:
                 raise ValueError(f"instruction source {src!r}: kind must be demo_attr, file_attr, filename or env_name")
@@ -431,10 +314,10 @@ def preset_hint(obs: h5py.Group, demo: h5py.Group) -> str:
     return "; this file matches " + " / ".join(f"--mapping {n} (HDF5Mapping.preset({n!r}))" for n in names)
 
 
-def _attr_text(attrs, spec: str) -> str | None:
+def _attrtext_value(attrs, spec: str) -> str | None:
     """``NAME[:KEY...]`` -> the attribute's text, walking JSON keys after the first ':'."""
     name, *keys = spec.split(":")
-    value = _text(attrs.get(name)) if name in attrs else None
+    value = text_value(attrs.get(name)) if name in attrs else None
     if value is None or not keys:
         return value
     try:
@@ -453,6 +336,3 @@ def instruction_from_filename(name: str) -> str | None:
     scene = [i for i, w in enumerate(words) if "SCENE" in w]
     words = words[scene[-1] + 1:] if scene else words
     return " ".join(words) or None
-
-
-from .hdf5_write import write_hdf5  # noqa: E402  (re-exported via __all__; it needs HDF5Mapping above)

@@ -11,7 +11,7 @@ import numpy as np
 from ..depth import valid_mask
 from ..io import atomic_path
 from .episode import Episode
-from .hdf5 import MAPPING_ATTR, HDF5Mapping, _flip
+from .hdf5_mapping import MAPPING_ATTR, HDF5Mapping, flip_frames
 
 
 def write_hdf5(path, episodes: Iterable[Episode], mapping: HDF5Mapping | None = None, *,
@@ -37,10 +37,10 @@ def write_hdf5(path, episodes: Iterable[Episode], mapping: HDF5Mapping | None = 
             for cam, img in ep.rgb.items():
                 if cam not in m.cameras:
                     raise KeyError(f"{where}: camera {cam!r} has no obs key in the mapping {sorted(m.cameras)}")
-                obs.create_dataset(m.image_key(cam), data=_flip(img, m), chunks=(1, *img.shape[1:]),
+                obs.create_dataset(m.image_key(cam), data=flip_frames(img, m), chunks=(1, *img.shape[1:]),
                                    compression=compression)
             for cam, d in ep.depth.items():
-                obs.create_dataset(m.depth_key(cam), data=_from_metres(_flip(d, m), m, where),
+                obs.create_dataset(m.depth_key(cam), data=_from_metres(flip_frames(d, m), m, where),
                                    chunks=(1, *d.shape[1:]), compression=compression)
             dims = m.proprio_dims or ((ep.proprio.shape[1],) if len(m.proprio_keys) == 1 else None)
             if dims is None or sum(dims) != ep.proprio.shape[1]:

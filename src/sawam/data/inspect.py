@@ -11,6 +11,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from matplotlib import colormaps
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 from ..depth import valid_mask
 from ..io import atomic_path
@@ -57,10 +60,6 @@ def _steps(n: int, k: int) -> list[int]:
 def contact_sheet(source: EpisodeSource, out_path, *, episodes: Sequence[int] = (0,), frames: int = 4,
                   cameras: Sequence[str] | None = None, stats=None) -> Path:
     """Render the contact sheet PNG to ``out_path`` (atomically) and return its path."""
-    from matplotlib import colormaps
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     cams = list(cameras or source.cameras)
     lengths = source.lengths()
     episodes = [e for e in episodes if 0 <= e < len(source)]

@@ -40,10 +40,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..depth import DepthCodec
 from ..images import resize_depth, rgb_to_model
 from ..io import atomic_dir, read_json, write_json
 from . import augment as A
 from .samples import build_vectors, future_index, transform_views
+from .stats import dataset_fingerprint
 
 FORMAT, VERSION = "sawam.latent_cache", 1
 REBUILD = "sawam cache --policy POLICY_DIR --data {data} --out {out} [--draws N]"
@@ -59,8 +61,6 @@ def source_fingerprint(source) -> str:
     if own is not None:
         h.update(str(own() if callable(own) else own).encode())
     elif path.exists():
-        from .stats import dataset_fingerprint
-
         h.update(dataset_fingerprint(path).encode())
     else:
         for i in range(len(source)):
@@ -117,8 +117,6 @@ class LatentCache:
 
     def depth_codec(self):
         """The ``DepthCodec`` the cache was built with (None without depth)."""
-        from ..depth import DepthCodec
-
         return DepthCodec.from_dict(self.manifest["codec"]) if self.manifest.get("codec") else None
 
     # ------------------------------------------------------------------------------------------ reading

@@ -26,9 +26,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import av
 import numpy as np
 import pyarrow.parquet as pq
 
+from ..io import read_json
 from .lerobot_depth import depth_camera, depth_specs, is_depth_feature, is_depth_map, spatial_size
 from .lerobot_schema import (
     DEFAULT_FEATURES,
@@ -46,12 +48,11 @@ from .lerobot_schema import (
     rgb_size,
     types_compatible,
 )
+from .lerobot_video import frame_times
 
 
 def check_lerobot_v3(root, *, decode_videos: bool = True) -> list[str]:
     """All schema problems of the LeRobot v3 folder ``root`` (empty list: it should load in LeRobot)."""
-    from ..io import read_json
-
     root = Path(root)
     problems: list[str] = []
     try:
@@ -214,10 +215,6 @@ def video_problems(root: Path, info: dict, rows: list[dict], key: str) -> list[s
     """Cheap container check of video feature ``key`` (packets only, nothing decoded): each referenced file
     exists and opens, its stream has info.json's fps and size (12-bit for a depth map), and each episode
     has ``length`` frames at ``from_timestamp + k / fps``."""
-    import av
-
-    from .lerobot_video import frame_times
-
     problems: list[str] = []
     ft = info["features"][key]
     fps, depth = info["fps"], is_depth_map(ft)
@@ -262,8 +259,6 @@ def video_problems(root: Path, info: dict, rows: list[dict], key: str) -> list[s
 
 
 def _check_stats(path: Path, feats: dict) -> list[str]:
-    from ..io import read_json
-
     if not path.exists():
         return [f"{path}: missing (LeRobot loads None, and policies that normalise fail)"]
     stats = read_json(path)

@@ -29,6 +29,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from PIL import Image
 
 from .lerobot_schema import DEPTH_PREFIX, RGB_PREFIX
 
@@ -223,8 +224,6 @@ def _spec(cam: str, key: str, ft: dict, where: str) -> DepthSpec:
 
 def decode_depth_image(data: bytes | None, size: tuple[int, int], where: str) -> np.ndarray:
     """TIFF/PNG bytes of one single-channel depth image -> ``H,W`` array in its stored dtype."""
-    from PIL import Image
-
     if data is None:
         raise ValueError(f"{where}: depth image bytes are missing (not embedded in the parquet file)")
     try:

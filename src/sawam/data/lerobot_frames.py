@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from ..depth import valid_mask
+from ..depth import MAX_PLAUSIBLE_METRES, valid_mask
 from .episode import Episode
 from .lerobot_depth import spatial_size
 from .lerobot_schema import (
@@ -286,8 +286,6 @@ def stats_to_json(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str
 
 def assert_metric_depth(d: np.ndarray, where: str, hint: str = "") -> None:
     """Raise if the valid depth cannot be metres (P98 above ``MAX_PLAUSIBLE_METRES``: millimetres?)."""
-    from ..depth import MAX_PLAUSIBLE_METRES
-
     ok = valid_mask(d)
     if not ok.any():
         return

@@ -16,9 +16,14 @@ Layout (``{chunk:03d}``/``{file:03d}`` indices; at most ``chunks_size`` files pe
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from ..io import read_json
 
 CODEBASE_VERSION = "v3.0"
 INFO_PATH = "meta/info.json"
@@ -165,10 +170,6 @@ def empty_info(fps: int, robot_type: str | None, features: dict[str, dict], has_
 
 def read_info(root) -> dict:
     """``meta/info.json`` of a LeRobot v3 folder, with the fields LeRobot requires checked."""
-    from pathlib import Path
-
-    from ..io import read_json
-
     path = Path(root) / INFO_PATH
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file; {root} is not a LeRobot dataset folder")
@@ -206,11 +207,6 @@ def rgb_size(feature: dict, where: str) -> tuple[int, int]:
 
 def read_episodes_table(root, columns: list[str] | None = None) -> pa.Table:
     """All ``meta/episodes/*/*.parquet`` rows, sorted by episode_index (``stats/`` columns only if asked)."""
-    from pathlib import Path
-
-    import pyarrow.compute as pc
-    import pyarrow.parquet as pq
-
     files = sorted((Path(root) / EPISODES_DIR).glob("*/*.parquet"))
     if not files:
         raise FileNotFoundError(f"{Path(root) / EPISODES_DIR}: no episode metadata parquet files")

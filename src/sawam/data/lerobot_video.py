@@ -15,6 +15,7 @@ from pathlib import Path
 
 import av
 import numpy as np
+from PIL import Image
 
 VIDEO_CODEC = "libx264"
 VIDEO_PIX_FMT = "yuv420p"
@@ -167,8 +168,6 @@ class VideoFiles:
 
 
 def png_encode(img: np.ndarray) -> bytes:
-    from PIL import Image
-
     buf = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(img)).save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
     return buf.getvalue()
@@ -176,8 +175,6 @@ def png_encode(img: np.ndarray) -> bytes:
 
 def png_decode(data: bytes, where: str) -> np.ndarray:
     """PNG (or any PIL-readable) bytes -> ``H,W,3 uint8``."""
-    from PIL import Image
-
     try:
         with Image.open(io.BytesIO(data)) as im:
             return np.asarray(im.convert("RGB"))

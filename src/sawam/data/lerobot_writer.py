@@ -55,6 +55,7 @@ from .lerobot_schema import (
     empty_info,
     read_episodes_table,
     read_info,
+    read_tasks,
     tasks_table,
 )
 from .lerobot_video import concat_videos, encode_video, video_info
@@ -389,8 +390,6 @@ def _row_stats(row: dict) -> dict[str, dict[str, list]]:
 
 
 def read_tasks_file(root: Path) -> list[str]:
-    from .lerobot_schema import read_tasks
-
     path = Path(root) / TASKS_PATH
     try:
         return read_tasks(pq.read_table(path), str(path))

@@ -35,6 +35,7 @@ from ..depth import DepthCodec, DepthHistogram, valid_mask
 from ..io import read_json, write_json
 from ..normalize import MinMaxNormalizer, Normalization
 from .episode import Episode, EpisodeSource
+from .lerobot_schema import INFO_PATH, SAWAM_STATS_PATH, STAGING_DIR
 
 QUANTILE_RESERVOIR = 100_000
 STATS_VERSION = 1
@@ -216,16 +217,12 @@ def compute_stats(source: EpisodeSource, depth_mode: str = "log", *, percentiles
 
 def stats_path(dataset_path) -> Path:
     """Where the statistics JSON of a dataset lives (LeRobot folder or HDF5 file)."""
-    from .lerobot_schema import SAWAM_STATS_PATH
-
     p = Path(dataset_path)
     return p / SAWAM_STATS_PATH if p.is_dir() else p.with_name(p.name + HDF5_STATS_SUFFIX)
 
 
 def dataset_fingerprint(dataset_path) -> str:
     """Hash of (relative path, size, mtime) of the dataset's files; the stats JSON itself is excluded."""
-    from .lerobot_schema import SAWAM_STATS_PATH, STAGING_DIR
-
     p = Path(dataset_path)
     if p.is_dir():
         files = [f for f in sorted(p.rglob("*")) if f.is_file() and not f.name.startswith(".")
@@ -269,10 +266,9 @@ def load_or_compute_stats(source: EpisodeSource, *, depth_mode: str = "log", rec
 def open_dataset(path, **kw) -> EpisodeSource:
     """A LeRobot v3 folder -> ``LeRobotDataset``; a ``.hdf5``/``.h5`` file -> ``HDF5Dataset``.
 
-    Keyword arguments go to the reader (``cameras=``; ``mapping=`` for HDF5, ignored for LeRobot).
+    Keyword arguments go to the reader (``cameras=``; ``mapping=`` for HDF5, ignored for LeRobot). Only the
+    reader of the format being opened is imported (LeRobot: pyarrow + PyAV; HDF5: h5py).
     """
-    from .lerobot_schema import INFO_PATH
-
     p = Path(path)
     if p.is_dir():
         if not (p / INFO_PATH).is_file():

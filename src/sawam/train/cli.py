@@ -18,18 +18,28 @@ RESTART_HINT = ("pass --restart to start {run} over from step 0 (its checkpoints
 
 
 def _resolve_config(args):
-    from ..cli import _parse_overrides
+    """The run's one config: a new run's preset, the saved policy's (``--init``: overrides it cannot take are
+    refused) or the run's own (``--resume``), then every ``--set``."""
     from ..config import SAWAMConfig, preset
     from ..io import read_json
+    from ..overrides import parse_overrides
+    from .builder import init_config
 
+    overrides = parse_overrides(args.set)
+    if args.init:
+        cfg = init_config(args.init, overrides)
+        if args.preset and args.preset != cfg.name:
+            raise ValueError(f"--init {args.init} holds a {cfg.name!r} policy, and its config is the run's; "
+                             f"--preset {args.preset} would be ignored: drop it (training settings: --set train.*)")
+        return cfg
     saved = Path(args.run) / "config.json"
     if args.resume:
         if not saved.is_file():
             raise FileNotFoundError(f"--resume {args.run}: no run there ({saved} is missing)")
         cfg = SAWAMConfig.from_dict(read_json(saved))
     else:
-        cfg = preset(args.preset)
-    return cfg.replace(**_parse_overrides(args.set)) if args.set else cfg
+        cfg = preset(args.preset or "tiny")
+    return cfg.replace(**overrides) if overrides else cfg
 
 
 def _check_flags(args) -> None:
@@ -67,30 +77,10 @@ def _resume_point(args, run: Path):
     return require_resume_point(run, TRAINER_STATE, hint=RESTART_HINT.format(run=run))
 
 
-def _build_policy(args, cfg, run: Path, stats, resuming: bool):
-    """The policy to train and whether the data is the run's own. A resume keeps the run's normalisation
-    and depth codec (refusing other data unless --allow-other-data)."""
-    from ..policy import SAWAMPolicy
-    from .run import check_dataset, run_normalization
-
-    if resuming:
-        same = check_dataset(run, stats, args.data, args.allow_other_data)
-        norm, codec = run_normalization(run, cfg)
-        return SAWAMPolicy.build(cfg, normalization=norm, codec=codec), same
-    if args.init:
-        policy = SAWAMPolicy.from_pretrained(args.init)
-        if policy.layout.names != cfg.layout().names:
-            raise ValueError(f"--init {args.init}: its slots {policy.layout.names} differ from the config's")
-        return policy, True
-    codec = stats.depth_codec(cfg.policy.depth_mode, cfg.policy.depth_fill) if cfg.policy.with_depth else None
-    return SAWAMPolicy.build(cfg, normalization=stats.normalization(), codec=codec), True
-
-
-def _prepare(args, cfg, run: Path, stats, policy, point, reuse: bool, same_data: bool, info) -> None:
-    """Rank 0's writes before training: restart, reuse or resume bookkeeping, then the run files."""
-    from ..io import write_json
-    from .loop import prepare_run
-    from .run import note_other_data, restart, truncate_metrics
+def _bookkeeping(args, run: Path, reuse: bool) -> None:
+    """Rank 0, just before the run files are written: move a restarted run aside, or clean the folder of
+    an attempt that stopped before its first checkpoint."""
+    from .run import restart, truncate_metrics
 
     if args.restart:
         moved = restart(run)
@@ -100,14 +90,6 @@ def _prepare(args, cfg, run: Path, stats, policy, point, reuse: bool, same_data:
         dropped = sum(truncate_metrics(run, 0))
         print(f"{run}: reusing the folder of an attempt that stopped before its first checkpoint"
               + (f" (dropped its {dropped} metrics row(s))" if dropped else ""), file=sys.stderr)
-    if point is None:
-        prepare_run(cfg, run, stats, info, policy=policy)
-        return
-    write_json(run / "config.json", cfg.to_dict())  # the run's own, plus any --set
-    if not same_data:
-        note_other_data(run, stats, args.data, point.step)
-        print(f"--allow-other-data: continuing {run} on {args.data} under the run's normalisation and depth codec",
-              file=sys.stderr)
 
 
 def cmd_train(args) -> int:
@@ -123,40 +105,19 @@ def cmd_train(args) -> int:
         return 0
     if not args.init:
         cfg.require_pretrained()  # before any data is read: the published architectures need their weights
-    from ..data.samples import TrainingDataset, collate
-    from ..data.stats import load_or_compute_stats, open_dataset
-    from .distributed import barrier, init_distributed, shutdown
-    from .loop import Trainer
+    from .builder import RunSpec, build_run
+    from .distributed import init_distributed, shutdown
 
     run = Path(args.run)
     reuse = not args.resume and _reusable(run)
     point = _resume_point(args, run)
+    spec = RunSpec(cfg, args.data, run, init=args.init, resume=point, allow_other_data=args.allow_other_data,
+                   latent_cache=args.latent_cache, text_cache=args.text_cache, progress=not args.quiet)
     info = init_distributed(args.device)
     try:
-        source = open_dataset(args.data)
-        if info.is_main:  # one rank computes (or validates) the statistics, the others read them
-            stats = load_or_compute_stats(source, depth_mode=cfg.policy.depth_mode)
-        barrier(info)
-        stats = load_or_compute_stats(source, depth_mode=cfg.policy.depth_mode)
-        policy, same_data = _build_policy(args, cfg, run, stats, resuming=point is not None)
-        codec = policy.codec
-        if info.is_main:
-            _prepare(args, cfg, run, stats, policy, point, reuse, same_data, info)
-        barrier(info)
-        cache = None
-        if args.latent_cache:
-            from ..data.latent_cache import LatentCache
-
-            cache = LatentCache.open(args.latent_cache, source=source, tokenizer=policy.tokenizer, codec=codec, cfg=cfg)
-        policy.use_text_embeddings(args.text_cache or (cache.text_embeddings_path if cache else None),
-                                   require=sorted(set(cache.instructions)) if cache else ())
-        t = cfg.train
-        train_set = TrainingDataset(source, cfg, augment=t.augment, split="train", latent_cache=cache, seed=cfg.seed,
-                                    val_fraction=t.val_fraction)
-        val_set = TrainingDataset(source, cfg, augment=False, split="val", seed=cfg.seed, val_fraction=t.val_fraction) \
-            if t.val_fraction > 0 else None
-        trainer = Trainer(cfg, policy, train_set, val_set, run, collate, info, progress=not args.quiet)
-        if point is not None and trainer.resume(point) and info.is_main:
+        built = build_run(spec, info, before_write=lambda: _bookkeeping(args, run, reuse))
+        trainer = built.trainer
+        if point is not None and info.is_main:
             print(f"resumed {run} at step {trainer.step}")
         last = trainer.fit(args.max_steps)
         if info.is_main:
@@ -185,12 +146,15 @@ def cmd_train_tokenizer(args) -> int:
 
 def register(sub) -> None:
     p = sub.add_parser("train", help="train a policy (single process or under torchrun)")
-    p.add_argument("--preset", default="tiny")
+    p.add_argument("--preset", default=None, help="the config of a new run (default: tiny); --init and --resume "
+                   "take the saved policy's / the run's")
     p.add_argument("--data", required=True, help="LeRobot v3 folder or robomimic-style HDF5 file")
     p.add_argument("--output-dir", "-o", help="run directory of a new run (config, checkpoints, policy/, tb/)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dotted config override")
     p.add_argument("--latent-cache", help="train from this latent cache (sawam cache) instead of pixels")
-    p.add_argument("--init", help="start from this saved policy folder")
+    p.add_argument("--init", help="start from this saved policy folder: its weights, normalisation, depth codec and "
+                   "config (--set may change train.*, diffusion.*, seed, policy.n_exec, policy.depth_fill; other "
+                   "changes are refused)")
     p.add_argument("--from-scratch", action="store_true",
                    help="build the published architectures (2B DiT, Wan2.1 VAE) with random weights on purpose")
     p.add_argument("--text-cache", help="instruction embeddings (a sawam cache text_embeddings.safetensors; "

@@ -21,6 +21,7 @@ import torch
 import torch.distributed as tdist
 from torch import nn
 from torch.distributed.checkpoint.state_dict import StateDictOptions, get_state_dict, set_state_dict
+from torch.nn.parallel import DistributedDataParallel
 
 from ..config import TrainConfig
 from . import checkpoint as ckpt
@@ -65,8 +66,6 @@ def wrap_model(model: nn.Module, info: DistInfo, strategy: str, param_dtype: str
         return model
     if strategy == "fsdp":
         return fsdp.shard_dit(model, param_dtype, reduce_dtype)
-    from torch.nn.parallel import DistributedDataParallel
-
     ids = [info.device.index] if info.device.type == "cuda" else None
     return DistributedDataParallel(model, device_ids=ids)
 

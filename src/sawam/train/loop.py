@@ -8,13 +8,16 @@ and the RNG states, which every checkpoint holds.
 
 Run directory::
 
-    config.json  stats.json  normalization.json  depth_codec.json  dataset.json   (written before step 0)
+    config.json  stats.json  normalization.json  depth_codec.json  dataset.json   (before step 0: run.prepare_run)
     checkpoints/step-XXXXXXXX/   policy/ (the latest exported SAWAMPolicy)   tb/ (TensorBoard)   metrics.jsonl
     aside/ (refused checkpoints, outputs a restart replaced; see ``sawam.train.run``)
 
 A resume never starts over silently: with checkpoints but none that verifies, :meth:`Trainer.resume`
 raises :class:`~sawam.train.checkpoint.ResumeRefused`; refused newer checkpoints are moved aside and
 ``metrics.jsonl`` is cut back to the resumed step.
+
+One config: the policy's (``policy.cfg``). TensorBoard and tqdm are imported on first use (rank 0's logging,
+the progress bar): the other ranks and quiet runs never load them.
 """
 from __future__ import annotations
 
@@ -25,14 +28,12 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
 from ..compiling import compile_module
 from ..config import SAWAMConfig
-from ..io import write_json
 from . import checkpoint as ckpt
 from . import run as run_state
 from .distributed import (
@@ -48,9 +49,9 @@ from .schedule import lr_factor
 
 _MIX = 0x9E3779B97F4A7C15
 TRAINER_STATE = {"step": int, "scheduler": dict, "rng": list}  # what trainer.json's "trainer" must hold
-# train.compile=auto compiles runs with at least this many steps left: a cold compile of the tiny preset's
-# step costs ~100-300 s on a loaded 2-core CPU (seconds from a warm cache) and saves ~0.15 s per step there
-# (BENCHMARKS.md, bench_train.py); short runs (tests, smoke runs) stay eager
+# train.compile=auto compiles runs of at least this many steps (train.max_steps): a cold compile of the tiny
+# preset's step costs ~1.5-5 min on a loaded 2-core CPU (seconds from the warm persistent cache) and saves
+# ~0.1 s a step at batch 8 there (BENCHMARKS.md, bench_train.py); short runs (tests, smoke runs) stay eager
 AUTO_COMPILE_STEPS = 1000
 
 
@@ -140,10 +141,19 @@ def _check_batch_split(cfg: SAWAMConfig, info: DistInfo) -> None:
 
 
 class Trainer:
-    """Owns the policy, its optimizer and the run directory; ``fit()`` trains to ``cfg.train.max_steps``."""
+    """Owns the policy, its optimizer and the run directory; ``fit()`` trains to ``train.max_steps``.
 
-    def __init__(self, cfg: SAWAMConfig, policy, train_set, val_set, run_dir: str | Path, collate,
+    One config: the policy's (``policy.cfg``): its ``train`` section drives the optimisation, its
+    ``diffusion`` section the loss, and it is what the run and ``policy/`` save. To train a policy under
+    other training settings, give it that config first (``sawam.train.builder.with_config``)."""
+
+    def __init__(self, policy, train_set, val_set, run_dir: str | Path, collate,
                  info: DistInfo | None = None, progress: bool = True) -> None:
+        if isinstance(policy, SAWAMConfig):
+            raise TypeError("Trainer(cfg, policy, ...) is gone: the trainer reads policy.cfg; call "
+                            "Trainer(policy, ...) (sawam.train.builder.with_config(policy, cfg) changes a policy's "
+                            "training settings)")
+        cfg = policy.cfg
         self.cfg, self.policy, self.collate = cfg, policy, collate
         self.run_dir, self.info, self.progress = Path(run_dir), info or DistInfo(), progress
         _check_batch_split(cfg, self.info)
@@ -287,7 +297,7 @@ class Trainer:
 
             bar = tqdm(total=stop, initial=self.step, desc="train", dynamic_ncols=True)
         if (t.compile == "auto" and self._step_model is self.model and not self.parallel.sharded
-                and stop - self.step >= AUTO_COMPILE_STEPS):
+                and t.max_steps >= AUTO_COMPILE_STEPS):  # the run's length, so a resumed run decides alike
             self._step_model = self._compiled()
         loader = iter(self._loader(self.step, stop))
         last = {}
@@ -333,22 +343,4 @@ def _cut_metrics(run_dir: Path, step: int) -> None:
                       f"are trained again) and {bad} unreadable one(s)", stacklevel=3)
 
 
-def prepare_run(cfg: SAWAMConfig, run_dir: str | Path, stats: Any, info: DistInfo, policy=None) -> None:
-    """Write the resolved config, the data statistics and their fingerprint next to the outputs (rank 0),
-    with the normalisation and depth codec of ``policy`` (the ones it trains under) when given, else the
-    ones ``stats`` give."""
-    if not info.is_main:
-        return
-    run_dir = Path(run_dir)
-    write_json(run_dir / "config.json", cfg.to_dict())
-    stats.save(run_dir / "stats.json")
-    run_state.write_dataset_record(run_dir, stats)
-    norm = policy.normalization if policy is not None else stats.normalization()
-    write_json(run_dir / "normalization.json", norm.to_dict())
-    if cfg.policy.with_depth:
-        codec = policy.codec if policy is not None and policy.codec is not None else \
-            stats.depth_codec(cfg.policy.depth_mode, cfg.policy.depth_fill)
-        codec.save(run_dir / "depth_codec.json")
-
-
-__all__ = ["SampleStream", "StreamDataset", "Trainer", "init_distributed", "prepare_run", "sample_seed", "shutdown"]
+__all__ = ["SampleStream", "StreamDataset", "Trainer", "init_distributed", "sample_seed", "shutdown"]

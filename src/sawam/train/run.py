@@ -26,6 +26,7 @@ from typing import Any
 from ..config import SAWAMConfig
 from ..data.stats import DatasetStats
 from ..depth import DepthCodec
+from ..depth_fit import depth_codec_for
 from ..io import atomic_dir, atomic_path, fsync_dir, read_json, recover_atomic, write_json
 from ..normalize import Normalization
 from . import checkpoint as ckpt
@@ -100,7 +101,7 @@ def note_other_data(run_dir: str | Path, stats: DatasetStats, data: str | Path, 
 
 def run_normalization(run_dir: str | Path, cfg: SAWAMConfig) -> tuple[Normalization, DepthCodec | None]:
     """The normalisation and depth codec the run's weights were trained under (its ``normalization.json``
-    and ``depth_codec.json`` bounds, with the config's depth mode and fill rule)."""
+    and ``depth_codec.json`` bounds, with the config's depth mode and fill rule: ``depth_codec_for``)."""
     run_dir = Path(run_dir)
     path = run_dir / "normalization.json"
     try:
@@ -109,11 +110,19 @@ def run_normalization(run_dir: str | Path, cfg: SAWAMConfig) -> tuple[Normalizat
         raise ValueError(f"{path}: not a normalisation file ({type(e).__name__}: {e})") from e
     if not cfg.policy.with_depth:
         return norm, None
-    path = run_dir / "depth_codec.json"
-    data = read_json(path)
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a JSON object")
-    return norm, DepthCodec.from_dict({**data, "mode": cfg.policy.depth_mode, "fill": cfg.policy.depth_fill})
+    return norm, depth_codec_for(cfg, DepthCodec.load(run_dir / "depth_codec.json"))
+
+
+def prepare_run(run_dir: str | Path, policy, stats: DatasetStats) -> None:
+    """Write a new run's files before step 0 (rank 0 only): ``policy.cfg`` as ``config.json``, the data
+    statistics and their fingerprint, and the normalisation and depth codec the policy trains under."""
+    run_dir = Path(run_dir)
+    write_json(run_dir / "config.json", policy.cfg.to_dict())
+    stats.save(run_dir / "stats.json")
+    write_dataset_record(run_dir, stats)
+    write_json(run_dir / "normalization.json", policy.normalization.to_dict())
+    if policy.cfg.policy.with_depth:
+        policy.codec.save(run_dir / "depth_codec.json")
 
 
 # ---------------------------------------------------------------- what the run holds

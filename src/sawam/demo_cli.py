@@ -1,0 +1,29 @@
+"""``sawam demo``: registered on the main parser by :func:`register`; the run itself is :func:`sawam.demo.run_demo`
+(imported when the command runs, so ``sawam --help`` stays fast).
+
+    sawam demo [--out runs/demo] [--baseline] [--from-scratch] [--episodes 50 --steps 3000 ...] [--quiet]
+"""
+from __future__ import annotations
+
+from .experiment import DemoConfig, add_protocol_arguments, protocol_config
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="collect Lift demos, evaluate the shipped tiny SA-WAM (or train it: --from-scratch), write a report")
+    d = DemoConfig()
+    p.add_argument("--out", default=str(d.out))
+    add_protocol_arguments(p)
+    p.add_argument("--videos", type=int, default=d.videos)
+    p.add_argument("--collect-seed", type=int, default=d.collect_seed)
+    p.add_argument("--baseline", action="store_true", help="also evaluate (or train) the RGB-only model")
+    p.add_argument("--from-scratch", action="store_true",
+                   help="train the policies on the collected demonstrations instead of using the shipped checkpoints")
+    p.set_defaults(fn=cmd_demo)
+
+
+def cmd_demo(a) -> int:
+    from .demo import run_demo
+
+    run_demo(protocol_config(a, videos=a.videos, collect_seed=a.collect_seed, baseline=a.baseline,
+                             from_scratch=a.from_scratch))
+    return 0

@@ -1,0 +1,86 @@
+"""The protocol ``sawam demo`` and ``sawam ablate`` share: which data, which model variants, how long they
+train, how they are evaluated; and the command-line options that set it. Imports nothing heavy (the CLI
+registration reads it); the steps that run it are in :mod:`sawam.pipeline`.
+
+A variant is RGB-only or RGB-D with one depth normalisation; its run directory is ``<out>/<variant_name>``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from .config import SAWAMConfig, preset
+
+TOKENIZER_ASSET = Path(__file__).parent / "assets" / "tiny_wan_vae"
+CHECKPOINT_ASSET = Path(__file__).parent / "assets" / "demo_lift"  # <variant>/{policy/, metrics.jsonl}
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """The demo / ablation protocol (``out`` is the folder everything goes to)."""
+
+    out: Path = Path("runs/demo")
+    task: str = "Lift"
+    episodes: int = 50  # collected demonstrations
+    cameras: tuple[str, ...] = ("wrist", "agentview")
+    image_size: int = 64
+    steps: int = 3000
+    batch_size: int = 32
+    draws: int = 2  # augmented draws per frame in the latent cache
+    eval_episodes: int = 20
+    eval_seed: int = 100  # evaluation episodes: episode_seed(100, i), disjoint from the collection seeds
+    collect_seed: int = 1000
+    workers: int = 2
+    videos: int = 2
+    horizon: int | None = None  # evaluation episode limit (None: the task's)
+    baseline: bool = False
+    from_scratch: bool = False  # train instead of evaluating the shipped checkpoint
+    progress: bool = True
+
+    def policy_config(self, with_depth: bool, depth_mode: str = "log") -> SAWAMConfig:
+        """The one config of a variant's run: the ``tiny`` preset with the shipped tokenizer and this protocol."""
+        s = self.image_size
+        return preset("tiny").replace(**{
+            "tokenizer.weights": str(TOKENIZER_ASSET) if TOKENIZER_ASSET.is_dir() else None,
+            "policy.cameras": list(self.cameras), "policy.image_size": [s, s], "policy.with_depth": with_depth,
+            "policy.depth_mode": depth_mode,
+            "train.max_steps": self.steps, "train.batch_size": self.batch_size,
+            "train.checkpoint_every": max(1, min(500, self.steps)), "train.val_every": max(1, min(500, self.steps)),
+        })
+
+
+# the variants of ``sawam ablate`` (paper Table I b): name -> depth normalisation (None: RGB only)
+ABLATION_VARIANTS: dict[str, str | None] = {"rgb_only": None, "linear": "linear", "inverse": "inverse", "log": "log"}
+
+
+def variant_name(with_depth: bool, depth_mode: str = "log") -> str:
+    """Run-directory name of a model variant: ``sawam`` (log codec, the paper's), ``sawam_<mode>``, ``rgb_only``."""
+    if not with_depth:
+        return "rgb_only"
+    return "sawam" if depth_mode == "log" else f"sawam_{depth_mode}"
+
+
+PROTOCOL_FIELDS = ("task", "episodes", "steps", "batch_size", "draws", "eval_episodes", "eval_seed", "workers")
+
+
+def add_protocol_arguments(p, steps: int | None = None) -> None:
+    """The data / training / evaluation protocol options shared by ``sawam demo`` and ``sawam ablate``."""
+    d = DemoConfig()
+    p.add_argument("--task", default=d.task)
+    p.add_argument("--episodes", type=int, default=d.episodes, help="scripted demonstrations to collect")
+    p.add_argument("--steps", type=int, default=d.steps if steps is None else steps)
+    p.add_argument("--batch-size", type=int, default=d.batch_size)
+    p.add_argument("--draws", type=int, default=d.draws)
+    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
+    p.add_argument("--eval-seed", type=int, default=d.eval_seed)
+    p.add_argument("--workers", type=int, default=d.workers)
+    p.add_argument("--quiet", action="store_true")
+
+
+def protocol_config(a, **kw) -> DemoConfig:
+    """A :class:`DemoConfig` from :func:`add_protocol_arguments`' options (plus ``kw``)."""
+    return DemoConfig(out=Path(a.out), progress=not a.quiet, **{f: getattr(a, f) for f in PROTOCOL_FIELDS}, **kw)
+
+
+__all__ = ["ABLATION_VARIANTS", "CHECKPOINT_ASSET", "PROTOCOL_FIELDS", "TOKENIZER_ASSET", "DemoConfig", "add_protocol_arguments",
+           "protocol_config", "variant_name"]

@@ -1,0 +1,279 @@
+"""Building a training run from its config: one path for ``sawam train``, ``sawam demo`` and ``sawam ablate``.
+
+    spec = RunSpec(cfg, data="data/lift", run_dir=Path("runs/lift"), latent_cache="cache/lift")
+    run = build_run(spec)            # data + statistics -> policy -> run files -> latent cache -> datasets -> Trainer
+    run.trainer.fit()
+
+The steps, each usable alone:
+
+    load_data(path, cfg, info)         the episodes and their statistics (rank 0 computes or validates them first)
+    new_policy(cfg, stats)             fresh weights; normalisation and depth codec fitted on the data
+    init_config(dir, overrides)        ``--init``: the saved policy's config plus the overrides a trained
+    init_policy(dir, cfg)                policy can take (anything else is refused, naming it)
+    resumed_policy(run_dir, cfg, ...)  ``--resume``: the run's own normalisation and depth codec
+    with_config(policy, cfg)           the same weights under a config that differs only in RECONFIGURABLE fields
+    open_cache(path, source, policy)   a latent cache, opened (refused when stale) or, if asked, built
+    training_sets(cfg, source, cache)  the train / validation TrainingDatasets
+
+One config per run: the :class:`~sawam.train.loop.Trainer` reads ``policy.cfg``; the run's ``config.json``
+and ``policy/config.json`` are both ``policy.cfg``.
+"""
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..config import SAWAMConfig
+from ..data.episode import EpisodeSource
+from ..data.latent_cache import LatentCache
+from ..data.samples import TrainingDataset, collate
+from ..data.stats import DatasetStats, load_or_compute_stats, open_dataset
+from ..depth_fit import depth_codec_for
+from ..io import read_json, write_json
+from ..policy import SAWAMPolicy
+from . import checkpoint as ckpt
+from . import run as run_state
+from .distributed import DistInfo, barrier
+from .loop import TRAINER_STATE, Trainer
+
+# what a trained policy's config may change without touching its weights, tokenizer, layout, text encoder or
+# normalisation: a field equal to one of these or under one ending in "." (the depth fill rule re-derives the
+# codec from the same bounds)
+RECONFIGURABLE = ("train.", "diffusion.", "seed", "name", "from_scratch", "policy.n_exec", "policy.action_space",
+                  "policy.depth_fill")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What a run is built from. ``cfg`` is the run's whole config (a new run: preset + overrides; a resume:
+    the run's config + overrides; ``--init``: :func:`init_config`). ``init``: a saved policy folder to start
+    from; ``resume``: the verified checkpoint to continue from (None: a new run); ``latent_cache``: a cache
+    folder to train from, built with ``cache_draws`` augmented draws per frame when absent or stale
+    (None: open only, refused when absent or stale); ``text_cache``: instruction embeddings (default: the
+    cache's)."""
+
+    cfg: SAWAMConfig
+    data: str | Path
+    run_dir: Path
+    init: str | Path | None = None
+    resume: ckpt.ResumePoint | None = None
+    allow_other_data: bool = False
+    latent_cache: str | Path | None = None
+    cache_draws: int | None = None
+    text_cache: str | Path | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.init is not None and self.resume is not None:
+            raise ValueError("a run starts from --init or resumes from its checkpoint, not both")
+        if self.resume is not None and self.resume.found is None:
+            raise ValueError(f"{self.run_dir}: resume from a ResumePoint without a verified checkpoint")
+
+
+@dataclass
+class Run:
+    """A built run: ``trainer.fit()`` trains it. ``same_data``: False when a resume continues on other data
+    (``allow_other_data``) under the run's normalisation."""
+
+    spec: RunSpec
+    source: EpisodeSource
+    stats: DatasetStats
+    policy: SAWAMPolicy
+    cache: LatentCache | None
+    train_set: TrainingDataset
+    val_set: TrainingDataset | None
+    trainer: Trainer
+    same_data: bool = True
+
+
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr)
+
+
+# ---------------------------------------------------------------- config
+def _leaves(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(_leaves(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_changes(old: SAWAMConfig, new: SAWAMConfig) -> list[str]:
+    """The dotted fields whose values differ between two configs, sorted."""
+    a, b = _leaves(old.to_dict()), _leaves(new.to_dict())
+    return sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
+
+
+def reconfigurable(field: str) -> bool:
+    return any(field == r or (r.endswith(".") and field.startswith(r)) for r in RECONFIGURABLE)
+
+
+def _refusal(where: str, fields: Iterable[str], keys: Iterable[str] | None = None) -> ValueError:
+    fields = sorted(fields)
+    what = f"--set {', '.join(sorted(keys))} would change" if keys else "the config changes"
+    return ValueError(f"{where}: {what} {', '.join(fields)} of the saved policy, which its weights, tokenizer, "
+                      f"layout, text encoder or normalisation were trained with; a trained policy can change only "
+                      f"{', '.join(f'{r}*' if r.endswith('.') else r for r in RECONFIGURABLE)}. Drop "
+                      f"{'them' if len(fields) > 1 else 'it'}, or train a new run without --init")
+
+
+def init_config(init_dir: str | Path, overrides: Mapping[str, Any] | None = None) -> SAWAMConfig:
+    """The config of a run that starts from the saved policy ``init_dir``: its own config with every override
+    applied; an override of a field outside :data:`RECONFIGURABLE` (its architecture, layout, tokenizer, text
+    encoder, ...) that changes its value is refused with a ValueError naming the overrides and the fields."""
+    path = Path(init_dir) / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"--init {init_dir}: not a sawam policy folder ({path} is missing)")
+    base = SAWAMConfig.from_dict(read_json(path))
+    overrides = dict(overrides or {})
+    cfg = base.replace(**overrides) if overrides else base
+    refused = [f for f in config_changes(base, cfg) if not reconfigurable(f)]
+    if refused:
+        keys = [k for k in overrides if any(f == k or f.startswith(k + ".") for f in refused)]
+        raise _refusal(f"--init {init_dir}", refused, keys)
+    return cfg
+
+
+def with_config(policy: SAWAMPolicy, cfg: SAWAMConfig, where: str = "policy") -> SAWAMPolicy:
+    """``policy``'s weights, tokenizer, normalisation, text embeddings and depth codec bounds under ``cfg``,
+    which may differ from ``policy.cfg`` only in :data:`RECONFIGURABLE` fields (else a ValueError naming the
+    others). The modules are shared, not copied."""
+    from ..models.denoiser import Denoiser  # diffusers: imported lazily, as SAWAMPolicy.build does
+
+    refused = [f for f in config_changes(policy.cfg, cfg) if not reconfigurable(f)]
+    if refused:
+        raise _refusal(where, refused)
+    codec = depth_codec_for(cfg, policy.codec) if policy.codec is not None else None
+    return SAWAMPolicy(cfg, policy.tokenizer, Denoiser(policy.denoiser.dit, cfg.diffusion), policy.normalization,
+                       codec, policy.text)
+
+
+# ---------------------------------------------------------------- data and policy
+def load_data(data: str | Path, cfg: SAWAMConfig, info: DistInfo | None = None) -> tuple[EpisodeSource, DatasetStats]:
+    """The dataset and its statistics. Under torchrun rank 0 computes (or validates) the cached statistics
+    first and the other ranks then read them."""
+    info = info or DistInfo()
+    source = open_dataset(data)
+    if info.is_main:
+        load_or_compute_stats(source, depth_mode=cfg.policy.depth_mode)
+    barrier(info)
+    return source, load_or_compute_stats(source, depth_mode=cfg.policy.depth_mode)
+
+
+def new_policy(cfg: SAWAMConfig, stats: DatasetStats) -> SAWAMPolicy:
+    """A policy of ``cfg`` with fresh weights, the data's min-max normalisation and its depth codec."""
+    return SAWAMPolicy.build(cfg, normalization=stats.normalization(), codec=depth_codec_for(cfg, stats))
+
+
+def init_policy(init_dir: str | Path, cfg: SAWAMConfig) -> SAWAMPolicy:
+    """The saved policy ``init_dir`` under ``cfg`` (:func:`init_config`)."""
+    return with_config(SAWAMPolicy.from_pretrained(init_dir), cfg, where=f"--init {init_dir}")
+
+
+def resumed_policy(run_dir: Path, cfg: SAWAMConfig, stats: DatasetStats, data: str | Path,
+                   allow_other_data: bool = False) -> tuple[SAWAMPolicy, bool]:
+    """The policy a resume rebuilds (its weights come from the checkpoint) under the run's normalisation and
+    depth codec, and whether ``data`` is the run's own (else :class:`~sawam.train.run.DatasetMismatch`, or
+    False with ``allow_other_data``)."""
+    same = run_state.check_dataset(run_dir, stats, data, allow_other_data)
+    norm, codec = run_state.run_normalization(run_dir, cfg)
+    return SAWAMPolicy.build(cfg, normalization=norm, codec=codec), same
+
+
+def _policy(spec: RunSpec, stats: DatasetStats) -> tuple[SAWAMPolicy, bool]:
+    if spec.resume is not None:
+        return resumed_policy(spec.run_dir, spec.cfg, stats, spec.data, spec.allow_other_data)
+    if spec.init is not None:
+        return init_policy(spec.init, spec.cfg), True
+    return new_policy(spec.cfg, stats), True
+
+
+def _write_run_files(spec: RunSpec, policy: SAWAMPolicy, stats: DatasetStats, same_data: bool,
+                     log: Callable[[str], None]) -> None:
+    """Rank 0, before training: a new run's config, statistics, dataset record, normalisation and codec; a
+    resume's config (the run's, plus any override) and, on other data, the dataset record's note."""
+    run = spec.run_dir
+    if spec.resume is None:
+        run_state.prepare_run(run, policy, stats)
+        return
+    write_json(run / "config.json", policy.cfg.to_dict())
+    if not same_data:
+        run_state.note_other_data(run, stats, spec.data, spec.resume.step)
+        log(f"--allow-other-data: continuing {run} on {spec.data} under the run's normalisation and depth codec")
+
+
+# ---------------------------------------------------------------- cache and datasets
+def open_cache(path: str | Path | None, source: EpisodeSource, policy: SAWAMPolicy, *, draws: int | None = None,
+               progress: bool = True, log: Callable[[str], None] = _stderr) -> LatentCache | None:
+    """The latent cache at ``path`` for ``policy`` (None without a path). Absent or stale: refused
+    (FileNotFoundError / ValueError naming the difference), or with ``draws`` rebuilt there with that many
+    augmented draws per frame (seeded by ``policy.cfg.seed``)."""
+    if path is None:
+        return None
+    cfg = policy.cfg
+    try:
+        return LatentCache.open(path, source=source, tokenizer=policy.tokenizer, codec=policy.codec, cfg=cfg)
+    except (FileNotFoundError, ValueError):
+        if draws is None:
+            raise
+    log(f"encoding the dataset into a latent cache ({draws} augmented draws per frame)")
+    return LatentCache.build(source, policy, cfg, path, n_draws=draws, seed=cfg.seed, progress=progress)
+
+
+def training_sets(cfg: SAWAMConfig, source: EpisodeSource, cache: LatentCache | None = None
+                  ) -> tuple[TrainingDataset, TrainingDataset | None]:
+    """The training samples (augmented per ``train.augment``, from ``cache`` when given) and the held-out
+    validation samples (None when ``train.val_fraction`` is 0); episodes split by ``seed``."""
+    t = cfg.train
+    train = TrainingDataset(source, cfg, augment=t.augment, split="train", latent_cache=cache, seed=cfg.seed,
+                            val_fraction=t.val_fraction)
+    val = TrainingDataset(source, cfg, augment=False, split="val", seed=cfg.seed, val_fraction=t.val_fraction) \
+        if t.val_fraction > 0 else None
+    return train, val
+
+
+# ---------------------------------------------------------------- the run
+def build_run(spec: RunSpec, info: DistInfo | None = None, *, before_write: Callable[[], None] | None = None,
+              log: Callable[[str], None] = _stderr) -> Run:
+    """Build the run ``spec`` describes, resumed when ``spec.resume`` is given. ``before_write`` runs on rank 0
+    just before the run files are written (``sawam train``'s restart / reuse bookkeeping). Every rank builds the
+    same policy and datasets; only rank 0 writes."""
+    info = info or DistInfo()
+    if spec.cache_draws is not None and info.world > 1:
+        raise ValueError("building a latent cache under torchrun is not supported: build it first with sawam cache")
+    source, stats = load_data(spec.data, spec.cfg, info)
+    policy, same = _policy(spec, stats)
+    if info.is_main:
+        if before_write is not None:
+            before_write()
+        _write_run_files(spec, policy, stats, same, log)
+    barrier(info)
+    cache = open_cache(spec.latent_cache, source, policy, draws=spec.cache_draws, progress=spec.progress, log=log)
+    policy.use_text_embeddings(spec.text_cache or (cache.text_embeddings_path if cache else None),
+                               require=sorted(set(cache.instructions)) if cache else ())
+    train_set, val_set = training_sets(policy.cfg, source, cache)
+    trainer = Trainer(policy, train_set, val_set, spec.run_dir, collate, info, progress=spec.progress)
+    if spec.resume is not None:
+        trainer.resume(spec.resume)
+    return Run(spec, source, stats, policy, cache, train_set, val_set, trainer, same)
+
+
+def resume_point(run_dir: str | Path) -> ckpt.ResumePoint | None:
+    """For a caller that continues a run whenever it can (``sawam demo``): the newest verified checkpoint,
+    None when the run has none; :class:`~sawam.train.checkpoint.ResumeRefused` when it has checkpoints but
+    none verifies (starting over would silently lose them)."""
+    point = ckpt.find_resume_point(run_dir, TRAINER_STATE)
+    if point.found is None and point.refused:
+        raise ckpt.resume_refused(run_dir, point, "move them away to start over from step 0")
+    return point if point.found is not None else None
+
+
+__all__ = ["RECONFIGURABLE", "Run", "RunSpec", "build_run", "config_changes", "init_config", "init_policy",
+           "load_data", "new_policy", "open_cache", "reconfigurable", "resume_point", "resumed_policy",
+           "training_sets", "with_config"]

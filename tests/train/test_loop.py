@@ -1,0 +1,64 @@
+"""The training loop's data order (sawam.train.loop): stream position -> (sample, seed) is a pure function,
+each epoch a seeded permutation, every step's positions split exactly across accumulation steps and ranks."""
+import numpy as np
+import pytest
+
+from sawam.train.distributed import DistInfo
+from sawam.train.loop import SampleStream, StreamDataset, sample_seed
+
+
+def test_each_epoch_is_a_permutation_seeded_by_seed_and_epoch():
+    n = 7
+    stream = SampleStream(n, seed=3)
+    epochs = [[stream(e * n + i)[0] for i in range(n)] for e in range(4)]
+    for e, order in enumerate(epochs):
+        assert sorted(order) == list(range(n))
+        assert order == np.random.default_rng([3, e]).permutation(n).tolist()  # the documented construction
+    assert len({tuple(o) for o in epochs}) > 1  # the order changes between epochs
+    assert [SampleStream(n, seed=3)(p) for p in range(30)] == [stream(p) for p in range(30)]  # pure
+    assert [SampleStream(n, seed=4)(p)[0] for p in range(n)] != epochs[0]
+
+
+def test_every_position_has_its_own_63_bit_seed():
+    stream = SampleStream(5, seed=11)
+    seeds = [stream(p)[1] for p in range(5000)]
+    assert seeds == [sample_seed(11, p) for p in range(5000)]
+    assert len(set(seeds)) == len(seeds) and all(0 <= s < 2 ** 63 for s in seeds)
+    assert sample_seed(12, 0) != sample_seed(11, 0) and sample_seed(11, 1) != sample_seed(11, 0)
+    assert max(seeds) > 2 ** 62  # the full 63-bit range is used, not a small one
+
+
+@pytest.mark.parametrize("world, accum", [(1, 1), (1, 4), (2, 2), (4, 1)])
+def test_micro_batches_split_each_step_exactly_across_accumulation_and_ranks(world, accum):
+    stream, batch, step = SampleStream(10, 0), 8, 3
+    per_rank = [stream.micro_batches(step, batch, accum, DistInfo(rank=r, world=world)) for r in range(world)]
+    assert all(len(m) == accum and all(len(b) == batch // accum // world for b in m) for m in per_rank)
+    every = sorted(p for m in per_rank for b in m for p in b)
+    assert every == list(range(step * batch, (step + 1) * batch))  # no position twice, none left out
+    for m in range(accum):  # micro-step m of every rank together is one contiguous block
+        block = sorted(p for r in range(world) for p in per_rank[r][m])
+        assert block == list(range(step * batch + m * batch // accum, step * batch + (m + 1) * batch // accum))
+
+
+class Samples:
+    """A dataset that records the epoch it was set to (as TrainingDataset keys augmentation by it)."""
+
+    def __init__(self, n):
+        self.n, self.epoch = n, None
+
+    def __len__(self):
+        return self.n
+
+    def set_epoch(self, epoch):
+        self.epoch = epoch
+
+    def get(self, i):
+        return {"index": i, "epoch": self.epoch}
+
+
+def test_the_stream_dataset_sets_the_epoch_and_carries_the_seed():
+    data = Samples(4)
+    ds = StreamDataset(data, SampleStream(4, seed=2))
+    sample = ds[9]  # epoch 2, offset 1
+    index, seed = SampleStream(4, seed=2)(9)
+    assert sample == {"index": index, "epoch": 2, "_seed": seed}
