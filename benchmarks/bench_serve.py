@@ -49,19 +49,17 @@ def build(args):
     """The seeded random policy of ``--preset`` / ``--set`` and its synthetic observation."""
     import torch
 
-    from sawam.cli import _parse_overrides
     from sawam.config import preset
-    from sawam.depth import DepthCodec
+    from sawam.depth_fit import depth_codec_for
+    from sawam.overrides import parse_overrides
     from sawam.policy import SAWAMPolicy
     from sawam.synthetic import synthetic_observation
 
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = preset(args.preset)
-    cfg = cfg.replace(**_parse_overrides(args.set)) if args.set else cfg
-    codec = None
-    if cfg.policy.with_depth:
-        codec = DepthCodec.fit(synthetic_observation(cfg, seed=1000, batch=4)["depth"], mode=cfg.policy.depth_mode)
+    cfg = cfg.replace(**parse_overrides(args.set)) if args.set else cfg
+    codec = depth_codec_for(cfg, synthetic_observation(cfg, seed=1000, batch=4)["depth"])
     return SAWAMPolicy.build(cfg, codec=codec).to(args.device), synthetic_observation(cfg, seed=0)
 
 

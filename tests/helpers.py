@@ -49,22 +49,24 @@ def synthetic_batch(cfg, batch: int = 2, seed: int = 0, future: bool = True):
 
 
 def codec_for(cfg, batch):
-    from sawam import DepthCodec
+    from sawam.depth_fit import fit_codec
 
-    return DepthCodec.fit({c: batch["depth"][c].numpy() for c in cfg.policy.cameras}, mode=cfg.policy.depth_mode)
+    return fit_codec({c: batch["depth"][c].numpy() for c in cfg.policy.cameras}, cfg.policy.depth_mode,
+                     cfg.policy.depth_fill)
 
 
 def saved_micro_policy(folder, **overrides):
     """A random-weight micro SAWAMPolicy (depth bounds 0.05-3 m) saved in ``folder``; returns (folder, cfg)."""
     import numpy as np
 
-    from sawam import DepthCodec, SAWAMPolicy
+    from sawam import SAWAMPolicy
+    from sawam.depth_fit import fit_codec
 
     cfg = micro_config(**overrides)
     rng = np.random.default_rng(0)
     h, w = cfg.policy.image_size
-    codec = DepthCodec.fit({c: rng.uniform(0.05, 3.0, (2, h, w)).astype(np.float32) for c in cfg.policy.cameras},
-                           mode=cfg.policy.depth_mode)
+    codec = fit_codec({c: rng.uniform(0.05, 3.0, (2, h, w)).astype(np.float32) for c in cfg.policy.cameras},
+                      cfg.policy.depth_mode, cfg.policy.depth_fill)
     return SAWAMPolicy.build(cfg, codec=codec).save_pretrained(folder), cfg
 
 

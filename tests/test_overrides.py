@@ -2,7 +2,6 @@
 command."""
 import pytest
 
-import sawam.cli
 from sawam.config import preset
 from sawam.overrides import parse_overrides
 
@@ -20,7 +19,3 @@ def test_a_pair_without_equals_sign_is_named():
     with pytest.raises(SystemExit, match="--set expects key=value, got 'train.max_steps'"):
         parse_overrides(["name=x", "train.max_steps"])
     assert parse_overrides([]) == {}
-
-
-def test_the_old_private_name_still_works():
-    assert sawam.cli._parse_overrides is parse_overrides  # benchmarks/bench_serve.py imports it

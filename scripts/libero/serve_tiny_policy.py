@@ -11,7 +11,8 @@ import time
 def main(argv=None) -> int:
     import numpy as np
 
-    from sawam import DepthCodec, SAWAMPolicy, preset
+    from sawam import SAWAMPolicy, preset
+    from sawam.depth_fit import depth_codec_for
     from sawam.serve.server import ServerThread, create_app
 
     p = argparse.ArgumentParser()
@@ -22,8 +23,7 @@ def main(argv=None) -> int:
                                     "dit.text_embed_dim": 64, "dit.adaln_lora_dim": 16, "policy.image_size": (32, 32),
                                     "policy.action_horizon": 8, "policy.n_exec": 4, "tokenizer.vae.base_dim": 4})
     rng = np.random.default_rng(0)
-    codec = DepthCodec.fit({c: rng.uniform(0.05, 3.0, (2, 32, 32)).astype(np.float32) for c in cfg.policy.cameras},
-                           mode=cfg.policy.depth_mode)
+    codec = depth_codec_for(cfg, {c: rng.uniform(0.05, 3.0, (2, 32, 32)).astype(np.float32) for c in cfg.policy.cameras})
     policy = SAWAMPolicy.build(cfg, codec=codec)
     with ServerThread(create_app(policy), port=args.port) as srv:
         print(f"serving a tiny policy at {srv.url}", flush=True)

@@ -30,7 +30,6 @@ from .train import cli as train_cli
 QUIET_COMMANDS = ("presets", "config")  # no torch work: no thread choice to print
 # each area registers its own subcommands; their heavy imports happen inside the commands (sawam --help stays fast)
 COMMAND_MODULES = (demo_cli, data_cli, cache_cli, train_cli, sim_cli, serve_cli, analysis_cli)
-_parse_overrides = parse_overrides  # the old private name, still imported by benchmarks/bench_serve.py
 
 
 def _config(args):

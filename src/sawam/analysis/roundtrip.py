@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from ..depth import MODES, DepthCodec, valid_mask
+from ..depth_fit import fit_codec
 from .metrics import WRIST_RANGES, DepthErrors, psnr
 
 WRIST_HINTS = ("wrist", "eye_in_hand", "hand")
@@ -108,7 +109,7 @@ def depth_roundtrip(depths: Mapping[str, Any], tokenizer, modes: Sequence[str] =
     if not frames:
         raise ValueError("no cameras given")
     if bounds is None:
-        base = DepthCodec.fit(frames, fill=fill)
+        base = fit_codec(frames, fill=fill)
     elif isinstance(bounds, DepthCodec):
         base = bounds
     else:
@@ -120,7 +121,7 @@ def depth_roundtrip(depths: Mapping[str, Any], tokenizer, modes: Sequence[str] =
     res = RoundTripResult(tuple(modes), cams, {c: base.bounds[c] for c in cams}, {c: len(frames[c]) for c in cams},
                           reference, tokenizer=type(tokenizer).__name__)
     for mode in modes:
-        codec = DepthCodec(bounds=base.bounds, mode=mode, fill=base.fill, percentiles=base.percentiles)
+        codec = fit_codec(base, mode, base.fill)
         pooled = DepthErrors()
         res.overall[mode], res.ranges[mode], res.curves[mode] = {}, {}, {}
         for cam in cams:

@@ -79,17 +79,14 @@ def load_policy(args):
     if args.policy:
         return SAWAMPolicy.from_pretrained(args.policy, device=device)
     from ..config import preset
-    from ..depth import DepthCodec
+    from ..depth_fit import depth_codec_for
     from ..synthetic import synthetic_observation
 
     cfg = preset(args.preset)
     if getattr(args, "from_scratch", False):
         cfg = cfg.replace(from_scratch=True)
     cfg.require_pretrained()  # a paper preset needs dit_weights / tokenizer.weights, or --from-scratch
-    codec = None
-    if cfg.policy.with_depth:
-        sample = synthetic_observation(cfg, seed=1000, batch=4)["depth"]
-        codec = DepthCodec.fit(sample, mode=cfg.policy.depth_mode, fill=cfg.policy.depth_fill)
+    codec = depth_codec_for(cfg, synthetic_observation(cfg, seed=1000, batch=4)["depth"])
     return SAWAMPolicy.build(cfg, codec=codec).to(device)
 
 
