@@ -128,3 +128,25 @@ def test_robustness_end_to_end(tmp_path, capsys):
         if key[0] != "camera":
             assert by2[key] == c, key
     assert "cells reused" in capsys.readouterr().out
+
+
+def test_seeds_pool_into_one_table(tmp_path):
+    """Two run seeds of the expert: each seed's folder holds its own table; the pooled cell is their sum (its
+    interval over both seeds' episodes) and the episode rows of both seeds, in seed order."""
+    from sawam.cli import main
+
+    out = tmp_path / "pooled"
+    assert main(["robustness", "--policy", "expert", "--task", "Lift", "--episodes", "1", "--seeds", "7,8",
+                 "--axes", "lighting", "--horizon", "48", "--threads", "1", "--out", str(out), "--quiet"]) == 0
+    seeds = [json.loads((out / f"seed-{s}" / "robustness.json").read_text()) for s in (7, 8)]
+    pooled = json.loads((out / "robustness.json").read_text())
+    assert [t["seed"] for t in seeds] == [7, 8] and pooled["seed"] == [7, 8] and pooled["episodes"] == 2
+    for axis in ("nominal", "lighting"):
+        parts = [next(c for c in t["cells"] if c["axis"] == axis) for t in seeds]
+        cell = next(c for c in pooled["cells"] if c["axis"] == axis)
+        k = sum(p["successes"] for p in parts)
+        assert (cell["successes"], cell["episodes"]) == (k, 2)
+        assert cell["ci95"] == pytest.approx(list(wilson_interval(k, 2)))
+        assert [e["episode_seed"] for e in cell["episodes_detail"]] == [p["episodes_detail"][0]["episode_seed"]
+                                                                       for p in parts]
+    assert "run seeds 7, 8" in (out / "robustness.md").read_text()

@@ -19,6 +19,7 @@ matching cells (an interrupted run resumes) and recomputes those whose settings 
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -186,6 +187,50 @@ def run_robustness(cfg: RobustnessConfig) -> dict[str, Any]:
     return table
 
 
+def run_robustness_seeds(cfg: RobustnessConfig, seeds: Sequence[int]) -> dict[str, Any]:
+    """:func:`run_robustness` once per run seed, each in ``OUT/seed-S`` (resumable on its own), pooled into
+    ``OUT/robustness.*``: a cell's successes, episodes and episode rows are those of all seeds together, so its
+    Wilson interval is over ``episodes x len(seeds)`` episodes. One seed: :func:`run_robustness` in ``OUT``."""
+    seeds = list(dict.fromkeys(int(s) for s in seeds))
+    if not seeds:
+        raise ValueError("robustness needs at least one run seed")
+    if len(seeds) == 1:
+        return run_robustness(dataclasses.replace(cfg, seed=seeds[0]))
+    t0 = time.perf_counter()
+    tables = [run_robustness(dataclasses.replace(cfg, seed=s, out=str(Path(cfg.out) / f"seed-{s}"))) for s in seeds]
+    table = pool_tables(cfg, tables)
+    table["wall_s"] = time.perf_counter() - t0
+    table["cells_reused"] = sum(t["cells_reused"] for t in tables)
+    write_outputs(table, cfg.out)
+    return table
+
+
+def pool_tables(cfg: RobustnessConfig, tables: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """One table from per-seed tables of the same policies and axes (see :func:`run_robustness_seeds`)."""
+    first = tables[0]
+    pooled: dict[tuple[str, str], dict[str, Any]] = {}
+    for t in tables:
+        if list(t["axes"]) != list(first["axes"]) or list(t["policies"]) != list(first["policies"]):
+            raise ValueError(f"seed {t['seed']}: other axes or policies than seed {first['seed']}")
+        for c in t["cells"]:
+            key = (c["axis"], c["policy"])
+            if "successes" not in c:
+                pooled.setdefault(key, {k: c[k] for k in ("axis", "policy", "skipped")})
+                continue
+            p = pooled.setdefault(key, {"axis": c["axis"], "policy": c["policy"], "successes": 0, "episodes": 0,
+                                        "wall_s": 0.0, "episodes_detail": []})
+            p["successes"] += int(c["successes"])
+            p["episodes"] += int(c["episodes"])
+            p["wall_s"] += float(c["wall_s"])
+            p["episodes_detail"] += list(c["episodes_detail"])
+    for p in pooled.values():
+        if "episodes_detail" in p:
+            p["mean_length"] = sum(e["length"] for e in p["episodes_detail"]) / len(p["episodes_detail"])
+    table = build_table(cfg, first["axes"], first["policies"], list(pooled.values()))
+    table.update(episodes=cfg.episodes * len(tables), seed=[t["seed"] for t in tables])
+    return table
+
+
 def build_table(cfg: RobustnessConfig, axes: Mapping[str, Mapping[str, float]], policies: Mapping[str, Any],
                 cells: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Add rate, Wilson 95% interval and drop from nominal (percentage points, positive = worse) to every
@@ -223,6 +268,11 @@ def _cell_text(c: Mapping[str, Any]) -> str:
     return f"{_pct(k / n)} [{_pct(lo)}, {_pct(hi)}] ({k}/{n})"
 
 
+def _seeds_text(seed: int | Sequence[int]) -> str:
+    seeds = [seed] if isinstance(seed, int) else list(seed)
+    return ("seed " if len(seeds) == 1 else "seeds ") + ", ".join(str(s) for s in seeds)
+
+
 def _axis_text(perturb: Mapping[str, float]) -> str:
     return ", ".join(f"{k}={v:g}" for k, v in perturb.items()) or "-"
 
@@ -234,7 +284,7 @@ def markdown_table(table: Mapping[str, Any]) -> str:
     horizon = table["horizon"] if table["horizon"] is not None else "the task's"
     lines = [f"# Robustness: {table['task']}",
              "",
-             f"{table['episodes']} episodes per cell (run seed {table['seed']}, the same episodes for every policy), "
+             f"{table['episodes']} episodes per cell (run {_seeds_text(table['seed'])}, the same episodes for every policy), "
              f"step budget {horizon}, torch threads {table['threads']}. Success [Wilson 95% interval] (successes/"
              f"episodes); drop = nominal minus perturbed success in percentage points (positive = worse).",
              "",

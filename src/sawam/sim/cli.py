@@ -135,13 +135,13 @@ def _axis_specs(values: list[str]) -> dict[str, str]:
 
 
 def cmd_robustness(args) -> int:
-    from ..analysis.robustness import RobustnessConfig, markdown_table, run_robustness
+    from ..analysis.robustness import RobustnessConfig, markdown_table, run_robustness_seeds
 
     cfg = RobustnessConfig(task=args.task, policies=_named_policies(args.policy), out=args.out,
                            axes=_cams(args.axes), axis_specs=_axis_specs(args.axis), episodes=args.episodes,
                            seed=args.seed, horizon=args.horizon, threads=args.threads, workers=args.workers,
                            progress=not args.quiet)
-    table = run_robustness(cfg)
+    table = run_robustness_seeds(cfg, _seeds(args.seeds) if args.seeds else (args.seed,))
     print(markdown_table(table))
     print(f"results: {Path(args.out) / 'robustness.json'}, robustness.md, robustness.png "
           f"({table['cells_reused']} cells reused, {table['wall_s']:.0f} s)")
@@ -210,6 +210,8 @@ def register(subparsers) -> None:
     p.add_argument("--task", required=True)
     p.add_argument("--episodes", type=int, default=10, help="episodes per (axis, policy) cell")
     p.add_argument("--seed", type=int, default=100, help="run seed of the episodes (disjoint from collection's 0)")
+    p.add_argument("--seeds", help="several run seeds, e.g. 200,201,202: one sub-folder OUT/seed-S each, pooled "
+                                   "into one table (--episodes per seed); overrides --seed")
     p.add_argument("--axes", help="comma-separated axes besides nominal (default: all: camera, lighting, "
                                   "appearance, sensor, robot_init, layout, language)")
     p.add_argument("--axis", action="append", default=[], metavar="NAME:SPEC",
