@@ -29,10 +29,11 @@ from torch.utils.data import DataLoader
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from sawam import DepthCodec, SAWAMPolicy, preset
+from sawam import SAWAMPolicy, preset
 from sawam.data.episode import Episode
 from sawam.data.latent_cache import LatentCache
 from sawam.data.samples import TrainingDataset, collate
+from sawam.depth_fit import depth_codec_for
 
 
 def synthetic_source(cfg, n_episodes: int, steps: int, hw=(80, 80)):
@@ -103,8 +104,8 @@ def main() -> int:
 
     cfg = preset("tiny")
     source = synthetic_source(cfg, args.episodes, args.steps)
-    codec = DepthCodec.fit({c: np.concatenate([source.episode(i).depth[c] for i in range(len(source))])
-                            for c in cfg.policy.cameras}, mode=cfg.policy.depth_mode)
+    codec = depth_codec_for(cfg, {c: np.concatenate([source.episode(i).depth[c] for i in range(len(source))])
+                            for c in cfg.policy.cameras})
     policy = SAWAMPolicy.build(cfg, codec=codec)
     policy.text.cache.precompute([f"task {i}" for i in range(3)])
     opt = torch.optim.AdamW([p for p in policy.denoiser.parameters() if p.requires_grad], lr=1e-4)

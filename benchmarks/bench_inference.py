@@ -11,20 +11,34 @@ as the median of the per-round ratios, which pairs measurements taken under the 
 * straightforward, same VAE layout: the same with the VAE input layout of the fast path (isolates what
   is computed from how the kernels run), with and without the future decoding;
 * fast: ``policy.predict_chunk`` (prefix only, cached constants, no decoding), also with
-  ``return_future``, with contiguous VAE input (the channels-last contribution), with bf16 autocast,
-  and with ``--compile`` compiled (DiT; DiT + VAE).
+  ``return_future``, with contiguous VAE input (the channels-last contribution), with diffusers' own DiT
+  forward (``denoiser.reference_dit``: the DiT before sawam's fused forward), with bf16 autocast, and with
+  ``--compile`` compiled (``policy.compile()``: the denoiser; with ``tokenizer=True`` also the VAE). Compile
+  time: the first call from an empty inductor cache (this process) and from the persistent cache a first
+  run left (a fresh process, ``--compile-probe``).
+
+Every path runs sawam's fused DiT forward unless stated: the straightforward paths do the same DiT work as
+the fast path, so their ratio is what the fast path computes differently.
 
 Both tokenizer modes: ``independent`` (the preset's) and ``sequence`` (Cosmos-Policy's causal clip).
-Then, instrumented (forward hooks, separate repeats): the share of predict_chunk wall time spent in the
-DiT, the VAE encoder and decoder. Actions are checked for equality (fp32) or reported as the max
-deviation (bf16, other layouts, compiled).
+Then, instrumented (forward hooks and a timer around the DiT forward, separate repeats): the share of
+predict_chunk wall time spent in the DiT forward, the denoiser's preconditioning around it, the sampler's
+arithmetic between steps, the VAE encoder and decoder, and the rest. Actions are checked for equality (fp32)
+or reported as the max deviation (bf16, other layouts, compiled).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
+import functools
+import json
+import os
+import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import common  # noqa: F401  (sys.path, offline env)
 import torch
@@ -42,7 +56,10 @@ from common import (
     write_json,
 )
 
+import sawam.models.denoiser as denoiser_module
+import sawam.policy as policy_module
 from sawam import preset
+from sawam.compiling import ENV as COMPILE_CACHE_ENV
 from sawam.perf import ModuleTimer, _straightforward_predict_chunk, interleaved, median
 
 REF = "straightforward, Cosmos default (full encode + decode)"
@@ -53,14 +70,14 @@ def cases_for(policy, obs, mode: str, args) -> dict:
     def fast(**kw):
         return lambda: policy.predict_chunk(obs, seed=0, **kw)
 
-    def with_attr(fn, name, value):
+    def with_attr(fn, name, value, obj=policy):
         def run():
-            old = getattr(policy, name)
-            setattr(policy, name, value)
+            old = getattr(obj, name)
+            setattr(obj, name, value)
             try:
                 return fn()
             finally:
-                setattr(policy, name, old)
+                setattr(obj, name, old)
         return run
 
     c = {}
@@ -73,6 +90,7 @@ def cases_for(policy, obs, mode: str, args) -> dict:
     c["fast"] = fast()
     if mode == "independent":
         c["fast, contiguous VAE input"] = with_attr(fast(), "_vae_channels_last", False)
+        c["fast, diffusers' DiT forward"] = with_attr(fast(), "reference_dit", True, policy.denoiser)
     if not args.no_bf16:
         c["fast, bf16 autocast (DiT)"] = with_attr(fast(), "_inference_dtype", torch.bfloat16)
     return c
@@ -93,25 +111,50 @@ def dit_forward_case(policy, obs):
     return run
 
 
-def compiled_cases(policy, obs, args) -> tuple[dict, dict, dict]:
-    """Compiled copies (compiling is in place, so the eager policy stays eager): chunk cases, their DiT-step
-    components, compile seconds."""
-    out, comp, secs = {}, {}, {}
-    if not args.warm_compile_cache:  # first-call times as a new user sees them: an empty inductor cache
-        import os
-        import tempfile
+COMPILED = {"fast, compiled denoiser": False, "fast, compiled denoiser + VAE": True}
 
-        os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="sawam-inductor-")
-    for label, tok in (("fast, compiled DiT", False), ("fast, compiled DiT + VAE", True)):
+
+def compiled_cases(policy, obs, args) -> tuple[dict, dict, dict, dict]:
+    """Compiled copies (compiling is in place, so the eager policy stays eager): chunk cases, their DiT-step
+    components, first-call seconds here (an empty inductor cache unless ``--warm-compile-cache``) and in a fresh
+    process on the cache this one filled (``--compile-probe``)."""
+    out, comp, secs, warm = {}, {}, {}, {}
+    if not args.warm_compile_cache:  # first-call times as a new machine sees them: an empty cache
+        os.environ[COMPILE_CACHE_ENV] = tempfile.mkdtemp(prefix="sawam-inductor-")
+    for label, tok in COMPILED.items():
         pol = copy.deepcopy(policy).compile(tokenizer=tok)
         t0 = time.perf_counter()
         pol.predict_chunk(obs, seed=0)
         secs[label] = time.perf_counter() - t0
+        warm[label] = _warm_compile(args, tok)
         out[label] = (lambda p: (lambda: p.predict_chunk(obs, seed=0)))(pol)
         step = dit_forward_case(pol, obs)
         step()
         comp[label] = step
-    return out, comp, secs
+    return out, comp, secs, warm
+
+
+def _warm_compile(args, tokenizer: bool) -> dict:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--compile-probe", "--preset", args.preset, "--batch",
+           str(args.batch), "--threads", args.threads.split(",")[0]] + (["--probe-tokenizer"] if tokenizer else [])
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout  # inherits the cache env
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def probe_compile(args) -> int:
+    """The fresh process of the warm-cache measurement: the same policy and observation, compiled; seconds of
+    the first (compiling) call and of a second one, as JSON."""
+    set_threads(parse_ints(args.threads)[0])
+    cfg = preset(args.preset)
+    obs = synthetic_obs(cfg, args.batch)
+    policy = build_policy(cfg, obs).compile(tokenizer=args.probe_tokenizer)
+    times = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        policy.predict_chunk(obs, seed=0)
+        times.append(time.perf_counter() - t0)
+    print(json.dumps({"first_call_s": times[0], "second_call_s": times[1]}))
+    return 0
 
 
 def speedup(times: dict, med: dict, base: str, k: str) -> str:
@@ -120,24 +163,64 @@ def speedup(times: dict, med: dict, base: str, k: str) -> str:
     return f"{med[base] / med[k]:.2f}x ({paired:.2f}x)"
 
 
+@contextlib.contextmanager
+def _timed(targets: dict[str, tuple[object, str]], seconds: dict[str, float]):
+    """Accumulate the wall time of module-level functions ``owner.name`` into ``seconds[label]`` (outermost)."""
+    saved = [(owner, name, getattr(owner, name)) for owner, name in targets.values()]
+    for label, (owner, name, fn) in zip(targets, saved):
+        @functools.wraps(fn)
+        def timed(*a, _fn=fn, _label=label, **k):
+            t0 = time.perf_counter()
+            try:
+                return _fn(*a, **k)
+            finally:
+                seconds[_label] += time.perf_counter() - t0
+        setattr(owner, name, timed)
+    try:
+        yield
+    finally:
+        for owner, name, fn in saved:
+            setattr(owner, name, fn)
+
+
 def breakdown(policy, obs, repeats: int, **kw) -> dict[str, float]:
-    """Median shares of predict_chunk wall time in the DiT / VAE encoder / VAE decoder (hooks)."""
-    mods = {"dit": policy.denoiser.dit, "vae_encoder": policy.tokenizer.vae.encoder,
+    """Median shares of predict_chunk wall time (eager policy): the DiT forward, the denoiser's preconditioning
+    around it, the sampler's arithmetic between the steps, the VAE encoder and decoder, and the rest."""
+    mods = {"denoiser": policy.denoiser, "vae_encoder": policy.tokenizer.vae.encoder,
             "vae_decoder": policy.tokenizer.vae.decoder}
-    shares: dict[str, list[float]] = {k: [] for k in (*mods, "other")}
+    funcs = {"dit_forward": (denoiser_module, "dit_forward"), "sampler": (policy_module, "sample_2ab")}
+    parts = ("dit", "preconditioning", "sampler_arithmetic", "vae_encoder", "vae_decoder", "other")
+    shares: dict[str, list[float]] = {k: [] for k in parts}
     walls = []
-    with ModuleTimer(mods) as timer:
+    seconds = dict.fromkeys(funcs, 0.0)
+    with ModuleTimer(mods) as timer, _timed(funcs, seconds):
         policy.predict_chunk(obs, seed=0, **kw)
         for _ in range(repeats):
             timer.reset()
+            seconds.update(dict.fromkeys(funcs, 0.0))
             t0 = time.perf_counter()
             policy.predict_chunk(obs, seed=0, **kw)
             wall = time.perf_counter() - t0
             walls.append(wall)
-            for k in mods:
-                shares[k].append(timer.seconds[k] / wall)
-            shares["other"].append(1.0 - sum(timer.seconds[k] for k in mods) / wall)
+            t = {**timer.seconds, **seconds}
+            got = {"dit": t["dit_forward"], "preconditioning": t["denoiser"] - t["dit_forward"],
+                   "sampler_arithmetic": t["sampler"] - t["denoiser"], "vae_encoder": t["vae_encoder"],
+                   "vae_decoder": t["vae_decoder"]}
+            got["other"] = wall - t["sampler"] - t["vae_encoder"] - t["vae_decoder"]
+            for k in parts:
+                shares[k].append(got[k] / wall)
     return {**{k: median(v) for k, v in shares.items()}, "wall_s": median(walls)}
+
+
+def breakdown_line(shares: dict, shares_future: dict, repeats: int) -> str:
+    def pct(d, keys):
+        return ", ".join(f"{label} {d[k]:.1%}" for k, label in keys)
+    keys = [("dit", "DiT forward"), ("preconditioning", "denoiser preconditioning"),
+            ("sampler_arithmetic", "sampler arithmetic between steps"), ("vae_encoder", "VAE encoder"),
+            ("other", "other (pixels, crop, conditioning assembly, text, outputs)")]
+    return (f"Where the time goes (fast path, eager, hooks and timers, median over {repeats}): "
+            f"{pct(shares, keys)} of {ms(shares['wall_s'])} ms; with future decoding: "
+            f"{pct(shares_future, keys[:4] + [('vae_decoder', 'VAE decoder'), keys[4]])}.")
 
 
 def compare_threads(policy, obs, counts: list[int], repeats: int) -> tuple[dict, str]:
@@ -177,12 +260,16 @@ def main() -> int:
     ap.add_argument("--compile", action="store_true",
                     help="also time torch.compile'd copies, independent mode (minutes to compile)")
     ap.add_argument("--warm-compile-cache", action="store_true",
-                    help="with --compile: keep the default inductor cache (default: a fresh one, cold compile)")
+                    help="with --compile: keep sawam's persistent cache (default: a fresh one, cold compile)")
+    ap.add_argument("--compile-probe", action="store_true", help=argparse.SUPPRESS)  # the warm-cache subprocess
+    ap.add_argument("--probe-tokenizer", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--no-bf16", action="store_true")
     ap.add_argument("--compare-threads", default=None,
                     help="e.g. 1,2: only time fast vs straightforward at these thread counts, in one round-robin")
     ap.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md / benchmarks/results")
     args = ap.parse_args()
+    if args.compile_probe:
+        return probe_compile(args)
 
     base = preset(args.preset)
     if args.compare_threads:
@@ -210,9 +297,9 @@ def main() -> int:
             obs = synthetic_obs(cfg, args.batch)
             policy = build_policy(cfg, obs)
             cases = cases_for(policy, obs, mode, args)
-            compile_s, steps = {}, {"fast": dit_forward_case(policy, obs)}
+            compile_s, warm_s, steps = {}, {}, {"fast": dit_forward_case(policy, obs)}
             if args.compile and mode == "independent":  # (the causal clip's chunked VAE recompiles per chunk)
-                extra, comp, compile_s = compiled_cases(policy, obs, args)
+                extra, comp, compile_s, warm_s = compiled_cases(policy, obs, args)
                 cases.update(extra)
                 steps.update(comp)
             repeats = args.repeats if mode == "independent" else args.repeats_sequence
@@ -242,6 +329,7 @@ def main() -> int:
             ref_key = REF if mode == "independent" else REF_SAME
             run = {"mode": mode, "threads": threads, "median_s": med, "all_s": times, "checks": checks,
                    "dit_share": shares, "dit_share_future": shares_future, "compile_s": compile_s,
+                   "compile_warm_probe": warm_s,
                    "dit_share_from_step_timing": step_share,
                    "slots": len(policy.layout), "conditioning_slots": policy.layout.num_conditioning}
             results["runs"].append(run)
@@ -254,19 +342,17 @@ def main() -> int:
                             " (paired)", "speed-up vs same layout (paired)"], rows), "",
                      "Speed-ups: ratio of the medians, and in brackets the median over rounds of the ratio within a "
                      "round (cases of one round run back to back, so this pairs them under the same load).", ""]
-            lines.append(f"Where the time goes (fast path, hooks, median over {repeats}): DiT "
-                         f"{shares['dit']:.1%}, VAE encoder {shares['vae_encoder']:.1%}, other "
-                         f"{shares['other']:.1%} of {ms(shares['wall_s'])} ms; with future decoding: DiT "
-                         f"{shares_future['dit']:.1%}, VAE encoder {shares_future['vae_encoder']:.1%}, VAE "
-                         f"decoder {shares_future['vae_decoder']:.1%}, other {shares_future['other']:.1%}. "
-                         f"Cross-check without hooks, {n_steps} x a denoising step timed alone (same round-robin) / "
-                         f"chunk: " + ", ".join(f"{k} {v:.1%}" for k, v in step_share.items()) + ".")
+            lines.append(breakdown_line(shares, shares_future, repeats) + f" Cross-check without hooks, {n_steps} x "
+                         "a denoising step (the denoiser at the chunk's shapes) timed alone in the same round-robin / "
+                         "chunk: " + ", ".join(f"{k} {v:.1%}" for k, v in step_share.items()) + ".")
             lines.append("Checks: " + "; ".join(f"{k}: {v:.2e}" if isinstance(v, float) else f"{k}: {v}"
                                                 for k, v in checks.items()) + ".")
             if compile_s:
-                lines.append("Compile time (first call, " + ("warm" if args.warm_compile_cache else "empty")
-                             + " inductor cache; the DiT + VAE copy reuses the DiT's kernels): "
-                             + ", ".join(f"{k} {v:.0f} s" for k, v in compile_s.items()) + ".")
+                lines.append("Compile time, first call of `policy.compile()`d copies (" + (
+                    "sawam's persistent cache as found" if args.warm_compile_cache else "an empty inductor cache")
+                    + "; the denoiser + VAE copy reuses the denoiser's kernels) / the same in a fresh process on "
+                    "the cache this run filled (what every later run on this machine pays): " + ", ".join(
+                        f"{k} {v:.0f} s / {warm_s[k]['first_call_s']:.1f} s" for k, v in compile_s.items()) + ".")
             sections.append("\n".join(lines))
             print("\n".join(lines) + "\n")
 

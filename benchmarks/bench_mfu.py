@@ -7,7 +7,8 @@ For each preset and dtype: the peak (median dense ``n x n`` matmul, same dtype, 
 FLOPs per forward from the config (``sawam.perf.policy_dit_flops``: linear layers + attention), and, timed
 round-robin: one denoising step (the denoiser at B=1), one chunk (``predict_chunk``, ``num_steps`` DiT
 forwards plus the conditioning encode) and one training step (``compute_loss`` from cached latents +
-backward + AdamW at ``--train-batch``). MFU = model FLOPs / time / peak; a training step counts
+backward + fused AdamW at ``--train-batch``); with ``--compile`` also each on a ``torch.compile``d denoiser
+(results block ``mfu-compile``). MFU = model FLOPs / time / peak; a training step counts
 ``DiTFlops.training_step`` (forward + backward), the chunk only its DiT forwards. The peak is an
 ``n x n`` matmul in the same dtype, timed inside the same round-robin as the model (and alone before and
 after), so machine load hits both alike.
@@ -89,14 +90,15 @@ def make_policy(cfg, device: torch.device):
     from sawam.models.text_cache import TextEmbeddingCache
 
     if cfg.dit.hidden_size >= 1024:  # a paper-size DiT: built on the device directly (no CPU init + copy)
-        from sawam import DepthCodec, SAWAMPolicy
+        from sawam import SAWAMPolicy
+        from sawam.depth_fit import depth_codec_for
         from sawam.models.backbone import build_dit
         from sawam.models.denoiser import Denoiser
         from sawam.models.tokenizer import build_tokenizer
         from sawam.normalize import Normalization
 
         obs = synthetic_obs(cfg, 2)
-        codec = DepthCodec.fit({c: obs["depth"][c].numpy() for c in cfg.policy.cameras}, mode=cfg.policy.depth_mode)
+        codec = depth_codec_for(cfg, {c: obs["depth"][c].numpy() for c in cfg.policy.cameras})
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
             dit = build_dit(cfg.dit, device)
@@ -123,7 +125,8 @@ def measure(name: str, dtype_name: str, args, device: torch.device) -> dict:
     sigma = torch.full((1,), 10.0, device=device)
     train_b = args.train_batch or (4 if device.type == "cuda" else (8 if name == "tiny" else 2))
     batch = latent_batch(policy, train_b)
-    opt = torch.optim.AdamW([p for p in policy.denoiser.parameters() if p.requires_grad], lr=1e-5)
+    opt = torch.optim.AdamW([p for p in policy.denoiser.parameters() if p.requires_grad], lr=1e-5,
+                            fused=True)  # as the Trainer builds it
     autocast = torch.autocast(device.type, dtype=dtype, enabled=dtype != torch.float32)
     infer_dit = policy.denoiser
     cast = device.type == "cuda" if args.cast_weights is None else args.cast_weights == "on"
@@ -150,10 +153,10 @@ def measure(name: str, dtype_name: str, args, device: torch.device) -> dict:
                 policy.denoiser = saved
         return policy.predict_chunk(obs, seed=0)
 
-    def train():
+    def train(denoiser=None):
         policy.denoiser.train()
         with autocast:
-            loss, _ = policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))
+            loss, _ = policy.compute_loss(batch, generator=torch.Generator().manual_seed(0), denoiser=denoiser)
         loss.backward()
         opt.step()
         opt.zero_grad(set_to_none=True)
@@ -165,6 +168,8 @@ def measure(name: str, dtype_name: str, args, device: torch.device) -> dict:
     cases = {"matmul": lambda: torch.mm(a, bm), "step": step, "chunk": chunk}
     if not args.no_train:
         cases["train"] = train
+    if args.compile:  # torch.compile'd denoiser (what policy.compile() and train.compile=on run)
+        cases.update(compiled_cases(policy, infer_dit, (x, sigma, x, cond_frames, text), obs, autocast, train))
     times = interleaved(cases, args.repeats, warmup=1, device=device)
     sync(device)
     med = {k: median(v) for k, v in times.items()}
@@ -172,12 +177,37 @@ def measure(name: str, dtype_name: str, args, device: torch.device) -> dict:
     f1 = policy_dit_flops(cfg, 1)
     ft = policy_dit_flops(cfg, train_b)
     flops = {"step": f1.total, "chunk": f1.total * cfg.diffusion.num_steps, "train": ft.training_step}
+    flops.update({f"{k} compiled": v for k, v in flops.items()})
     out = {"preset": name, "dtype": dtype_name, "tokens": f1.tokens, "slots": len(lay),
            "image_size": list(cfg.policy.image_size), "dit_params": sum(p.numel() for p in policy.denoiser.dit.parameters()),
            "dit_flops_forward": f1.total, "attention_share": f1.attention_share, "train_batch": train_b,
            "num_steps": cfg.diffusion.num_steps, "median_s": med, "flops": flops, "all_s": times,
            "peak_interleaved": peak, "cast_weights": cast and dtype != torch.float32, "grad_ckpt": ckpt}
     return out
+
+
+def compiled_cases(policy, infer_dit, step_args, obs, autocast, train) -> dict:
+    """The step, chunk and training step on compiled copies of the denoiser (each compiled by a first call)."""
+    import copy
+
+    from sawam.compiling import compile_module
+
+    den = compile_module(infer_dit)
+    chunk_policy = copy.deepcopy(policy)
+    chunk_policy.denoiser = copy.deepcopy(infer_dit)
+    chunk_policy.compile()
+    train_den = compile_module(policy.denoiser)
+
+    @torch.inference_mode()
+    def step():
+        with autocast:
+            return den(*step_args)
+
+    cases = {"step compiled": step, "chunk compiled": lambda: chunk_policy.predict_chunk(obs, seed=0),
+             "train compiled": lambda: train(train_den)}
+    for fn in cases.values():
+        fn()
+    return cases
 
 
 def main() -> int:
@@ -196,6 +226,7 @@ def main() -> int:
                     help="inference on a copy of the DiT cast to the dtype (default: on with CUDA)")
     ap.add_argument("--grad-ckpt", choices=("on", "off"), default=None,
                     help="gradient checkpointing for the training step (default: the preset's, on CUDA only)")
+    ap.add_argument("--compile", action="store_true", help="also the compiled step, chunk and training step")
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args()
     device = torch.device(args.device)
@@ -221,8 +252,9 @@ def main() -> int:
         pk = r["peak_interleaved"]
         for k in r["median_s"]:
             t, fl = r["median_s"][k], r["flops"][k]
+            base, compiled = k.split(" ")[0], k.endswith("compiled")
             what = {"step": "denoising step (DiT fwd, B=1)", "chunk": f"chunk ({r['num_steps']} steps, B=1)",
-                    "train": f"train step (B={r['train_batch']})"}[k]
+                    "train": f"train step (B={r['train_batch']})"}[base] + (", compiled" if compiled else "")
             row = [r["preset"], r["dtype"], r["tokens"], f"{r['attention_share']:.0%}", what, ms(t),
                    f"{fl / 1e9:.2f}", f"{fl / t / 1e9:.1f}", f"{pk / 1e9:.0f}", f"{fl / t / pk:.1%}"]
             if spec:
@@ -243,7 +275,7 @@ def main() -> int:
                         "(VAE encode not counted), so its MFU is lower than the step's by the encode/overhead share."])
     print(body)
     if not args.no_write:
-        key = "mfu" if device.type == "cpu" else f"mfu-{device.type}"
+        key = ("mfu" if device.type == "cpu" else f"mfu-{device.type}") + ("-compile" if args.compile else "")
         write_json(key, {"machine": info, "command": command_line(), "peaks": peaks, "peaks_after": peaks_after,
                          "runs": runs})
         update_markdown(key, body)

@@ -104,12 +104,13 @@ def synthetic_obs(cfg, batch: int = 1, seed: int = 0) -> dict[str, Any]:
 
 def build_policy(cfg, obs: dict[str, Any] | None = None):
     """A seeded random policy for ``cfg`` (depth codec fitted on ``obs``, or on a synthetic batch)."""
-    from sawam import DepthCodec, SAWAMPolicy
+    from sawam import SAWAMPolicy
+    from sawam.depth_fit import depth_codec_for
 
     codec = None
     if cfg.policy.with_depth:
         obs = obs or synthetic_obs(cfg, 2)
-        codec = DepthCodec.fit({c: obs["depth"][c].numpy() for c in cfg.policy.cameras}, mode=cfg.policy.depth_mode)
+        codec = depth_codec_for(cfg, {c: obs["depth"][c].numpy() for c in cfg.policy.cameras})
     return SAWAMPolicy.build(cfg, codec=codec)
 
 

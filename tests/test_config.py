@@ -61,3 +61,63 @@ def test_validation_errors_are_specific():
         tiny.replace(**{"policy.image_size": 64})
     with pytest.raises(KeyError, match="unknown fields"):
         SAWAMConfig.from_dict({**tiny.to_dict(), "extra": 1})
+
+
+@pytest.mark.parametrize("name", ["libero", "robocasa", "ur5-keystep"])
+def test_paper_presets_refuse_random_published_parts(name, tmp_path):
+    cfg = preset(name)
+    assert cfg.missing_pretrained() == ["dit_weights", "tokenizer.weights"] and not cfg.from_scratch
+    with pytest.raises(ValueError, match=r"dit_weights and tokenizer\.weights are unset.*--from-scratch"):
+        cfg.require_pretrained()
+    assert cfg.missing_pretrained(parts=("tokenizer",)) == ["tokenizer.weights"]
+    (tmp_path / "Wan2.1_VAE.pth").write_bytes(b"")
+    half = cfg.replace(**{"tokenizer.weights": str(tmp_path / "Wan2.1_VAE.pth")})
+    with pytest.raises(ValueError, match=r"published Cosmos-Predict2-2B DiT with random weights: dit_weights is unset"):
+        half.require_pretrained()
+    assert half.require_pretrained(parts=("tokenizer",)) is half
+    with pytest.raises(FileNotFoundError, match=r"dit_weights = '/nowhere/model\.pt': no such file"):
+        half.replace(dit_weights="/nowhere/model.pt").require_pretrained()
+    assert cfg.replace(from_scratch=True).require_pretrained().from_scratch
+    shrunk = cfg.replace(**{"dit.num_layers": 2, "tokenizer.vae.base_dim": 8})  # no published weights exist
+    assert shrunk.missing_pretrained() == []
+    with pytest.raises(ValueError, match="unknown parts"):
+        cfg.missing_pretrained(parts=("vae",))
+
+
+def test_tiny_preset_needs_no_published_weights():
+    assert preset("tiny").missing_pretrained() == [] and preset("tiny").require_pretrained() is not None
+
+
+def test_paper_preset_build_is_refused_before_allocating():
+    from sawam.policy import SAWAMPolicy
+
+    with pytest.raises(ValueError, match=r"config 'robocasa'.*dit_weights and tokenizer\.weights"):
+        SAWAMPolicy.build(preset("robocasa"))
+
+
+def test_train_and_serve_cli_refuse_a_paper_preset_without_weights(tmp_path, capsys):
+    import argparse
+
+    from sawam.cli import main
+    from sawam.serve.cli import load_policy
+
+    # refused before the (absent) data is read
+    assert main(["train", "--preset", "robocasa", "--data", str(tmp_path / "absent"), "--output-dir",
+                 str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert "dit_weights and tokenizer.weights are unset" in err and "--from-scratch" in err
+    assert not (tmp_path / "run").exists()
+    assert main(["train", "--preset", "robocasa", "--from-scratch", "--dry-run", "--output-dir", str(tmp_path / "r"),
+                 "--data", "x"]) == 0
+    assert json.loads(capsys.readouterr().out)["from_scratch"] is True
+    args = argparse.Namespace(policy=None, preset="libero", device="cpu", from_scratch=False)
+    with pytest.raises(ValueError, match=r"config 'libero'.*dit_weights and tokenizer\.weights"):
+        load_policy(args)
+
+
+def test_ur5_keystep_recipe():
+    t = preset("ur5-keystep").train
+    assert (t.max_steps, t.batch_size, t.warmup_steps, t.decay_until, t.min_factor, t.final_drop) == \
+        (2400, 192, 300, 2400, 0.0, 1.0)
+    with pytest.raises(ValueError, match=r"0 <= min_factor <= 1.*got min_factor=-0\.1"):
+        preset("ur5-keystep").replace(**{"train.min_factor": -0.1})

@@ -138,3 +138,26 @@ def test_weighted_loss_is_a_mean_over_samples():
     full = weighted_x0_loss(x0_hat, x0, sigma, w, cfg, 24)
     halves = [weighted_x0_loss(x0_hat[i:i + 2], x0[i:i + 2], sigma[i:i + 2], w[i:i + 2], cfg, 24) for i in (0, 2)]
     assert torch.allclose(full, sum(halves) / 2)
+
+
+def test_2ab_update_equals_the_documented_formula():
+    """The sampler's fused update (three ops a step) is the module docstring's formula to float rounding."""
+    g = torch.Generator().manual_seed(0)
+    targets = [torch.randn(3, 4, generator=g) for _ in range(6)]
+    calls = iter(targets)
+    denoise = lambda x, s: next(calls) + 0.01 * x  # noqa: E731  (a different x0 read at every call)
+    sigmas = karras_sigmas(6, 0.01, 50.0)
+    x0 = torch.randn(3, 4, generator=g) * 50.0
+    got = sample_2ab(denoise, x0.clone(), sigmas)
+    calls = iter(targets)
+    x, d_prev, h_prev = x0.clone(), None, None
+    s = [float(v) for v in sigmas]
+    for cur, nxt in zip(s[:-1], s[1:]):
+        d = denoise(x, cur)
+        h, r = math.log(cur / nxt), nxt / cur
+        step = r * x + (1.0 - r) * d
+        if d_prev is not None:
+            step = step + ((h - 1.0 + r) / h_prev) * (d - d_prev)
+        x, d_prev, h_prev = step, d, h
+    want = denoise(x, s[-1])
+    assert (got - want).abs().max() <= 1e-5 * want.abs().max()

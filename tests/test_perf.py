@@ -111,7 +111,7 @@ def test_bf16_inference_is_close_and_switches_back(policy_and_batch):
 
 def test_module_timer_counts_every_dit_call(policy_and_batch):
     pol, batch = policy_and_batch
-    with ModuleTimer({"dit": pol.denoiser.dit, "vae_encoder": pol.tokenizer.vae.encoder}) as t:
+    with ModuleTimer({"dit": pol.denoiser, "vae_encoder": pol.tokenizer.vae.encoder}) as t:
         pol.predict_chunk(batch, seed=0, num_steps=3)
     assert t.calls["dit"] == 3 and t.calls["vae_encoder"] == 1 and t.seconds["dit"] > 0
 

@@ -7,6 +7,7 @@ import torch
 
 from sawam import SAWAMPolicy
 from sawam.normalize import MinMaxNormalizer, Normalization
+from tests.dit_spy import spy_dit_forward
 from tests.helpers import codec_for, micro_config, synthetic_batch
 
 
@@ -148,7 +149,18 @@ def test_sequence_mode_encodes_only_the_causal_prefix(batch):
     assert torch.isfinite(pol.compute_loss(batch)[0])
 
 
-def test_padded_action_steps_carry_no_loss(policy, batch):
+def _dit_output_grad(policy, batch, monkeypatch) -> torch.Tensor:
+    """Gradient of the loss with respect to the raw DiT output ``B,C,T,h,w``."""
+    calls = spy_dit_forward(monkeypatch)
+    loss, _ = policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))
+    grads = {}
+    calls[0]["out"].register_hook(lambda g: grads.setdefault("out", g))
+    loss.backward()
+    policy.denoiser.zero_grad()
+    return grads["out"]
+
+
+def test_padded_action_steps_carry_no_loss(policy, batch, monkeypatch):
     """The loss has zero gradient on the latent elements that hold padded steps of the chunk."""
     from sawam.layout import tile
 
@@ -156,32 +168,15 @@ def test_padded_action_steps_carry_no_loss(policy, batch):
     pad = torch.zeros(2, 8, dtype=torch.bool)
     pad[0, 5:] = True
     padded["action_is_pad"] = pad
-    grads = {}
-
-    def keep(module, args, output):
-        output[0].register_hook(lambda g: grads.setdefault("out", g))
-
-    handle = policy.denoiser.dit.register_forward_hook(keep)
-    policy.compute_loss(padded, generator=torch.Generator().manual_seed(0))[0].backward()
-    handle.remove()
-    policy.denoiser.zero_grad()
+    grads = {"out": _dit_output_grad(policy, padded, monkeypatch)}
     g = grads["out"][:, :, policy.layout.index("action")]  # B,C,h,w
     is_pad = tile(pad.repeat_interleave(7, dim=1).float(), tuple(g.shape[1:])).bool()
     assert is_pad[0].any() and not is_pad[1].any()
     assert g[is_pad].abs().max() == 0.0 and (g[~is_pad] != 0).float().mean() > 0.99
 
 
-def test_conditioning_slots_receive_no_gradient_from_the_loss(policy, batch):
-    grads = {}
-
-    def keep(module, args, output):
-        output[0].register_hook(lambda g: grads.setdefault("out", g))
-
-    handle = policy.denoiser.dit.register_forward_hook(keep)
-    loss, _ = policy.compute_loss(batch, generator=torch.Generator().manual_seed(0))
-    loss.backward()
-    handle.remove()
-    policy.denoiser.zero_grad()
+def test_conditioning_slots_receive_no_gradient_from_the_loss(policy, batch, monkeypatch):
+    grads = {"out": _dit_output_grad(policy, batch, monkeypatch)}
     n = policy.layout.num_conditioning
     assert grads["out"][:, :, :n].abs().max() == 0.0
     assert (grads["out"][:, :, n:].abs().amax(dim=(0, 1, 3, 4)) > 0).all()  # every denoised slot learns

@@ -5,6 +5,10 @@
 16 executed, T5 1024-d text) and ``ur5-keystep`` (one fixed RGB-D camera, 8-D end-effector
 waypoints, chunk 3 with 2 executed). Configs round-trip through JSON (``to_dict``/``from_dict``)
 and a run writes its resolved config next to its outputs. This module imports nothing heavy.
+
+A part with the published architecture (the 2B DiT, the Wan2.1 VAE) is never built with random weights by
+accident: :meth:`SAWAMConfig.require_pretrained` refuses unless ``dit_weights`` / ``tokenizer.weights`` are
+set or ``from_scratch`` says so.
 """
 from __future__ import annotations
 
@@ -14,6 +18,7 @@ import types
 import typing
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 from .depth import FILLS, MODES
@@ -258,6 +263,7 @@ class TrainConfig:
 
     Learning rate: linear warm-up over ``warmup_steps`` to ``lr``, linear decay to ``lr * min_factor``
     at ``decay_until``, then a further ``/ final_drop`` held constant (paper: decay until 30k, then /5).
+    ``min_factor = 0`` decays to zero (the UR5 key-step recipe: 300 warm-up steps, linear to 0 at 2,400).
     """
 
     lr: float = 1e-4
@@ -273,8 +279,15 @@ class TrainConfig:
     batch_size: int = 800  # global, over all ranks and accumulation steps
     grad_accum: int = 1
     bf16: bool = True  # autocast on GPU; ignored on CPU
-    grad_checkpointing: bool = False
-    strategy: Literal["ddp", "fsdp"] = "ddp"
+    grad_checkpointing: bool = False  # recompute each DiT block in the backward (activation checkpointing)
+    strategy: Literal["ddp", "fsdp"] = "ddp"  # under torchrun; a single process trains unwrapped either way
+    # FSDP mixed precision: parameters are all-gathered and computed in fsdp_param_dtype, gradients
+    # reduce-scattered in fsdp_reduce_dtype; the sharded master weights and AdamW state stay float32
+    fsdp_param_dtype: Literal["bfloat16", "float32"] = "bfloat16"
+    fsdp_reduce_dtype: Literal["float32", "bfloat16"] = "float32"
+    # torch.compile of the training step (the denoiser's forward + backward; persistent cache, sawam.compiling):
+    # "on", "off", or "auto": on for runs of at least sawam.train.loop.AUTO_COMPILE_STEPS steps (max_steps)
+    compile: Literal["off", "on", "auto"] = "off"
     num_workers: int = 4
     val_fraction: float = 0.05  # held-out episodes
     val_every: int = 1000
@@ -287,12 +300,20 @@ class TrainConfig:
     def validate(self) -> None:
         _check(self.lr > 0 and self.eps > 0 and self.grad_clip >= 0, "train: lr, eps must be > 0, grad_clip >= 0")
         _check(all(0 <= b < 1 for b in self.betas), "train.betas must lie in [0,1)")
-        _check(0 < self.min_factor <= 1 and self.final_drop >= 1, "train: need 0 < min_factor <= 1, final_drop >= 1")
+        _check(0 <= self.min_factor <= 1 and self.final_drop >= 1,
+               f"train: need 0 <= min_factor <= 1 and final_drop >= 1, got min_factor={self.min_factor!r}, "
+               f"final_drop={self.final_drop!r}")
+        _check(self.warmup_steps >= 0 and self.decay_until >= 0,
+               f"train: warmup_steps and decay_until must be >= 0, got {self.warmup_steps}, {self.decay_until}")
         _check(self.max_steps > 0 and self.batch_size > 0 and self.grad_accum > 0, "train: steps/batch must be > 0")
         _check(self.batch_size % self.grad_accum == 0, "train.batch_size must be divisible by grad_accum")
         _check(self.strategy in ("ddp", "fsdp"), f"train.strategy must be ddp|fsdp, got {self.strategy!r}")
+        for name in ("fsdp_param_dtype", "fsdp_reduce_dtype"):
+            _check(getattr(self, name) in ("bfloat16", "float32"),
+                   f"train.{name} must be bfloat16|float32, got {getattr(self, name)!r}")
         _check(0 <= self.val_fraction < 1, "train.val_fraction must lie in [0,1)")
         _check(self.keep_last >= 1 and self.checkpoint_every > 0, "train: keep_last >= 1, checkpoint_every > 0")
+        _check(self.compile in ("off", "on", "auto"), f"train.compile must be off|on|auto, got {self.compile!r}")
 
 
 @dataclass(frozen=True)
@@ -336,6 +357,9 @@ class SAWAMConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
     # initial DiT weights: a diffusers folder or an original Cosmos-Predict2 .pt (None: random init)
     dit_weights: str | None = None
+    # the published architectures (Cosmos-Predict2-2B DiT, Wan2.1 VAE) start from their published weights;
+    # True builds them with random weights instead (see missing_pretrained / require_pretrained)
+    from_scratch: bool = False
     seed: int = 0
 
     def validate(self) -> "SAWAMConfig":
@@ -354,6 +378,36 @@ class SAWAMConfig:
 
     def layout(self) -> LatentLayout:
         return self.policy.layout()
+
+    def missing_pretrained(self, parts: Iterable[str] = ("dit", "tokenizer")) -> list[str]:
+        """The settings (``dit_weights``, ``tokenizer.weights``) that are unset although their part has the
+        published architecture, which would otherwise be built with random weights; [] with ``from_scratch``."""
+        if self.from_scratch:
+            return []
+        unset = {"dit": self.dit_weights is None and self.dit == DiTConfig.cosmos_predict2_2b(),
+                 "tokenizer": self.tokenizer.weights is None and self.tokenizer.vae == VAEConfig()}
+        unknown = sorted(set(parts) - set(unset))
+        if unknown:
+            raise ValueError(f"missing_pretrained: unknown parts {unknown}; valid: {sorted(unset)}")
+        return [PRETRAINED_SETTINGS[p] for p in unset if p in parts and unset[p]]
+
+    def require_pretrained(self, parts: Iterable[str] = ("dit", "tokenizer")) -> "SAWAMConfig":
+        """Refuse to build a published architecture with random weights (and check that the weight paths
+        given exist). Returns ``self``; raises ValueError naming the settings otherwise."""
+        parts = tuple(parts)
+        missing = self.missing_pretrained(parts)
+        if missing:
+            raise ValueError(
+                f"config {self.name!r} builds the published {_published_names(missing)} with random weights: "
+                f"{' and '.join(missing)} {'is' if len(missing) == 1 else 'are'} unset. Give the published "
+                f"weights ({_weights_hint(missing)}), or pass --from-scratch (config: from_scratch=true) to "
+                "train from random initialisation on purpose. docs/training.md lists the files.")
+        given = {"dit": ("dit_weights", self.dit_weights), "tokenizer": ("tokenizer.weights", self.tokenizer.weights)}
+        for part in parts:
+            name, value = given[part]
+            if value is not None and not Path(value).exists():
+                raise FileNotFoundError(f"config {self.name!r}: {name} = {value!r}: no such file or folder")
+        return self
 
     @property
     def latent_hw(self) -> tuple[int, int]:
@@ -381,6 +435,21 @@ class SAWAMConfig:
                 raise KeyError(f"unknown config field {key!r}")
             target[[node, *path][-1]] = value
         return SAWAMConfig.from_dict(d)
+
+
+PRETRAINED_SETTINGS = {"dit": "dit_weights", "tokenizer": "tokenizer.weights"}
+_PUBLISHED = {"dit_weights": ("Cosmos-Predict2-2B DiT", "--set dit_weights=PATH: a diffusers folder of "
+                              "Cosmos-Predict2-2B-Video2World or its original model .pt"),
+              "tokenizer.weights": ("Wan2.1 VAE", "--set tokenizer.weights=PATH: Wan2.1_VAE.pth or a diffusers "
+                                    "AutoencoderKLWan folder")}
+
+
+def _published_names(settings: list[str]) -> str:
+    return " and ".join(_PUBLISHED[s][0] for s in settings)
+
+
+def _weights_hint(settings: list[str]) -> str:
+    return "; ".join(_PUBLISHED[s][1] for s in settings)
 
 
 def _build(cls, data: Mapping[str, Any], where: str):
@@ -426,8 +495,10 @@ def _tiny() -> SAWAMConfig:
         # validation action error of RF's in 2.5x fewer steps on Lift (RESULTS.md); the paper presets keep RF,
         # the scaling the pretrained Cosmos-Predict2 weights were trained with
         diffusion=DiffusionConfig(precond="edm"),
+        # compile "auto": a 3000-step run is faster compiled, its compile time included (BENCHMARKS.md)
         train=TrainConfig(lr=5e-4, weight_decay=0.01, warmup_steps=100, decay_until=3000, max_steps=4000,
-                          batch_size=32, num_workers=0, val_every=500, checkpoint_every=500, val_batches=2),
+                          batch_size=32, num_workers=0, val_every=500, checkpoint_every=500, val_batches=2,
+                          compile="auto"),
     )
 
 
@@ -443,8 +514,12 @@ def _paper(name: str, cameras: tuple[str, ...], max_steps: int = 45000, batch_si
 
 
 def _ur5_keystep() -> SAWAMConfig:
+    """The paper's real-robot recipe: 2,400 iterations at global batch 192, 300 warm-up steps, then a linear
+    decay of the learning rate to zero at the last step."""
     base = _paper("ur5-keystep", ("front",))
-    return dataclasses.replace(base, policy=PolicyConfig(
+    train = dataclasses.replace(base.train, max_steps=2400, batch_size=192, warmup_steps=300, decay_until=2400,
+                                min_factor=0.0, final_drop=1.0)
+    return dataclasses.replace(base, train=train, policy=PolicyConfig(
         cameras=("front",), image_size=(224, 224), action_horizon=3, n_exec=2, action_dim=8, proprio_dim=8,
         action_space="abs_eef_waypoint"))
 

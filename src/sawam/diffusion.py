@@ -120,8 +120,10 @@ def sample_2ab(denoise: Denoise, x: torch.Tensor, sigmas: torch.Tensor) -> torch
         d = denoise(x, cur)
         h = math.log(cur / nxt)
         r = nxt / cur
-        step = r * x + (1.0 - r) * d
-        if d_prev is not None:
-            step = step + ((h - 1.0 + r) / h_prev) * (d - d_prev)
+        if d_prev is None:
+            step = torch.add(x * r, d, alpha=1.0 - r)
+        else:  # r x + (1 - r) d + c (d - d_prev), as r x + (1 - r + c) d - c d_prev: three ops, not six
+            c = (h - 1.0 + r) / h_prev
+            step = torch.add(x * r, d, alpha=1.0 - r + c).sub_(d_prev, alpha=c)
         x, d_prev, h_prev = step, d, h
     return denoise(x, s[-1])

@@ -11,13 +11,15 @@ text width ``di`` (``text_in_dim``). A multiply-add is 2 FLOPs; per sample:
     time embedding       2 T (d d + d 3d)                 (one row per latent frame)
     text projection      2 Lt di dt                       (only with text_in_dim)
     per block (x num_layers):
-      AdaLN-LoRA x3      3 * 2 L (d r + r 3d)             (diffusers applies it to every token)
+      AdaLN-LoRA x3      3 * 2 T (d r + r 3d)             (per latent frame, as sawam's fused forward and the
+                                                           original Cosmos code run it; diffusers' own forward
+                                                           repeats it for every token: L/T times the work)
       self-attn proj     2 L d 3d + 2 L d d               (QKV, out)
       self-attn          2 * 2 L L d                      (QK^T and A V over all heads)
       cross-attn proj    2 L d d + 2 Lt dt 2d + 2 L d d   (Q, KV from the text, out)
       cross-attn         2 * 2 L Lt d
       MLP                2 * 2 L d m
-    final layer          2 L (d r + r 2d) + 2 L d (C_out pt ph pw)
+    final layer          2 T (d r + r 2d) + 2 L d (C_out pt ph pw)
 
 Norms, RoPE, activations and the elementwise preconditioning are not counted (memory-bound, as in
 ``torch.utils.flop_counter.FlopCounterMode``, which tests/test_perf.py checks this against). A training
@@ -113,13 +115,13 @@ def dit_forward_flops(dit: DiTConfig, frames: int, latent_hw: tuple[int, int], t
         patch_embed=2 * L * dit.in_channels * p * d,
         time_embed=2 * per_frame_rows * (d * d + d * 3 * d),
         text_proj=2 * Lt * dit.text_in_dim * dt if dit.text_in_dim not in (None, dt) else 0,
-        adaln=n * 3 * 2 * L * (d * r + r * 3 * d),
+        adaln=n * 3 * 2 * per_frame_rows * (d * r + r * 3 * d),
         self_attn_proj=n * (2 * L * d * 3 * d + 2 * L * d * d),
         self_attn=n * 2 * 2 * L * L * d,
         cross_attn_proj=n * (2 * L * d * d + 2 * Lt * dt * 2 * d + 2 * L * d * d),
         cross_attn=n * 2 * 2 * L * Lt * d,
         mlp=n * 2 * 2 * L * d * m,
-        final=2 * L * (d * r + r * 2 * d) + 2 * L * d * dit.out_channels * p,
+        final=2 * per_frame_rows * (d * r + r * 2 * d) + 2 * L * d * dit.out_channels * p,
     )
     text_path = f["text_proj"] if f["text_proj"] else n * 2 * Lt * dt * 2 * d  # projection, else cross K/V
     f["no_input_grad"] = f["patch_embed"] + 2 * per_frame_rows * d * d + text_path
@@ -191,7 +193,7 @@ def matmul_peak(dtype: torch.dtype = torch.float32, n: int = 2048, device: torch
 class ModuleTimer:
     """Wall time spent inside the forwards of named modules, accumulated over calls::
 
-        with ModuleTimer({"dit": policy.denoiser.dit}) as t:
+        with ModuleTimer({"dit": policy.denoiser}) as t:
             policy.predict_chunk(obs)
         t.seconds["dit"]
 

@@ -27,13 +27,15 @@ import torch
 from torch import nn
 
 from . import batch as K
+from .compiling import enable_cache as enable_compile_cache
 from .config import SAWAMConfig
 from .depth import DepthCodec
 from .diffusion import karras_sigmas, sample_2ab, sample_training_sigma, weighted_x0_loss
 from .images import as_tensor, model_to_rgb, resize_depth, rgb_channels_first, rgb_to_model
 from .io import atomic_dir, read_json, read_safetensors, write_json, write_safetensors
 from .layout import SlotKind, tile
-from .models.text_cache import InstructionEmbedder
+from .models.text import CACHE_ONLY_KINDS, CachedEmbeddingsOnly
+from .models.text_cache import InstructionEmbedder, TextEmbeddingCache
 from .normalize import Normalization
 
 FORMAT_VERSION = 1
@@ -58,7 +60,7 @@ class SAWAMPolicy(nn.Module):
             if codec.mode != cfg.policy.depth_mode:
                 raise ValueError(f"depth codec mode {codec.mode!r} differs from the config's {cfg.policy.depth_mode!r}")
         self.codec = codec
-        self.text = text or InstructionEmbedder(cfg.text)
+        self.text = text or instruction_embedder(cfg.text)  # T5: cached embeddings only
         self._queue: torch.Tensor | None = None
         self._generator_seed = cfg.seed
         self._generator: torch.Generator | None = None
@@ -69,15 +71,39 @@ class SAWAMPolicy(nn.Module):
     # ------------------------------------------------------------------ construction
     @classmethod
     def build(cls, cfg: SAWAMConfig, normalization: Normalization | None = None,
-              codec: DepthCodec | None = None) -> "SAWAMPolicy":
-        """A policy with the tokenizer of ``cfg.tokenizer`` and a freshly initialised DiT (seeded)."""
+              codec: DepthCodec | None = None, text_embeddings: str | Path | None = None) -> "SAWAMPolicy":
+        """A policy with the tokenizer of ``cfg.tokenizer`` and the DiT of ``cfg.dit_weights`` (or a seeded
+        random one). A part with the published architecture needs its published weights unless
+        ``cfg.from_scratch`` (:meth:`SAWAMConfig.require_pretrained`). ``text_embeddings``: a
+        ``text_embeddings.safetensors`` (``sawam cache``) to take instruction embeddings from
+        (:func:`instruction_embedder`)."""
         from .models.denoiser import Denoiser
         from .models.tokenizer import build_tokenizer
 
-        cfg = cfg.validate()
+        cfg = cfg.validate().require_pretrained()
         dit = _initial_dit(cfg)
         norm = normalization or Normalization.identity(cfg.policy.action_dim, cfg.policy.proprio_dim)
-        return cls(cfg, build_tokenizer(cfg.tokenizer), Denoiser(dit, cfg.diffusion), norm, codec)
+        return cls(cfg, build_tokenizer(cfg.tokenizer), Denoiser(dit, cfg.diffusion), norm, codec,
+                   instruction_embedder(cfg.text, text_embeddings))
+
+    def use_text_embeddings(self, path: str | Path | None, require: Sequence[str] = ()) -> "SAWAMPolicy":
+        """Take instruction embeddings from ``path`` (a ``sawam cache`` text_embeddings.safetensors) from now
+        on, replacing the ones held (``None`` keeps them; see :func:`instruction_embedder`), then make sure
+        every instruction in ``require`` is there: a cache-only encoder (T5) raises
+        ``MissingTextEmbeddingError`` naming the missing ones, a light one encodes them now. With a
+        cache-only encoder, no ``path`` and nothing held, this refuses at once (training would fail at
+        its first batch)."""
+        if path is not None:
+            self.text = instruction_embedder(self.cfg.text, path)
+            self.clear_inference_cache()
+        elif self.cfg.text.kind in CACHE_ONLY_KINDS and not len(self.text.cache):
+            raise ValueError(
+                f"text.kind={self.cfg.text.kind!r}: instruction embeddings come from a text-embedding cache, and "
+                "none was given: run `sawam cache --preset ... --data DATA --out DIR` (it loads the encoder once "
+                "and writes DIR/text_embeddings.safetensors), then train with --latent-cache DIR or "
+                "--text-cache DIR/text_embeddings.safetensors")
+        self.text.cache.precompute(list(require))
+        return self
 
     @property
     def device(self) -> torch.device:
@@ -170,13 +196,15 @@ class SAWAMPolicy(nn.Module):
     # ------------------------------------------------------------------ training
     def compute_loss(self, batch: Mapping[str, Any], generator: torch.Generator | None = None,
                      sample_seeds: Sequence[int] | None = None, denoiser: nn.Module | None = None
-                     ) -> tuple[torch.Tensor, dict[str, float]]:
+                     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Weighted x0 loss of one training batch (keys in :mod:`sawam.batch`; pixels or ``latents``).
 
         Noise levels and noise come from ``generator``, or, with ``sample_seeds`` (one int per sample),
         from a generator per sample: then a sample's loss term does not depend on which batch or rank
         it lands in (what makes data-parallel training reproduce single-process training).
         ``denoiser``: the module to run instead of ``self.denoiser`` (its DDP/FSDP-wrapped self).
+        The metrics (``loss``, ``action_l1_norm``, ``sigma_mean``) are detached 0-d tensors on the device,
+        so a training step never waits for the device; read them (``float``) only when logging.
         """
         pc, norm, lay = self.cfg.policy, self.normalization, self.layout
         if K.LATENTS in batch:
@@ -205,13 +233,14 @@ class SAWAMPolicy(nn.Module):
         sigma, noise = self._training_noise(x0.shape, generator, sample_seeds)
         x_sigma = x0 + sigma.view(-1, 1, 1, 1, 1) * noise
         text = self.text(self._instructions(batch, b), self.device)
-        x0_hat = (denoiser or self.denoiser)(x_sigma, sigma, x0, ~lay.target_frames(self.device), text)
+        model = self.denoiser if denoiser is None else denoiser  # (no truthiness: a compiled module has no len)
+        x0_hat = model(x_sigma, sigma, x0, ~lay.target_frames(self.device), text)
         c, _, h, w = x0.shape[1:]
         loss = weighted_x0_loss(x0_hat, x0, sigma, weights, cfg, c * h * w * len(lay.targets))
         with torch.no_grad():
-            a_hat = lay.extract(x0_hat, "action")
-            a_err = (a_hat - vectors["action"]).abs().mean().item()
-        return loss, {"loss": loss.item(), "action_l1_norm": a_err, "sigma_mean": sigma.mean().item()}
+            a_err = (lay.extract(x0_hat, "action") - vectors["action"]).abs().mean()
+            metrics = {"loss": loss.detach(), "action_l1_norm": a_err, "sigma_mean": sigma.mean()}
+        return loss, metrics
 
     def _training_noise(self, shape, generator, sample_seeds) -> tuple[torch.Tensor, torch.Tensor]:
         cfg, frames = self.cfg.diffusion, len(self.layout)
@@ -363,10 +392,14 @@ class SAWAMPolicy(nn.Module):
         return torch.autocast(self.device.type, dtype=self._inference_dtype)
 
     def compile(self, *, tokenizer: bool = False, **kwargs: Any) -> "SAWAMPolicy":
-        """``torch.compile`` the DiT in place (``nn.Module.compile``: same module, same state dict, same
-        checkpoints); ``tokenizer=True`` also compiles the VAE encoder and decoder. ``kwargs`` go to
-        ``torch.compile``. The first call per input shape compiles (tens of seconds on a CPU)."""
-        self.denoiser.dit.compile(**kwargs)
+        """``torch.compile`` the denoiser (preconditioning + DiT) in place (``nn.Module.compile``: same
+        modules, same state dict, same checkpoints); ``tokenizer=True`` also compiles the VAE encoder and
+        decoder. ``kwargs`` go to ``torch.compile`` (default ``dynamic=False``). The first call per input
+        shape compiles: minutes on a CPU the first time on a machine, seconds afterwards, from the
+        persistent cache of :mod:`sawam.compiling`."""
+        enable_compile_cache()
+        kwargs.setdefault("dynamic", False)
+        self.denoiser.compile(**kwargs)
         if tokenizer:
             self.tokenizer.vae.encoder.compile(**kwargs)
             self.tokenizer.vae.decoder.compile(**kwargs)
@@ -449,9 +482,8 @@ class SAWAMPolicy(nn.Module):
         dit = load_strict(build_dit(cfg.dit, "meta"), read_safetensors(path / "model.safetensors"),
                           path / "model.safetensors")
         codec = DepthCodec.load(path / "depth_codec.json") if (path / "depth_codec.json").exists() else None
-        text = InstructionEmbedder(cfg.text)
-        if (path / "text_embeddings.safetensors").exists():
-            text.load(path / "text_embeddings.safetensors")
+        text_file = path / "text_embeddings.safetensors"
+        text = instruction_embedder(cfg.text, text_file if text_file.exists() else None)
         norm = Normalization.from_dict(read_json(path / "normalization.json"))
         policy = cls(cfg, WanTokenizer.from_pretrained(path / "tokenizer"), Denoiser(dit, cfg.diffusion), norm,
                      codec, text)
@@ -539,6 +571,29 @@ class _InferenceBuffers:
         else:
             self._text.move_to_end(key)
         return emb
+
+
+def instruction_embedder(text_cfg: Any, path: str | Path | None = None) -> InstructionEmbedder:
+    """The instruction embedder of a policy, for ``text_cfg`` (a ``TextConfig``) and an optional cache file.
+
+    A heavy encoder (``text.kind`` in ``CACHE_ONLY_KINDS``: T5-11B) is never loaded here: every instruction
+    must be in ``path``, and one that is not raises ``MissingTextEmbeddingError`` (naming it and the file)
+    when it is first asked for. A light encoder (the bundled MiniLM) reads ``path`` when given and encodes
+    what is missing on first use. Errors in the file (not a cache, other width or length) name the file.
+    """
+    embedder = InstructionEmbedder(text_cfg)
+    if text_cfg.kind not in CACHE_ONLY_KINDS:
+        if path is not None:
+            embedder.load(path)
+        return embedder
+    stand_in = CachedEmbeddingsOnly(text_cfg.kind, text_cfg.max_tokens, text_cfg.dim, path)
+    if path is None:
+        embedder.cache = TextEmbeddingCache(stand_in)
+        return embedder
+    cache = TextEmbeddingCache.load(path, stand_in)
+    stand_in.fingerprint, stand_in.known = cache.fingerprint, cache.texts
+    embedder.cache = cache
+    return embedder
 
 
 def _initial_dit(cfg: SAWAMConfig) -> nn.Module:

@@ -1,4 +1,5 @@
 """Cosmos DiT backbone: real diffusers CosmosTransformer3DModel at tiny sizes on CPU + the original fixture."""
+import io
 import json
 import math
 from types import SimpleNamespace
@@ -17,6 +18,7 @@ from sawam.models.backbone import (
     drop_padding_mask_columns,
     load_dit_original,
     load_dit_pretrained,
+    read_torch_checkpoint,
 )
 
 TINY = DiTConfig(num_layers=2, num_heads=2, head_dim=16, text_embed_dim=32, adaln_lora_dim=8)
@@ -207,3 +209,39 @@ def test_dit_forward_validation():
                                 max_size=(2, 8, 8)))
     with pytest.raises(ValueError, match="exceeds the model's max_size"):
         dit_forward(small, x, t, cond, text)
+
+
+def test_original_checkpoint_extra_state_entries_are_tolerated(original_ckpt_dir, fixture_kwargs, reference,
+                                                               tmp_path):
+    """Released Cosmos checkpoints pickle Transformer Engine extra state as io.BytesIO / None under
+    ``*._extra_state``: they load with weights_only kept on; other objects are still refused."""
+    sd = torch.load(original_ckpt_dir / "cosmos_dit.pt", weights_only=True, map_location="cpu")
+    extra = sorted(k for k in sd if k.endswith("._extra_state"))
+    assert len(extra) >= 4
+    as_bytesio = {k: (io.BytesIO(b"\x80fp8-meta") if i % 2 else None) if k in extra else sd[k]
+                  for i, k in enumerate(sd)}
+    torch.save({"model": as_bytesio}, tmp_path / "te.pt")
+    assert _ref_diff(load_dit_original(tmp_path / "te.pt", fixture_kwargs), reference) < 1e-4
+    sd_out = read_torch_checkpoint(tmp_path / "te.pt")
+    assert not any(k.endswith("_extra_state") for k in sd_out) and len(sd_out) == len(sd) - len(extra)
+
+    torch.save({**sd, "net.blocks.0.notes": io.BytesIO(b"x")}, tmp_path / "odd.pt")  # not extra state
+    with pytest.raises(ValueError, match=r"odd\.pt.*1 non-tensor entries.*net\.blocks\.0\.notes \(BytesIO\)"):
+        read_torch_checkpoint(tmp_path / "odd.pt")
+    torch.save({**sd, "net.blocks.0._extra_state": _Pickled()}, tmp_path / "evil.pt")
+    with pytest.raises(ValueError, match=r"evil\.pt.*weights_only"):
+        read_torch_checkpoint(tmp_path / "evil.pt")
+    assert not _Pickled.ran
+
+
+class _Pickled:
+    """An object whose unpickling would run code: weights_only loading must refuse it."""
+
+    ran = False
+
+    def __reduce__(self):
+        return (_Pickled._run, ())
+
+    @staticmethod
+    def _run():
+        _Pickled.ran = True

@@ -6,6 +6,7 @@ from sawam.config import DiffusionConfig, DiTConfig
 from sawam.diffusion import precondition
 from sawam.models.backbone import build_dit
 from sawam.models.denoiser import Denoiser
+from tests.dit_spy import spy_dit_forward
 
 CFG = DiTConfig(num_layers=1, num_heads=2, head_dim=16, text_embed_dim=8, adaln_lora_dim=4, learnable_pos_embed=True)
 B, T, H, W = 2, 5, 4, 4
@@ -39,41 +40,33 @@ def test_conditioning_frames_come_back_clean_and_ignore_the_noisy_input(denoiser
     assert torch.allclose(denoiser(x, sigma, cond2, COND, text), out, atol=1e-6)
 
 
-def test_the_dit_gets_per_frame_timesteps_and_the_condition_mask(denoiser):
-    seen = {}
-
-    def grab(module, args, kwargs):
-        seen.update(kwargs)
-
-    handle = denoiser.dit.register_forward_pre_hook(grab, with_kwargs=True)
+def test_the_dit_gets_per_frame_timesteps_and_the_condition_mask(denoiser, monkeypatch):
+    calls = spy_dit_forward(monkeypatch)
     x, cond, text = _inputs()
     sigma = torch.tensor([2.0, 30.0])
     denoiser(x, sigma, cond, COND, text)
-    handle.remove()
+    (seen,) = calls
     t = seen["timestep"]
-    assert t.shape == (B, 1, T, 1, 1) and seen["fps"] is None
+    assert t.shape == (B, T) and not seen["reference"]
     c_noise = precondition(torch.tensor([1e-4, 2.0, 30.0]), "rf").c_noise
-    assert torch.allclose(t[0, 0, :, 0, 0], torch.stack([c_noise[0]] * 2 + [c_noise[1]] * 3))
-    assert torch.allclose(t[1, 0, 2:, 0, 0], c_noise[2].expand(3))
-    assert torch.equal(seen["condition_mask"][:, 0, :, 0, 0], COND.float().expand(B, T))
+    assert torch.allclose(t[0], torch.stack([c_noise[0]] * 2 + [c_noise[1]] * 3))
+    assert torch.allclose(t[1, 2:], c_noise[2].expand(3))
+    assert seen["cond_mask"].shape == (B, 1, T, H, W)
+    assert torch.equal(seen["cond_mask"][:, 0, :, 0, 0], COND.float().expand(B, T))
     # the network input on conditioning frames is the clean latent; elsewhere c_in * x
-    net_in = seen["hidden_states"]
+    net_in = seen["x"]
     assert torch.allclose(net_in[:, :, :2], cond[:, :, :2])
     c_in = precondition(sigma, "rf").c_in.view(B, 1, 1, 1, 1)
     assert torch.allclose(net_in[:, :, 2:], c_in * x[:, :, 2:])
 
 
-def test_no_gradient_reaches_the_dit_output_on_conditioning_frames(denoiser):
+def test_no_gradient_reaches_the_dit_output_on_conditioning_frames(denoiser, monkeypatch):
+    calls = spy_dit_forward(monkeypatch)
     x, cond, text = _inputs()
     grads = {}
-
-    def keep(module, args, output):
-        output[0].register_hook(lambda g: grads.setdefault("out", g))
-
-    handle = denoiser.dit.register_forward_hook(keep)
     out = denoiser(x, torch.tensor([3.0, 3.0]), cond, COND, text)
+    calls[0]["out"].register_hook(lambda g: grads.setdefault("out", g))
     ((out - torch.zeros_like(out)) ** 2).sum().backward()
-    handle.remove()
     g = grads["out"]
     assert g[:, :, :2].abs().max() == 0.0 and g[:, :, 2:].abs().max() > 0.0
 
@@ -84,3 +77,18 @@ def test_shape_errors(denoiser):
         denoiser(x, torch.tensor(1.0), cond, COND[:3], text)
     with pytest.raises(ValueError, match="one value per sample"):
         denoiser(x, torch.ones(3), cond, COND, text)
+
+
+def test_the_reference_dit_switch_changes_only_rounding(denoiser):
+    """``reference_dit`` runs diffusers' own DiT forward: the same denoised output to float rounding."""
+    with torch.no_grad():
+        for p in denoiser.parameters():  # random weights everywhere, so the DiT output carries signal
+            p.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(3))
+    x, cond, text = _inputs()
+    sigma = torch.tensor([2.0, 30.0])
+    with torch.no_grad():
+        fused = denoiser(x, sigma, cond, COND, text)
+        denoiser.reference_dit = True
+        ref = denoiser(x, sigma, cond, COND, text)
+    assert torch.equal(fused[:, :, :2], ref[:, :, :2])  # the clean conditioning frames, exactly
+    assert (fused - ref).abs().max() < 1e-5 * ref.abs().max()

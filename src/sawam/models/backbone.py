@@ -20,6 +20,7 @@ The checkpoint helpers at the top (reading torch/safetensors files, strict loadi
 """
 from __future__ import annotations
 
+import io
 import logging
 import math
 import os
@@ -33,6 +34,7 @@ from diffusers.loaders.single_file_utils import convert_cosmos_transformer_check
 
 from sawam.config import DiTConfig
 from sawam.io import read_json, read_safetensors
+from sawam.models.fast_dit import fused_forward, supports_fused
 
 log = logging.getLogger(__name__)
 PathLike = str | os.PathLike
@@ -45,15 +47,28 @@ def _listing(names: list[str], limit: int = 10) -> str:
     return ", ".join(names[:limit]) + more
 
 
+# Module extra state (Transformer Engine's FP8 metadata in the released Cosmos checkpoints) is pickled as an
+# io.BytesIO, a tensor or None under keys ending in "_extra_state". weights_only=True is kept; the one class
+# it needs for those entries is allowed for this load only, and the entries are dropped (no weights in them).
+_EXTRA_STATE_SUFFIX = "_extra_state"
+_EXTRA_STATE_TYPES = (io.BytesIO, bytes, torch.Tensor, type(None))
+
+
 def read_torch_checkpoint(path: PathLike) -> dict[str, torch.Tensor]:
-    """``torch.load(weights_only=True)`` on CPU; flattens ``{"model": sd}`` / ``{"state_dict": sd}`` wrappers."""
+    """``torch.load(weights_only=True)`` on CPU; flattens ``{"model": sd}`` / ``{"state_dict": sd}`` wrappers.
+
+    Entries whose key ends in ``_extra_state`` (``io.BytesIO``, bytes, a tensor or None: module extra state,
+    no weights) are dropped; any other non-tensor entry is an error naming the file and the keys.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint file")
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated zip, pickle with non-tensor objects, not a torch file, ...
-        raise ValueError(f"{path}: not a readable torch checkpoint (truncated or corrupt?): {e}") from e
+        with torch.serialization.safe_globals([io.BytesIO]):
+            obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated zip, pickle with disallowed objects, not a torch file, ...
+        raise ValueError(f"{path}: not a readable torch checkpoint (truncated or corrupt, or it holds objects "
+                         f"other than tensors, which weights_only loading refuses): {e}") from e
     for _ in range(3):
         wrapper = next((k for k in ("model", "state_dict") if isinstance(obj, Mapping)
                         and isinstance(obj.get(k), Mapping)), None)
@@ -62,10 +77,17 @@ def read_torch_checkpoint(path: PathLike) -> dict[str, torch.Tensor]:
         obj = obj[wrapper]
     if not isinstance(obj, Mapping):
         raise ValueError(f"{path}: expected a state dict (str -> Tensor), got {type(obj).__name__}")
-    bad = [str(k) for k, v in obj.items() if not (isinstance(k, str) and isinstance(v, torch.Tensor))]
+    extra = {k for k, v in obj.items() if isinstance(k, str) and k.endswith(_EXTRA_STATE_SUFFIX)
+             and isinstance(v, _EXTRA_STATE_TYPES)}
+    if extra:
+        log.info("%s: dropping %d module extra-state entries (%s)", path, len(extra), _listing(sorted(extra), 3))
+    obj = {k: v for k, v in obj.items() if k not in extra}
+    bad = [f"{k} ({type(v).__name__})" for k, v in obj.items()
+           if not (isinstance(k, str) and isinstance(v, torch.Tensor))]
     if bad:
-        raise ValueError(f"{path}: state dict has {len(bad)} non-tensor entries: {_listing(bad)}")
-    return dict(obj)
+        raise ValueError(f"{path}: state dict has {len(bad)} non-tensor entries (expected str -> Tensor, besides "
+                         f"*{_EXTRA_STATE_SUFFIX} entries): {_listing(bad)}")
+    return obj
 
 
 def load_strict(model: torch.nn.Module, state_dict: Mapping[str, torch.Tensor], source: Any) -> torch.nn.Module:
@@ -253,10 +275,13 @@ def load_dit_original(ckpt_path: PathLike, config: DiTConfig | Mapping[str, Any]
 
 # ---------------------------------------------------------------------------------------------- forward
 def dit_forward(model: CosmosTransformer3DModel, x: torch.Tensor, timestep_bt: torch.Tensor,
-                cond_mask: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+                cond_mask: torch.Tensor, text: torch.Tensor, *, reference: bool = False) -> torch.Tensor:
     """Raw DiT output ``B,out_channels,T,h,w`` for ``x B,C,T,h,w``, per-frame ``timestep_bt B,T`` (or ``B``),
     ``cond_mask B,1,T,h,w`` and ``text B,L,D``; no padding mask, ``fps=None``. Inputs are cast to the model's
-    dtype/device (timesteps stay float32); gradients flow (no ``no_grad`` here)."""
+    dtype/device (timesteps stay float32); gradients flow (no ``no_grad`` here).
+
+    Runs :func:`sawam.models.fast_dit.fused_forward` (the same function in fewer ops, equal to float
+    rounding) where it supports the model, else, or with ``reference=True``, diffusers' own forward."""
     c = model.config
     if c.concat_padding_mask:
         raise ValueError("model has concat_padding_mask=True (its forward needs torchvision); load it with "
@@ -284,7 +309,9 @@ def dit_forward(model: CosmosTransformer3DModel, x: torch.Tensor, timestep_bt: t
         raise ValueError(f"text must be B,L,D = ({B}, L, {d_text}), got {tuple(text.shape)}")
     p = next(model.parameters())
     dev, dt = p.device, p.dtype
-    out = model(hidden_states=x.to(dev, dt), timestep=timestep_bt.to(dev, torch.float32).reshape(B, 1, T, 1, 1),
-                encoder_hidden_states=text.to(dev, dt), condition_mask=cond_mask.to(dev, dt), padding_mask=None,
-                fps=None, return_dict=False)[0]
-    return out
+    x, cond_mask, text = x.to(dev, dt), cond_mask.to(dev, dt), text.to(dev, dt)
+    timestep_bt = timestep_bt.to(dev, torch.float32)
+    if not reference and supports_fused(model):
+        return fused_forward(model, x, timestep_bt, cond_mask, text)
+    return model(hidden_states=x, timestep=timestep_bt.reshape(B, 1, T, 1, 1), encoder_hidden_states=text,
+                 condition_mask=cond_mask, padding_mask=None, fps=None, return_dict=False)[0]

@@ -22,12 +22,17 @@ class Denoiser(nn.Module):
     x_sigma, cond: ``B,C,T,h,w`` (cond is only read on conditioning frames);
     sigma: ``B`` noise level of the denoised frames; cond_frames: ``T`` bool;
     text: ``B,L,D`` embeddings (zeros on padding, no mask, as Cosmos).
+
+    ``reference_dit``: run diffusers' own DiT forward instead of sawam's fused one (the same function to
+    float rounding; for benchmarks and tests). The fused forward does not go through the DiT module's
+    ``__call__``, so forward hooks on ``dit`` or its blocks do not fire there; hook the Denoiser instead.
     """
 
     def __init__(self, dit: nn.Module, cfg: DiffusionConfig) -> None:
         super().__init__()
         self.dit = dit
         self.cfg = cfg
+        self.reference_dit = False
 
     def forward(self, x_sigma: torch.Tensor, sigma: torch.Tensor, cond: torch.Tensor,
                 cond_frames: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
@@ -39,17 +44,15 @@ class Denoiser(nn.Module):
         if sigma.shape != (b,):
             raise ValueError(f"sigma must be a scalar or have one value per sample ({b}), got {tuple(sigma.shape)}")
         is_cond = cond_frames.to(x_sigma.device).view(1, t)
-        sigma_bt = torch.where(is_cond, torch.full_like(sigma[:, None].expand(b, t), self.cfg.sigma_cond),
-                               sigma[:, None].expand(b, t))
-        c = precondition(sigma_bt, self.cfg.precond, self.cfg.sigma_data)
+        c = precondition(torch.where(is_cond, self.cfg.sigma_cond, sigma[:, None]), self.cfg.precond,
+                         self.cfg.sigma_data)  # per frame: B,T
         frame = lambda v: v.view(b, 1, t, 1, 1).to(x_sigma.dtype)  # noqa: E731  B,T -> B,1,T,1,1
-        mask = is_cond.view(1, 1, t, 1, 1).to(x_sigma.dtype)
-        net_in = mask * cond / self.cfg.sigma_data + (1.0 - mask) * frame(c.c_in) * x_sigma
-        cond_mask = mask.expand(b, 1, t, h, w)
-        out = dit_forward(self.dit, net_in.to(self._dtype), c.c_noise.to(self._dtype), cond_mask.to(self._dtype),
-                          text.to(self._dtype)).to(x_sigma.dtype)
-        x0 = frame(c.c_skip) * x_sigma + frame(c.c_out) * out
-        return mask * cond + (1.0 - mask) * x0
+        mask = is_cond.view(1, 1, t, 1, 1)
+        net_in = torch.where(mask, cond / self.cfg.sigma_data, frame(c.c_in) * x_sigma)
+        dtype = self._dtype
+        out = dit_forward(self.dit, net_in.to(dtype), c.c_noise.to(dtype), mask.to(dtype).expand(b, 1, t, h, w),
+                          text.to(dtype), reference=self.reference_dit).to(x_sigma.dtype)
+        return torch.where(mask, cond, torch.addcmul(frame(c.c_skip) * x_sigma, frame(c.c_out), out))
 
     @property
     def _dtype(self) -> torch.dtype:

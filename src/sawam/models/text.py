@@ -18,6 +18,10 @@ Texts longer than ``max_tokens`` tokens are truncated (the tokenizer keeps its c
 this is never silent: a :class:`TextTruncationWarning` names each such instruction and its token count,
 once per instruction and encoder instance.
 
+At train and serve time a heavy encoder (``CACHE_ONLY_KINDS``: T5-11B) is never loaded: its embeddings come
+from the cache ``sawam cache`` writes, and :class:`CachedEmbeddingsOnly` stands in for it, refusing an
+instruction that is not cached with :class:`MissingTextEmbeddingError` (naming it and the file).
+
 transformers is imported lazily inside the encoder classes; importing this module only needs torch.
 """
 from __future__ import annotations
@@ -33,8 +37,11 @@ from typing import Any, Protocol
 import torch
 
 __all__ = [
+    "CACHE_ONLY_KINDS",
     "TEXT_ENCODER_KINDS",
+    "CachedEmbeddingsOnly",
     "MiniLMTextEncoder",
+    "MissingTextEmbeddingError",
     "T5TextEncoder",
     "TextEncoder",
     "TextTruncationWarning",
@@ -384,6 +391,52 @@ class MiniLMTextEncoder(_HFTextEncoder):
             raise
         self.dim = int(model.config.hidden_size)
         self._finish_load(tokenizer, model, info)
+
+
+class MissingTextEmbeddingError(KeyError):
+    """An instruction has no entry in the text-embedding cache and its encoder is not loaded outside
+    ``sawam cache``. A KeyError (a lookup that failed); ``str()`` is the plain message."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+#: Encoders too heavy to load at train / serve time: their embeddings come only from a cache.
+CACHE_ONLY_KINDS: tuple[str, ...] = ("t5",)
+
+
+class CachedEmbeddingsOnly:
+    """The encoder slot of a text-embedding cache at train / serve time for a heavy encoder (T5-11B): it
+    never loads a model. ``encode`` refuses, naming the instructions missing from ``source`` (the cache
+    file, or None when none was given) and how to build it. ``is_loaded`` is False so the cache keeps the
+    fingerprint of the file it was read from; ``fingerprint`` is that one (or ``"<kind>-uncached"``).
+    """
+
+    is_loaded = False
+
+    def __init__(self, kind: str, max_tokens: int, dim: int, source: str | os.PathLike | None = None,
+                 fingerprint: str | None = None, known: Sequence[str] = ()) -> None:
+        self.kind, self.max_tokens, self.dim = kind, int(max_tokens), int(dim)
+        self.source = None if source is None else str(source)
+        self.fingerprint = fingerprint or f"{kind}-uncached"
+        self.known = list(known)
+
+    def __repr__(self) -> str:
+        return f"CachedEmbeddingsOnly(kind={self.kind!r}, source={self.source!r}, {len(self.known)} instructions)"
+
+    def encode(self, texts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        texts = list(dict.fromkeys(_check_texts(texts)))
+        if not texts:
+            return (torch.zeros(0, self.max_tokens, self.dim), torch.zeros(0, self.max_tokens, dtype=torch.bool))
+        shown = ", ".join(_preview(t, 80) for t in texts[:5]) + (f" (+{len(texts) - 5} more)" if len(texts) > 5 else "")
+        where = (f"the text-embedding cache {self.source!r} ({len(self.known)} instructions, e.g. "
+                 f"{', '.join(_preview(t, 60) for t in self.known[:3]) or 'none'})" if self.source else
+                 "no text-embedding cache (none was given)")
+        raise MissingTextEmbeddingError(
+            f"{len(texts)} instruction(s) have no cached {self.kind} embedding: {shown}; looked in {where}. "
+            f"The {self.kind} encoder is loaded only by `sawam cache`, which writes text_embeddings.safetensors "
+            "for every instruction of a dataset: run `sawam cache ... --out DIR` on data with these instructions, "
+            "then train with --latent-cache DIR (or --text-cache DIR/text_embeddings.safetensors)")
 
 
 def build_text_encoder(kind: str, path: str | os.PathLike | None, max_tokens: int, *,

@@ -1,0 +1,96 @@
+"""sawam's fused DiT forward against diffusers' own CosmosTransformer3DModel forward (the reference):
+same outputs and parameter gradients to float rounding, relative to their scale."""
+import pytest
+import torch
+
+from sawam.config import DiTConfig
+from sawam.models.backbone import build_dit, dit_forward
+from sawam.models.fast_dit import supports_fused
+
+# the tiny preset's block layout (learnable position embedding, a text projection) and the plain one
+WITH_EXTRAS = DiTConfig(num_layers=2, num_heads=2, head_dim=16, text_embed_dim=32, text_in_dim=24, adaln_lora_dim=8,
+                        learnable_pos_embed=True)
+PLAIN = DiTConfig(num_layers=2, num_heads=2, head_dim=16, text_embed_dim=32, adaln_lora_dim=8)
+
+
+def _model(cfg, seed=0):
+    """Every parameter random (the zero-initialised ones too, so every path carries signal)."""
+    torch.manual_seed(seed)
+    model = build_dit(cfg)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0.0, 0.3)
+    return model
+
+
+def _inputs(cfg, B=2, T=5, h=4, w=6, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(B, 16, T, h, w, generator=g)
+    t = torch.rand(B, T, generator=g)
+    cond = torch.zeros(B, 1, T, h, w)
+    cond[:, :, :2] = 1.0
+    return x, t, cond, torch.randn(B, 7, cfg.text_in_dim or cfg.text_embed_dim, generator=g)
+
+
+def _output_and_grads(model, inputs, reference):
+    model.zero_grad(set_to_none=True)
+    out = dit_forward(model, *inputs, reference=reference)
+    weights = torch.linspace(-1.0, 1.0, out.numel()).view_as(out)  # a loss that weighs every output differently
+    (out * weights).sum().backward()
+    return out.detach(), {n: p.grad.clone() for n, p in model.named_parameters()}
+
+
+def _rel(a, b):
+    return ((a - b).abs().max() / b.abs().max()).item()
+
+
+@pytest.mark.parametrize("cfg", [WITH_EXTRAS, PLAIN], ids=["pos-embed+text-proj", "plain"])
+@pytest.mark.parametrize("ckpt", [False, True], ids=["no-ckpt", "grad-ckpt"])
+def test_fused_forward_equals_the_diffusers_forward(cfg, ckpt):
+    model = _model(cfg)
+    assert supports_fused(model)
+    if ckpt:
+        model.enable_gradient_checkpointing()
+    inputs = _inputs(cfg)
+    ref, ref_grads = _output_and_grads(model, inputs, reference=True)
+    out, grads = _output_and_grads(model, inputs, reference=False)
+    assert ref.shape == out.shape == (2, 16, 5, 4, 6)
+    assert _rel(out, ref) < 1e-5
+    assert set(grads) == set(ref_grads)
+    for name, g in ref_grads.items():
+        assert g.abs().max() > 0, name  # every parameter is reached
+        assert _rel(grads[name], g) < 1e-4, name
+
+
+def test_fused_forward_under_bf16_autocast_stays_within_bf16_rounding():
+    model = _model(WITH_EXTRAS).eval()
+    inputs = _inputs(WITH_EXTRAS)
+    with torch.no_grad():
+        full = dit_forward(model, *inputs)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = dit_forward(model, *inputs)
+            ref_low = dit_forward(model, *inputs, reference=True)
+    assert _rel(low.float(), full) < 0.05 and _rel(ref_low.float(), full) < 0.05
+
+
+def test_unsupported_layouts_run_the_diffusers_forward():
+    """A padding-mask model is refused by dit_forward; a block replaced by a subclass (as FSDP's fully_shard
+    does) makes the whole forward fall back to diffusers' (whose module calls FSDP's hooks rely on)."""
+    model = _model(PLAIN).eval()
+    inputs = _inputs(PLAIN)
+    block = model.transformer_blocks[1]
+    block.__class__ = type("WrappedBlock", (type(block),), {})
+    assert not supports_fused(model)
+    with torch.no_grad():
+        assert torch.equal(dit_forward(model, *inputs), dit_forward(model, *inputs, reference=True))
+
+
+def test_rope_tables_made_under_inference_mode_are_not_reused_for_training():
+    """Inference first (predict_chunk runs under inference_mode), then a training step on the same grid: the
+    cached RoPE tables of inference mode cannot be saved for a backward, so training gets its own."""
+    model = _model(PLAIN)
+    inputs = _inputs(PLAIN, T=3, h=2, w=2)  # a grid no other test uses
+    with torch.inference_mode():
+        dit_forward(model, *inputs)
+    dit_forward(model, *inputs).sum().backward()
+    assert model.proj_out.weight.grad.abs().max() > 0
