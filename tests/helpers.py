@@ -78,3 +78,9 @@ def assert_matches_to_scale(got, ref, rel: float = 1e-4, what: str = "output"):
     scale = float(ref.abs().max())
     assert scale > 0, f"{what}: the reference is all zero, the comparison would be vacuous"
     assert err <= rel * scale, f"{what}: max error {err:.3g} > {rel:g} x reference scale {scale:.3g}"
+
+
+def numpy_obs(batch):
+    """A synthetic batch's observation as the wire carries it: numpy arrays, per-camera dicts."""
+    conv = lambda v: v.numpy() if hasattr(v, "numpy") else v
+    return {k: ({c: conv(x) for c, x in v.items()} if isinstance(v, dict) else conv(v)) for k, v in batch.items()}

@@ -69,15 +69,6 @@ def test_synthetic_keystep_episodes():
         assert partial_credit(e.meta["subgoals"][-1], e.meta["n_subgoals"]) == 1.0
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """Intra-op threads spin-wait: on a shared 2-core runner one thread is several times faster."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def trained():
     cfg = preset("ur5-keystep").replace(**TINY_UR5)

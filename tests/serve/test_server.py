@@ -5,42 +5,21 @@ import re
 import msgpack
 import numpy as np
 import pytest
-import torch
 from fastapi.testclient import TestClient
 
 from sawam import SAWAMPolicy
 from sawam.client import PolicyClient, PolicyServerError
 from sawam.serve.protocol import JSON, MAX_DEPTH, MAX_NODES, MSGPACK, PROTOCOL_VERSION, SESSION_HEADER, pack
 from sawam.serve.server import create_app
-from tests.helpers import codec_for, micro_config, synthetic_batch
+from tests.helpers import codec_for, micro_config, numpy_obs, synthetic_batch
 from tests.serve import fuzz_cases
 
 TOKEN = "s3cret"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """Intra-op threads spin-wait: on a shared 2-core runner one thread is several times faster."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def policy():
-    cfg = micro_config()
-    return SAWAMPolicy.build(cfg, codec=codec_for(cfg, synthetic_batch(cfg, batch=4, future=False)))
-
-
 @pytest.fixture(scope="module")
 def obs(policy):
     return numpy_obs(synthetic_batch(policy.cfg, batch=1, future=False))
-
-
-def numpy_obs(batch):
-    conv = lambda v: v.numpy() if hasattr(v, "numpy") else v
-    return {k: ({c: conv(x) for c, x in v.items()} if isinstance(v, dict) else conv(v)) for k, v in batch.items()}
 
 
 @pytest.fixture(scope="module")
