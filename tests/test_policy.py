@@ -237,8 +237,17 @@ def test_per_sample_seeds_make_the_loss_independent_of_batch_composition(policy,
 
 
 def test_edm_preconditioning_trains_and_samples(batch):
+    """Same weights, EDM vs RF: the loss backpropagates into every DiT block, the two scalings give different
+    chunks from the same seed (the preconditioning is really applied), and EDM's chunk is repeatable."""
     cfg = micro_config(**{"diffusion.precond": "edm", "diffusion.sigma_data": 0.5})
     pol = SAWAMPolicy.build(cfg, codec=codec_for(cfg, batch))
-    loss, _ = pol.compute_loss(batch)
+    loss, _ = pol.compute_loss(batch, generator=torch.Generator().manual_seed(0))
     loss.backward()
-    assert torch.isfinite(loss) and torch.isfinite(pol.predict_chunk(batch, seed=0)["actions"]).all()
+    assert 0 < loss.item() < 1e3
+    grads = [p.grad for n, p in pol.denoiser.dit.named_parameters() if n.startswith("transformer_blocks.")]
+    assert grads and all(g is not None and float(g.abs().sum()) > 0 for g in grads)
+    edm = pol.predict_chunk(batch, seed=0)["actions"]
+    assert torch.equal(edm, pol.predict_chunk(batch, seed=0)["actions"])
+    rf = SAWAMPolicy.build(micro_config(**{"diffusion.precond": "rf"}), codec=pol.codec)
+    rf.denoiser.load_state_dict(pol.denoiser.state_dict())
+    assert float((rf.predict_chunk(batch, seed=0)["actions"] - edm).abs().max()) > 1e-3
