@@ -8,7 +8,6 @@ import torch
 
 from sawam.cli import main
 from sawam.config import SAWAMConfig
-from sawam.data.lerobot import LeRobotWriter
 from sawam.data.samples import collate
 from sawam.io import read_json
 from sawam.policy import SAWAMPolicy
@@ -16,22 +15,12 @@ from sawam.train import builder
 from sawam.train.builder import RunSpec, build_run, init_config, resume_point, with_config
 from sawam.train.checkpoint import ResumePoint, ResumeRefused
 from sawam.train.loop import Trainer
-from tests.data.rgbd_episodes import make_episodes
 from tests.helpers import micro_config, saved_micro_policy
 from tests.train.test_train import _sets
 
 TRAIN = {"train.batch_size": 4, "train.warmup_steps": 2, "train.decay_until": 10, "train.checkpoint_every": 2,
          "train.val_every": 2, "train.val_batches": 1, "train.log_every": 1, "train.num_workers": 0,
          "train.val_fraction": 0.25, "train.lr": 0.001, "train.max_steps": 2}
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("data") / "lift"
-    with LeRobotWriter(root, fps=20, rgb_storage="image") as w:
-        for ep in make_episodes(4, steps=12, size=32):
-            w.add_episode(ep)
-    return root
 
 
 @pytest.fixture(scope="module")

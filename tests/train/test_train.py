@@ -7,14 +7,11 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
 import torch
 
 from sawam.cli import main
-from sawam.data.lerobot import LeRobotWriter
 from sawam.io import read_json, read_safetensors
 from sawam.policy import SAWAMPolicy
-from tests.data.rgbd_episodes import make_episodes
 from tests.helpers import MICRO
 
 SETS = [f"{k}={list(v) if isinstance(v, tuple) else v}".replace("(", "[").replace(")", "]") for k, v in MICRO.items()]
@@ -26,15 +23,6 @@ REPO = Path(__file__).resolve().parents[2]
 
 def _sets(extra=()):
     return [a for kv in [*SETS, *extra] for a in ("--set", kv)]
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("data") / "lift"
-    with LeRobotWriter(root, fps=20, rgb_storage="image") as w:
-        for ep in make_episodes(4, steps=12, size=32):
-            w.add_episode(ep)
-    return root
 
 
 def _cmd(dataset, run, steps, *extra):
