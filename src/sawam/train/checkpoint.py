@@ -117,9 +117,15 @@ def save_checkpoint(run_dir: str | Path, step: int, model_state: Mapping[str, to
         files = {name: _sha256(tmp / name) for name in FILES}
         write_json(tmp / "trainer.json", {"format": FORMAT, "version": VERSION, "step": int(step), "files": files,
                                           "optimizer": opt_meta, "trainer": dict(trainer_state)})
+    prune_checkpoints(run_dir, step, keep_last)
+    return path
+
+
+def prune_checkpoints(run_dir: str | Path, step: int, keep_last: int) -> None:
+    """Keep-last-k among the checkpoints at or before ``step``: newer ones (a timeline a resume abandoned) are
+    neither counted nor deleted. Full and sharded checkpoints share this rule."""
     for old in [p for p in list_checkpoints(run_dir) if step_of(p) <= step][:-keep_last]:
         shutil.rmtree(old, ignore_errors=True)
-    return path
 
 
 def step_of(path: str | Path) -> int:

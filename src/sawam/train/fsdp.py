@@ -26,7 +26,6 @@ shards, and is read back by DCP under any world size: a single process reassembl
 from __future__ import annotations
 
 import hashlib
-import shutil
 import warnings
 from collections.abc import Mapping
 from contextlib import contextmanager, nullcontext
@@ -153,12 +152,6 @@ def _join_optimizer(tensors: Mapping[str, Mapping[str, torch.Tensor]], meta: Map
     return {"state": state, "param_groups": groups}
 
 
-def _prune(run_dir: Path, step: int, keep_last: int) -> None:
-    """Keep-last-k among checkpoints at or before ``step``: the rule of ``checkpoint.save_checkpoint``."""
-    for old in [p for p in ckpt.list_checkpoints(run_dir) if ckpt.step_of(p) <= step][:-keep_last]:
-        shutil.rmtree(old, ignore_errors=True)
-
-
 # ---------------------------------------------------------------------------------------------- save / load
 def save_sharded(run_dir: str | Path, step: int, model: nn.Module, optimizer: torch.optim.Optimizer,
                  trainer_state: Mapping[str, Any], keep_last: int = 3) -> Path:
@@ -187,7 +180,7 @@ def save_sharded(run_dir: str | Path, step: int, model: nn.Module, optimizer: to
     if _distributed():
         tdist.barrier()  # the folder is in place before anyone goes on
     if rank == 0:
-        _prune(run_dir, step, keep_last)
+        ckpt.prune_checkpoints(run_dir, step, keep_last)
     return path
 
 
