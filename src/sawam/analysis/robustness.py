@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..io import atomic_path
 from ..sim.evaluate import EvalConfig, evaluate_perturbations, load_policy, wilson_interval
 from ..sim.perturb import AXES, parse_perturbations
 
@@ -101,10 +102,8 @@ def _cell_key(cfg: RobustnessConfig, policy: str, axis: str, perturb: Mapping[st
 
 
 def _write_json(path: Path, data: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:  # values JSON lacks (paths) become strings
+        tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
 
 
 def _cached_cell(path: Path, key: Mapping[str, Any]) -> dict[str, Any] | None:
@@ -318,10 +317,8 @@ def write_outputs(table: Mapping[str, Any], out: str | os.PathLike) -> dict[str,
     out.mkdir(parents=True, exist_ok=True)
     paths = {"json": out / "robustness.json", "markdown": out / "robustness.md", "plot": out / "robustness.png"}
     _write_json(paths["json"], table)
-    tmp = out / ".robustness.md.tmp"
-    tmp.write_text(markdown_table(table))
-    os.replace(tmp, paths["markdown"])
-    tmp = out / ".robustness.png.tmp"
-    plot_robustness(table, tmp)
-    os.replace(tmp, paths["plot"])
+    with atomic_path(paths["markdown"]) as tmp:
+        tmp.write_text(markdown_table(table))
+    with atomic_path(paths["plot"]) as tmp:
+        plot_robustness(table, tmp)
     return paths
