@@ -47,7 +47,7 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be trusted (partial, corrupt, or from another format)."""
 
 
-def _sha256(path: Path) -> str:
+def sha256_file(path: Path) -> str:
     with open(path, "rb") as f:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
@@ -114,7 +114,7 @@ def save_checkpoint(run_dir: str | Path, step: int, model_state: Mapping[str, to
     with atomic_dir(path) as tmp:
         write_safetensors(tmp / "model.safetensors", model_state)
         write_safetensors(tmp / "optimizer.safetensors", opt_tensors)
-        files = {name: _sha256(tmp / name) for name in FILES}
+        files = {name: sha256_file(tmp / name) for name in FILES}
         write_json(tmp / "trainer.json", {"format": FORMAT, "version": VERSION, "step": int(step), "files": files,
                                           "optimizer": opt_meta, "trainer": dict(trainer_state)})
     prune_checkpoints(run_dir, step, keep_last)
@@ -225,7 +225,7 @@ def verify_checkpoint(path: str | Path, required: Mapping[str, type] | None = No
         f = path / name
         if not f.is_file():
             raise CheckpointError(f"{path}: {name} is missing")
-        if _sha256(f) != digest:
+        if sha256_file(f) != digest:
             raise CheckpointError(f"{f}: checksum mismatch (corrupt or partially written)")
     return manifest
 

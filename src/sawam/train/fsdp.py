@@ -25,7 +25,6 @@ shards, and is read back by DCP under any world size: a single process reassembl
 """
 from __future__ import annotations
 
-import hashlib
 import warnings
 from collections.abc import Mapping
 from contextlib import contextmanager, nullcontext
@@ -125,8 +124,7 @@ def _digests(folder: Path) -> dict[str, str]:
     rank, world = _rank_world()
     mine = {}
     for name in _shard_files(folder)[rank::world]:
-        with open(folder / name, "rb") as f:
-            mine[name] = hashlib.file_digest(f, "sha256").hexdigest()
+        mine[name] = ckpt.sha256_file(folder / name)
     if not _distributed():
         return mine
     shares: list[dict[str, str]] = [{} for _ in range(world)]
