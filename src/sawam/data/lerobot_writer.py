@@ -22,7 +22,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..io import atomic_path, read_json, write_json
+from ..io import atomic_path, fsync_dir, read_json, write_json
 from .episode import Episode
 from .lerobot_frames import (
     DEPTH_STORAGES,
@@ -65,14 +65,6 @@ SCHEMA_FILE = "schema.json"
 EPISODE_FILE = "episode.json"
 DATA_FILE = "data.parquet"
 PARQUET_COMPRESSION = "zstd"
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _jsonable(x):
@@ -170,7 +162,7 @@ class LeRobotWriter:
                                                         "rgb_storage": self.rgb_storage,
                                                         "depth_storage": self.depth_storage, "features": features})
             os.replace(tmp, self._episode_dir(index))
-            _fsync_dir(self.staging)
+            fsync_dir(self.staging)
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp)
