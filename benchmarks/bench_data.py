@@ -30,10 +30,10 @@ from torch.utils.data import DataLoader
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from sawam import SAWAMPolicy, preset
-from sawam.data.episode import Episode
 from sawam.data.latent_cache import LatentCache
 from sawam.data.samples import TrainingDataset, collate
 from sawam.depth_fit import depth_codec_for
+from sawam.formats.episode import Episode
 
 
 def synthetic_source(cfg, n_episodes: int, steps: int, hw=(80, 80)):

@@ -99,7 +99,7 @@ def cases_for(policy, obs, mode: str, args) -> dict:
 def dit_forward_case(policy, obs):
     """One denoiser call at the chunk's shapes (what a denoising step costs), for share-of-wall-time estimates."""
     lay = policy.layout
-    c, h, w = policy._frame_shape()
+    c, h, w = policy.latent_frame_shape
     b = next(iter(obs["rgb"].values())).shape[0]
     x = torch.randn(b, c, len(lay), h, w, generator=torch.Generator().manual_seed(0))
     text = policy.text(obs["instruction"], policy.device)

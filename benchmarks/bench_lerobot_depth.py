@@ -28,8 +28,8 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
-from sawam.data.lerobot import LeRobotDataset  # noqa: E402
-from sawam.data.lerobot_frames import column_numpy  # noqa: E402
+from sawam.formats.lerobot import LeRobotDataset  # noqa: E402
+from sawam.formats.lerobot_frames import column_numpy  # noqa: E402
 from sawam.perf import interleaved  # noqa: E402
 
 FIXTURE = REPO / "tests" / "fixtures" / "lerobot_rgbd"

@@ -117,7 +117,7 @@ def measure(name: str, dtype_name: str, args, device: torch.device) -> dict:
     policy = make_policy(cfg, device)
     obs = synthetic_obs(cfg, 1)
     lay = policy.layout
-    c, h, w = policy._frame_shape()
+    c, h, w = policy.latent_frame_shape
     g = torch.Generator().manual_seed(0)
     x = torch.randn(1, c, len(lay), h, w, generator=g).to(device)
     text = policy.text(obs["instruction"], device)

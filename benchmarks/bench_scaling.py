@@ -69,7 +69,7 @@ def measure(cfg, args, full: bool = True) -> dict:
     obs = synthetic_obs(cfg, 1)
     policy = build_policy(cfg, obs)
     lay = policy.layout
-    c, h, w = policy._frame_shape()
+    c, h, w = policy.latent_frame_shape
     x = torch.randn(1, c, len(lay), h, w, generator=torch.Generator().manual_seed(0))
     text = policy.text(obs["instruction"], "cpu")
     cond_frames = ~lay.target_frames()
@@ -99,7 +99,8 @@ def measure(cfg, args, full: bool = True) -> dict:
 
 
 def crossover_tokens(dit, text_tokens: int) -> int:
-    """Smallest token count at which attention is half of the forward's FLOPs (13 slots, square grids)."""
+    """Smallest token count at which attention is half of the forward's FLOPs: one latent frame of L tokens
+    (the fused forward's AdaLN-LoRA runs per frame, so the frame count barely moves it)."""
     lo, hi = 1, 1 << 20
     share = lambda L: dit_forward_flops(dit, 1, (2, 2 * L), text_tokens).attention_share  # noqa: E731  L tokens
     while lo < hi:
@@ -214,9 +215,10 @@ def main() -> int:
         table(["sweep", "views", "image", "horizon", "slots", "tokens", "GFLOP / fwd", "attn FLOPs", "attn time",
                "DiT fwd ms", "chunk ms", "train step ms"], tab),
         f"Plot: `benchmarks/results/scaling.png`. Attention (the L^2 part: scores and weighted sums) passes half "
-        f"of the DiT's FLOPs at {cross:,} tokens per sample for this 128-wide DiT (FLOP model: 4 L^2 d of "
-        f"attention against ~28 L d^2 + 24 L d r of linear work per block, so the crossover grows with the width: "
-        f"{cross_2b:,} tokens for the 2B DiT, d = 2048, whose RoboCasa layout has {paper_flops.tokens:,} tokens and "
+        f"of the DiT's FLOPs at {cross:,} tokens per sample for this 128-wide DiT (FLOP model: 4 L^2 d + 4 L Lt d "
+        f"of attention against ~28 L d^2 + 4 Lt dt d of linear work per block, AdaLN-LoRA per latent frame, so "
+        f"the crossover grows with the width: {cross_2b:,} tokens for the 2B DiT, d = 2048, whose RoboCasa layout "
+        f"has {paper_flops.tokens:,} tokens and "
         f"{paper_flops.attention_share:.0%} attention FLOPs). Measured (the attention kernels timed alone against "
         f"the whole forward), attention passes half of the forward time {crossing}: later than in FLOPs, because "
         f"the fused attention kernel runs closer to the peak than the many small linear and elementwise ops.",

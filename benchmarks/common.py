@@ -118,7 +118,7 @@ def latent_batch(policy, batch: int, seed: int = 0) -> dict[str, Any]:
     """A training batch carrying ``latents`` (what a latent cache serves) for ``policy``."""
     cfg, lay = policy.cfg, policy.layout
     g = torch.Generator().manual_seed(seed)
-    c, h, w = policy._frame_shape()
+    c, h, w = policy.latent_frame_shape
     pc = cfg.policy
     return {"latents": torch.randn(batch, c, len(lay), h, w, generator=g),
             "proprio": torch.rand(batch, pc.proprio_dim, generator=g) * 2 - 1,

@@ -84,7 +84,7 @@ def phase_chunk(policy, obs, dtype: torch.dtype, repeats: int, device: torch.dev
     """Median seconds of one ``predict_chunk`` and of one DiT forward, on a copy of the DiT cast to ``dtype``."""
     cfg, lay = policy.cfg, policy.layout
     infer = copy.deepcopy(policy.denoiser).to(dtype).eval()
-    c, h, w = policy._frame_shape()
+    c, h, w = policy.latent_frame_shape
     x = torch.randn(1, c, len(lay), h, w, generator=torch.Generator().manual_seed(0)).to(device)
     text = policy.text(obs["instruction"], device)
     cond = ~lay.target_frames(device)

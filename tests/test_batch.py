@@ -1,11 +1,12 @@
 """sawam.batch: the key names and shape contracts of observations and training batches, checked on the batches
 the data pipeline really builds (build_sample + collate), and to_numpy."""
 import numpy as np
+import pytest
 import torch
 
 from sawam import batch as K
 from sawam.data.samples import build_sample, collate
-from tests.data.rgbd_episodes import make_episodes
+from tests.formats.rgbd_episodes import make_episodes
 from tests.helpers import micro_config
 
 
@@ -39,3 +40,22 @@ def test_to_numpy_takes_tensors_with_gradients_and_array_likes():
     t = torch.arange(4.0, requires_grad=True) * 2
     assert np.array_equal(K.to_numpy(t), np.array([0.0, 2.0, 4.0, 6.0]))
     assert K.to_numpy([[1, 2], [3, 4]]).shape == (2, 2)
+
+
+def test_concat_observations_and_take_sample_round_trip():
+    from sawam.batch import concat_observations, take_sample
+
+    rng = np.random.default_rng(0)
+    obs = [{"rgb": {"wrist": rng.integers(0, 255, (n, 3, 4, 4), dtype=np.uint8)},
+            "depth": {"wrist": rng.uniform(0.1, 2, (n, 4, 4)).astype(np.float32)},
+            "proprio": rng.normal(size=(n, 9)).astype(np.float32), "instruction": text}
+           for n, text in ((1, "lift"), (2, ["a", "b"]))]
+    both = concat_observations(obs)
+    assert both["rgb"]["wrist"].shape == (3, 3, 4, 4) and both["instruction"] == ["lift", "a", "b"]
+    np.testing.assert_array_equal(both["depth"]["wrist"][1:], obs[1]["depth"]["wrist"])
+    second = take_sample(both, 2)
+    np.testing.assert_array_equal(second["proprio"], obs[1]["proprio"][1:])
+    assert second["rgb"]["wrist"].shape == (1, 3, 4, 4)
+    bad = dict(obs[1], rgb={"agentview": obs[1]["rgb"]["wrist"]})
+    with pytest.raises(ValueError, match="observation 1: 'rgb' cameras"):
+        concat_observations([obs[0], bad])

@@ -7,7 +7,7 @@ import torch
 from sawam.data.stats import compute_stats
 from sawam.depth import DepthCodec
 from sawam.depth_fit import depth_codec_for, fit_codec
-from tests.data.rgbd_episodes import make_episodes
+from tests.formats.rgbd_episodes import make_episodes
 from tests.helpers import micro_config
 
 

@@ -1,10 +1,14 @@
-"""No import cycles between the files of ``src/sawam``.
+"""The layers of ``src/sawam``: no import cycles between files or between top-level packages, no arrow from the
+library up into the applications, and imports at the top of modules.
 
 The module graph is read with ``ast`` (nothing is imported or executed): every ``import`` and ``from ... import``
 anywhere in a file, at the top or inside a function, is an edge from that file to each ``sawam`` file it names
 (``from pkg import sub`` names ``pkg/__init__.py`` and ``pkg/sub.py``). Dynamic imports (``importlib.import_module``
 in the packages' lazy ``__getattr__``) are not edges. A cycle is a strongly connected component of two or more
-files; each is reported with its edges and their line numbers.
+files (or packages); each is reported with its edges and their line numbers.
+
+Applications (:data:`APPLICATIONS` and every module whose name ends in ``cli``) are the layer above the library:
+the commands and the demo / ablation protocol. Every other module is the library and imports none of them.
 """
 from __future__ import annotations
 
@@ -15,9 +19,39 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 
 # Cycles that remain in files this redesign could not change, each named, as the frozenset of its modules.
 # Empty: every cycle found before (sawam.cli <-> sawam.train.cli / sawam.data.cache_cli through the private
-# _parse_overrides, sawam.data.hdf5 <-> sawam.data.hdf5_write) is gone. A new cycle fails the test; so does a
-# listed one that no longer exists (remove it from here).
+# _parse_overrides, sawam.data.hdf5 <-> sawam.data.hdf5_write, now sawam.formats.*) is gone. A new cycle fails the
+# test; so does a listed one that no longer exists (remove it from here).
 KNOWN_CYCLES: dict[str, frozenset[str]] = {}
+
+# The applications layer (docs/design.md): the demo / ablation protocol, the `sawam` entry point, and (by name,
+# see is_application) every command module: sawam.cli, sawam.demo_cli, sawam.train.cli, sawam.data.cli,
+# sawam.data.cache_cli, sawam.serve.cli, sawam.sim.cli, sawam.analysis.cli.
+APPLICATIONS = frozenset({"sawam.cli", "sawam.demo", "sawam.demo_cli", "sawam.experiment", "sawam.pipeline",
+                          "sawam.analysis.ablate"})
+
+# Imports of sawam modules inside functions of library modules, each with why it is not at the top. Command
+# modules (is_application) are exempt: they import what a command needs when it runs, so `sawam --help` stays
+# fast. Everything else is imported at the top; a new function-level import fails the test, and so does an entry
+# here that no longer exists (remove it).
+ALLOWED_LAZY: dict[str, dict[str, str]] = {
+    "sawam.analysis.roundtrip": {"sawam.models.tokenizer": "diffusers, only for a --tokenizer other than identity"},
+    "sawam.serve.keystep": {"sawam.formats.episode": "torch (sawam.depth): keystep is numpy-only at import"},
+    "sawam.sim.episode": {
+        "sawam.client": "the serve extra (httpx, msgpack), only for an http:// policy",
+        "sawam.policy": "torch and diffusers, only for a policy folder: experts and servers run without torch",
+        "sawam.sim.probe": "torch, only with failure records or the monitor",
+    },
+    "sawam.sim.evaluate": {"sawam.sim.probe": "torch, only with failure records or the monitor"},
+    "sawam.sim.libero_eval": {"sawam.client": "the serve extra (httpx, msgpack); --policy-url zero runs without it"},
+    "sawam.train.builder": {"sawam.models.denoiser": "diffusers, as SAWAMPolicy.build imports it"},
+    # files another change owned while these were moved: to move to the top (or document) there
+    "sawam.policy": {
+        "sawam.models.denoiser": "diffusers", "sawam.models.tokenizer": "diffusers",
+        "sawam.models.backbone": "diffusers", "sawam.config": "pending",
+        "sawam.data.augment": "pending (policy sits below data: center_crop belongs in sawam.images)",
+    },
+    "sawam.analysis.robustness": {"sawam.analysis.plots": "pending"},
+}
 
 
 def module_name(path: Path, root: Path) -> str:
@@ -53,20 +87,68 @@ def _deepest_file(name: str, modules: set[str]) -> str | None:
     return None
 
 
-def import_graph(root: Path, package: str = "sawam") -> dict[str, dict[str, int]]:
-    """``{module: {imported module: first line}}`` for every ``.py`` file under ``root/package``."""
+def _function_level(tree: ast.AST) -> set[int]:
+    """``id`` of every import node inside a function (at any depth) of ``tree``."""
+    return {id(node) for fn in ast.walk(tree) if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef))
+            for node in ast.walk(fn) if isinstance(node, (ast.Import, ast.ImportFrom))}
+
+
+def import_graph(root: Path, package: str = "sawam", functions_only: bool = False) -> dict[str, dict[str, int]]:
+    """``{module: {imported module: first line}}`` for every ``.py`` file under ``root/package``; with
+    ``functions_only`` only the imports inside functions count."""
     files = {module_name(p, root): p for p in sorted((root / package).rglob("*.py"))}
     graph: dict[str, dict[str, int]] = {}
     for mod, path in files.items():
         edges: dict[str, int] = {}
         is_package = path.name == "__init__.py"
-        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        tree = ast.parse(path.read_text(), filename=str(path))
+        inside = _function_level(tree) if functions_only else None
+        for node in ast.walk(tree):
+            if inside is not None and id(node) not in inside:
+                continue
             for name in _named(node, mod, is_package):
                 target = _deepest_file(name, set(files))
                 if target is not None and target != mod and target.split(".")[0] == package:
                     edges.setdefault(target, node.lineno)
         graph[mod] = edges
     return graph
+
+
+def function_level_imports(root: Path, package: str = "sawam") -> dict[str, int]:
+    """``{module: number of import statements inside its functions}`` (any module, sawam or not)."""
+    counts = {}
+    for path in sorted((root / package).rglob("*.py")):
+        n = len(_function_level(ast.parse(path.read_text(), filename=str(path))))
+        if n:
+            counts[module_name(path, root)] = n
+    return counts
+
+
+def is_application(module: str) -> bool:
+    return module in APPLICATIONS or module.rpartition(".")[2].endswith("cli")
+
+
+def top_package(module: str) -> str:
+    """``sawam.sim.env`` -> ``sawam.sim``; a top-level file is its own node (``sawam.policy``)."""
+    return ".".join(module.split(".")[:2])
+
+
+def package_graph(graph: dict[str, dict[str, int]]) -> tuple[dict[str, dict[str, int]], dict[tuple[str, str], str]]:
+    """The library's graph between top-level packages (applications left out: they are the layer above all of
+    them) and, per package edge, the first file edge that makes it (``a -> b (line n)``)."""
+    edges: dict[str, dict[str, int]] = {}
+    why: dict[tuple[str, str], str] = {}
+    for mod, targets in graph.items():
+        if is_application(mod):
+            continue
+        a = top_package(mod)
+        edges.setdefault(a, {})
+        for target, line in targets.items():
+            b = top_package(target)
+            if a != b and not is_application(target):
+                edges[a].setdefault(b, line)
+                why.setdefault((a, b), f"{mod} -> {target} (line {line})")
+    return edges, why
 
 
 def cycles(graph: dict[str, dict[str, int]]) -> list[frozenset[str]]:
@@ -140,11 +222,35 @@ def test_the_graph_reads_every_kind_of_import_and_finds_cycles(tmp_path):
     first = frozenset({"pkg.a", "pkg.b", "pkg.sub", "pkg.sub.c"})  # closed by pkg.sub.c's function-level import
     assert set(cycles(graph)) == {first, frozenset({"pkg.d", "pkg.e"})}
     assert "pkg.sub.c -> pkg.a (line 3)" in describe(first, graph)
+    # only the imports inside functions: b's and sub.c's (the nested one counts once)
+    assert import_graph(tmp_path, "pkg", functions_only=True) == {
+        "pkg": {}, "pkg.a": {}, "pkg.b": {"pkg.sub": 2, "pkg.sub.c": 2}, "pkg.sub": {}, "pkg.sub.c": {"pkg.a": 3},
+        "pkg.d": {}, "pkg.e": {}, "pkg.f": {}}
+    assert function_level_imports(tmp_path, "pkg") == {"pkg.b": 1, "pkg.sub.c": 1}
+
+
+def test_the_package_graph_joins_files_and_leaves_out_applications(tmp_path):
+    """Two packages whose files form no cycle still form one between the packages; a command module's import
+    is no edge (and a package imported only by commands is in no cycle)."""
+    _write(tmp_path, {
+        "app/__init__.py": "",
+        "app/x/__init__.py": "", "app/x/one.py": "from ..y import two\n", "app/x/three.py": "",
+        "app/y/__init__.py": "", "app/y/two.py": "", "app/y/four.py": "def f():\n    from ..x import three\n",
+        "app/y/cli.py": "from ..z import five\n", "app/z/__init__.py": "", "app/z/five.py": "from ..y import two\n",
+    })
+    graph = import_graph(tmp_path, "app")
+    assert cycles(graph) == []
+    pkgs, why = package_graph(graph)
+    assert pkgs["app.x"] == {"app.y": 1} and pkgs["app.y"] == {"app.x": 2} and pkgs["app.z"] == {"app.y": 1}
+    assert set(cycles(pkgs)) == {frozenset({"app.x", "app.y"})}
+    assert why["app.y", "app.x"] == "app.y.four -> app.x (line 2)"  # the package it names first
+    assert is_application("app.y.cli") and is_application("sawam.data.cache_cli") and is_application("sawam.demo")
+    assert not is_application("sawam.client") and not is_application("sawam.analysis.attribution")
 
 
 def test_sawam_has_no_import_cycles_beyond_the_known_ones():
     graph = import_graph(SRC)
-    assert {"sawam.cli", "sawam.train.builder", "sawam.data.hdf5"} <= set(graph)  # the tree was read
+    assert {"sawam.cli", "sawam.train.builder", "sawam.formats.hdf5"} <= set(graph)  # the tree was read
     found = cycles(graph)
     new = [c for c in found if c not in KNOWN_CYCLES.values()]
     assert not new, "import cycle(s) between files: " + " | ".join(describe(c, graph) for c in new)
@@ -161,3 +267,46 @@ def test_the_layers_point_one_way():
     assert "sawam.demo" not in graph["sawam.analysis.ablate"] and "sawam.pipeline" in graph["sawam.analysis.ablate"]
     commands = {m for m in graph if m.endswith("cli")}
     assert commands & set(graph["sawam.train.builder"]) == set()
+
+
+def test_the_library_never_imports_an_application():
+    """No library module imports an application module, at the top or inside a function."""
+    graph = import_graph(SRC)
+    apps = {m for m in graph if is_application(m)}
+    assert {"sawam.cli", "sawam.demo", "sawam.pipeline", "sawam.analysis.ablate", "sawam.data.cache_cli",
+            "sawam.train.cli", "sawam.sim.cli", "sawam.serve.cli", "sawam.analysis.cli", "sawam.data.cli"} <= apps
+    up = [f"{m} -> {t} (line {line})" for m, edges in sorted(graph.items()) if not is_application(m)
+          for t, line in sorted(edges.items()) if t in apps]
+    assert up == [], "library modules import applications: " + "; ".join(up)
+
+
+def test_no_cycles_between_top_level_packages():
+    """sawam.data, sawam.formats, sawam.sim, ... (and each top-level file) import each other one way only."""
+    pkgs, why = package_graph(import_graph(SRC))
+    assert {"sawam.data", "sawam.formats", "sawam.sim", "sawam.analysis", "sawam.train", "sawam.models"} <= set(pkgs)
+    found = cycles(pkgs)
+    assert found == [], "cycles between packages: " + " | ".join(
+        "; ".join(why[a, b] for a in sorted(c) for b in sorted(pkgs[a]) if b in c) for c in found)
+
+
+def test_formats_sit_below_training_data():
+    """File formats know nothing of training (statistics, samples, caches), models, policies or simulation;
+    the training data imports the formats."""
+    graph = import_graph(SRC)
+    formats = [m for m in graph if m.startswith("sawam.formats")]
+    above = ("sawam.data", "sawam.models", "sawam.policy", "sawam.train", "sawam.sim", "sawam.serve",
+             "sawam.analysis")
+    up = [f"{m} -> {t}" for m in formats for t in graph[m] if t.startswith(above)]
+    assert len(formats) >= 12 and up == []
+    assert "sawam.formats.episode" in graph["sawam.data.samples"] and "sawam.formats.episode" in graph["sawam.data.stats"]
+
+
+def test_sawam_modules_are_imported_at_the_top():
+    """A library module imports sawam modules inside functions only as ALLOWED_LAZY lists (with the reason)."""
+    lazy = import_graph(SRC, functions_only=True)
+    new = [f"{m} -> {t} (line {line})" for m, edges in sorted(lazy.items()) if not is_application(m)
+           for t, line in sorted(edges.items()) if t not in ALLOWED_LAZY.get(m, {})]
+    assert new == [], "import these at the top of the module (or add them to ALLOWED_LAZY with the reason): " + \
+        "; ".join(new)
+    gone = [f"{m} -> {t}" for m, targets in ALLOWED_LAZY.items() for t in targets if t not in lazy.get(m, {})]
+    assert gone == [], f"ALLOWED_LAZY entries {gone} are no longer function-level imports: remove them"

@@ -2,7 +2,7 @@
 
     /work/lerobot-venv/bin/python scripts/lerobot/check_sawam_output.py ROOT EXPECT.json
 
-``EXPECT.json`` (written by the sawam side, ``tests/data/test_lerobot_interop.py``) holds, per checked
+``EXPECT.json`` (written by the sawam side, ``tests/formats/test_lerobot_interop.py``) holds, per checked
 global frame index, the values sawam stored: ``{"frames": {"<index>": {"observation.state": [...],
 "action": [...], "observation.depth.<cam>": H x W x 1 nested list}}, "depth_cameras": [...]}``.
 

@@ -14,7 +14,7 @@ conventions LeRobot 0.4.x users bring (depth is a numeric feature there, stored 
   ``observation.depth.wrist``: uint16 millimetres, shape ``(H, W)``, names [height, width], 0 = no reading.
 
 The values are a deterministic function of (camera, episode, frame, pixel), defined once in
-``tests/data/lerobot_fixture.py``, which the tests compare against.
+``tests/formats/lerobot_fixture.py``, which the tests compare against.
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ sys.path[:0] = [str(Path(__file__).resolve().parent / "tv_shim"), str(REPO)]  # 
 
 from ledataset.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
-from tests.data.lerobot_fixture import (  # noqa: E402  (numpy only: the expected values, shared with the tests)
+from tests.formats.lerobot_fixture import (  # noqa: E402  (numpy only: the expected values, shared with the tests)
     FIXTURE,
     FPS,
     LENGTHS,

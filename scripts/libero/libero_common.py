@@ -1,156 +1,34 @@
-"""Shared pieces of the LIBERO harness. Runs in the LIBERO environment (robosuite 1.4, mujoco 2.3.7), never
-in sawam's: it imports sawam's torch-free files by path (the RGB-D renderer, the policy client).
+"""Shared pieces of the LIBERO harness scripts in this folder: :mod:`sawam.sim.libero`, imported normally.
+
+The scripts run in the LIBERO environment (robosuite 1.4, mujoco 2.3.7), never in sawam's. That environment has
+sawam installed without its dependencies, so ``import sawam`` (lazy) and the modules used here -- the RGB-D
+renderer :mod:`sawam.sim.render` and the policy client :mod:`sawam.client` -- load no torch::
+
+    pip install --no-deps -e /path/to/sawam           # the package alone: no torch, diffusers, robosuite 1.5
+    pip install "numpy>=1.26" "msgpack>=1.0" "httpx>=0.27"   # the `client` extra's packages (pyproject.toml)
+
+(an extra cannot remove the core dependencies, so ``pip install sawam[client]`` would still bring torch);
+scripts/libero/setup_env.sh does both.
 
 Protocol (LIBERO / Cosmos-Policy): 10 tasks x 50 trials per suite from the benchmark's initial states,
 seeds 195/196/197, 10 no-op warm-up steps before the policy acts, and a step budget per suite.
 """
 from __future__ import annotations
 
-import importlib.util
-import json
-import math
-import os
-import sys
-import types
-from pathlib import Path
+from sawam.sim import render
+from sawam.sim.libero import *  # noqa: F403 -- this module's names are the package module's
+from sawam.sim.libero import __all__ as _names
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
-
-import numpy as np
-
-SAWAM_SRC = Path(__file__).resolve().parents[2] / "src"
-SUITE_MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
-NUM_WARMUP = 10
-DEFAULT_SEEDS = (195, 196, 197)
-NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1.0])  # hold still, gripper open
-CAMERAS = {"wrist": "robot0_eye_in_hand", "agentview": "agentview", "side": "frontview"}
-PROPRIO_KEYS = ("robot0_gripper_qpos", "robot0_eef_pos", "robot0_eef_quat")  # Cosmos-Policy's 9-D
+__all__ = [*_names, "load_render_module", "policy_client_class"]
 
 
 def load_render_module():
-    """sawam/sim/render.py (numpy + mujoco only), loaded by file path under the name ``sawam_render``."""
-    if "sawam_render" in sys.modules:
-        return sys.modules["sawam_render"]
-    spec = importlib.util.spec_from_file_location("sawam_render", SAWAM_SRC / "sawam" / "sim" / "render.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["sawam_render"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    """:mod:`sawam.sim.render` (numpy + mujoco only)."""
+    return render
 
 
 def policy_client_class():
-    """``sawam.serve.client.PolicyClient`` without running ``sawam/__init__`` (which needs torch)."""
-    if "sawam" not in sys.modules:
-        pkg = types.ModuleType("sawam")
-        pkg.__path__ = [str(SAWAM_SRC / "sawam")]
-        sys.modules["sawam"] = pkg
-    from sawam.serve.client import PolicyClient
+    """:class:`sawam.client.PolicyClient` (numpy + httpx + msgpack only)."""
+    from sawam.client import PolicyClient
 
     return PolicyClient
-
-
-def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, c - h), min(1.0, c + h)
-
-
-def bddl_path(task) -> str:
-    from libero.libero import get_libero_path
-
-    return str(Path(get_libero_path("bddl_files")) / task.problem_folder / task.bddl_file)
-
-
-def find_bddl(name: str) -> str:
-    """A task's BDDL file by its base name (the paths recorded in published HDF5s are the authors')."""
-    from libero.libero import get_libero_path
-
-    hits = sorted(Path(get_libero_path("bddl_files")).rglob(Path(name).name))
-    if not hits:
-        raise FileNotFoundError(f"no BDDL file named {Path(name).name} in the installed LIBERO")
-    return str(hits[0])
-
-
-class LiberoRGBD:
-    """A LIBERO task env without robosuite's camera observations; RGB-D comes from sawam's tuned renderer.
-
-    ``observe()`` -> dict(rgb {cam: H,W,3 uint8 top-down}, depth {cam: H,W float32 metres}, extrinsics
-    {cam: 4,4 camera-to-world, OpenCV}, proprio 9 float32, state S float64). Images are the true top-down
-    view (LIBERO's published HDF5s store them upside down; this harness never flips).
-    """
-
-    def __init__(self, bddl_file: str, cameras: dict[str, str], image_size: tuple[int, int],
-                 control_env=None) -> None:
-        if control_env is None:  # LIBERO's; LIBERO-Plus passes its own (same interface)
-            from libero.libero.envs.env_wrapper import ControlEnv as control_env
-
-        self.env = control_env(bddl_file_name=bddl_file, use_camera_obs=False, has_offscreen_renderer=False)
-        self.cameras, self.image_size = dict(cameras), tuple(image_size)
-        self.instruction = self.env.language_instruction
-        self._R = load_render_module()
-        self._renderer, self._model = None, None
-        self.obs = None
-
-    def _render(self):
-        model = self.env.sim.model._model
-        if self._renderer is None or self._model is not model:  # LIBERO uses hard resets: a new model
-            if self._renderer is not None:
-                self._renderer.close()
-            h, w = self.image_size
-            self._renderer = self._R.CameraRenderer(model, max_size=(max(h, 256), max(w, 256)))
-            self._model = model
-        return self._renderer
-
-    def seed(self, seed: int) -> None:
-        self.env.seed(int(seed))
-
-    def reset_to(self, init_state: np.ndarray) -> None:
-        self.env.reset()
-        self.obs = self.env.set_init_state(init_state)
-
-    def step(self, action) -> bool:
-        self.obs, _, _, _ = self.env.step(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))
-        return bool(self.env.check_success())
-
-    def proprio(self) -> np.ndarray:
-        return np.concatenate([np.asarray(self.obs[k], np.float32).reshape(-1) for k in PROPRIO_KEYS])
-
-    def intrinsics(self) -> dict[str, np.ndarray]:
-        r = self._render()
-        return {c: r.intrinsics(rc, self.image_size) for c, rc in self.cameras.items()}
-
-    def observe(self) -> dict:
-        r = self._render()
-        data = self.env.sim.data._data
-        frames = r.render(data, list(self.cameras.values()), self.image_size)
-        return {"rgb": {c: frames[rc][0] for c, rc in self.cameras.items()},
-                "depth": {c: frames[rc][1] for c, rc in self.cameras.items()},
-                "extrinsics": {c: r.extrinsics(data, rc) for c, rc in self.cameras.items()},
-                "proprio": self.proprio(), "state": np.asarray(self.env.get_sim_state(), np.float64)}
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-        self.env.close()
-
-
-def policy_obs(frame: dict, instruction: str, with_depth: bool = True) -> dict:
-    """A batch of one in sawam's observation contract (sawam.batch)."""
-    obs = {"rgb": {c: v[None] for c, v in frame["rgb"].items()}, "proprio": frame["proprio"][None],
-           "instruction": instruction}
-    if with_depth:
-        obs["depth"] = {c: v[None] for c, v in frame["depth"].items()}
-    return obs
-
-
-def write_json(path: str | Path, data) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(tmp, path)

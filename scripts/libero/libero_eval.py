@@ -1,146 +1,20 @@
-"""LIBERO evaluation with the standard protocol, as a client of a sawam policy server. Runs in the LIBERO env.
+"""LIBERO evaluation with the standard protocol: :mod:`sawam.sim.libero_eval` (its docstring has the protocol).
 
-    # sawam's environment:   sawam serve --policy runs/libero_policy --port 8777
-    # the LIBERO environment:
     scripts/libero/.venv/bin/python scripts/libero/libero_eval.py --suite libero_spatial \
         --policy-url http://127.0.0.1:8777 --out results/libero
+    # the same:  scripts/libero/.venv/bin/python -m sawam.sim.libero_eval ...
 
-Per suite: every task (10), ``--trials`` (50) trials each from the benchmark's initial states, for each seed
-(195, 196, 197): reset, restore initial state ``i``, 10 no-op warm-up steps, then the policy until success
-or the suite's step budget (spatial 220, object 280, goal 300, libero_10 520). The policy's chunks are
-executed ``n_exec`` actions at a time (the server's metadata); RGB-D is rendered only when a chunk is asked
-for. ``--policy-url zero`` uses a no-op policy (smoke tests, no server). Results (success per task and seed,
-Wilson 95% intervals, mean and std over seeds) go to ``OUT/SUITE.json``, rewritten after every task so an
-interrupted run resumes with ``--resume``.
+Kept for the harness scripts that import it (``import libero_eval as E``: liberoplus_eval.py, robocasa_eval.py).
 """
 from __future__ import annotations
 
-import argparse
-import platform
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import libero_common as C
-import numpy as np
+import libero_common as C  # noqa: E402, F401 -- E.C for the scripts and tests that use it
 
-
-class ZeroPolicy:
-    """Holds still (smoke tests)."""
-
-    def __init__(self, cameras=("wrist", "agentview"), image_size=(128, 128)):
-        self.cameras, self.image_size, self.n_exec, self.with_depth = tuple(cameras), tuple(image_size), 8, True
-
-    def reset(self, seed=None):
-        pass
-
-    def predict_chunk(self, obs, **kw):
-        return {"actions": np.tile(C.NOOP_ACTION, (1, self.n_exec, 1))}
-
-
-def trial_seed(seed: int, task_id: int, trial: int) -> int:
-    return int(np.random.SeedSequence([seed, task_id, trial]).generate_state(1)[0])
-
-
-def run_trial(env: C.LiberoRGBD, policy, init_state, max_steps: int, n_exec: int, with_depth: bool,
-              seed: int) -> tuple[bool, int]:
-    env.reset_to(init_state)
-    policy.reset(seed=seed)
-    for _ in range(C.NUM_WARMUP):  # let the objects settle, as the LIBERO protocol does
-        env.step(C.NOOP_ACTION)
-    queue: list = []
-    for t in range(max_steps):
-        if not queue:
-            out = policy.predict_chunk(C.policy_obs(env.observe(), env.instruction, with_depth))
-            queue = list(np.asarray(out["actions"])[0][:n_exec])
-        if env.step(queue.pop(0)):
-            return True, t + 1
-    return False, max_steps
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--suite", required=True, choices=sorted(C.SUITE_MAX_STEPS))
-    p.add_argument("--policy-url", default="http://127.0.0.1:8777", help="sawam policy server, or 'zero'")
-    p.add_argument("--trials", type=int, default=50)
-    p.add_argument("--seeds", default=",".join(map(str, C.DEFAULT_SEEDS)))
-    p.add_argument("--tasks", help="task ids, e.g. 0,3 (default: all)")
-    p.add_argument("--max-steps", type=int, help="override the suite's step budget (smoke tests only)")
-    p.add_argument("--cameras", help="sawam camera names (default: the policy's)")
-    p.add_argument("--out", default="results/libero")
-    p.add_argument("--resume", action="store_true")
-    args = p.parse_args(argv)
-
-    from libero.libero import benchmark
-
-    if args.policy_url == "zero":
-        policy = ZeroPolicy()
-        cams, size, n_exec, with_depth = policy.cameras, policy.image_size, policy.n_exec, True
-    else:
-        policy = C.policy_client_class()(args.policy_url)
-        meta = policy.metadata()
-        cams, size, n_exec, with_depth = meta.cameras, tuple(meta.image_size), meta.n_exec, meta.with_depth
-    cams = tuple(args.cameras.split(",")) if args.cameras else tuple(cams)
-    cam_map = {c: C.CAMERAS.get(c, c) for c in cams}
-    suite = benchmark.get_benchmark(args.suite)(task_order_index=0)
-    task_ids = [int(t) for t in args.tasks.split(",")] if args.tasks else list(range(suite.n_tasks))
-    seeds = [int(s) for s in args.seeds.split(",")]
-    max_steps = args.max_steps or C.SUITE_MAX_STEPS[args.suite]
-    out_path = Path(args.out) / f"{args.suite}.json"
-    results = {"suite": args.suite, "policy": args.policy_url, "trials": args.trials, "seeds": seeds,
-               "max_steps": max_steps, "warmup_steps": C.NUM_WARMUP, "cameras": cam_map, "image_size": list(size),
-               "n_exec": n_exec, "python": platform.python_version(), "runs": {}}
-    if args.resume and out_path.is_file():
-        import json
-
-        results["runs"] = json.loads(out_path.read_text()).get("runs", {})
-    t_start = time.perf_counter()
-    for task_id in task_ids:
-        task = suite.get_task(task_id)
-        init_states = suite.get_task_init_states(task_id)
-        env = None
-        for seed in seeds:
-            key = f"{seed}/{task_id}"
-            if key in results["runs"]:
-                continue
-            env = env or C.LiberoRGBD(C.bddl_path(task), cam_map, size)
-            env.seed(seed)
-            wins, lengths, t0 = 0, [], time.perf_counter()
-            for trial in range(args.trials):
-                ok, steps = run_trial(env, policy, init_states[trial % len(init_states)], max_steps, n_exec,
-                                      with_depth, trial_seed(seed, task_id, trial))
-                wins += ok
-                lengths.append(steps)
-            results["runs"][key] = {"seed": seed, "task_id": task_id, "task": task.name,
-                                    "instruction": task.language, "successes": wins, "trials": args.trials,
-                                    "mean_length": float(np.mean(lengths)), "wall_s": time.perf_counter() - t0}
-            print(f"seed {seed} task {task_id} ({task.language}): {wins}/{args.trials}", flush=True)
-            C.write_json(out_path, summarize(results))
-        if env is not None:
-            env.close()
-    results = summarize(results)
-    results["wall_s"] = time.perf_counter() - t_start
-    C.write_json(out_path, results)
-    for seed, s in results["per_seed"].items():
-        print(f"{args.suite} seed {seed}: {s['success_rate']:.1%} [95% CI {s['ci95'][0]:.1%}, {s['ci95'][1]:.1%}]")
-    print(f"{args.suite}: {results['mean_over_seeds']:.1%} +- {results['std_over_seeds']:.1%} over seeds -> {out_path}")
-    return 0
-
-
-def summarize(results: dict) -> dict:
-    per_seed = {}
-    for run in results["runs"].values():
-        s = per_seed.setdefault(str(run["seed"]), {"successes": 0, "trials": 0})
-        s["successes"] += run["successes"]
-        s["trials"] += run["trials"]
-    for s in per_seed.values():
-        s["success_rate"] = s["successes"] / s["trials"]
-        s["ci95"] = list(C.wilson_interval(s["successes"], s["trials"]))
-    rates = [s["success_rate"] for s in per_seed.values()]
-    return {**results, "per_seed": per_seed, "mean_over_seeds": float(np.mean(rates)) if rates else 0.0,
-            "std_over_seeds": float(np.std(rates)) if rates else 0.0}
-
+from sawam.sim.libero_eval import ZeroPolicy, main, parser, run_trial, summarize, trial_seed  # noqa: E402, F401
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -190,7 +190,7 @@ def main(argv=None) -> int:
         cams, size, n_exec, with_depth = policy.cameras, policy.image_size, policy.n_exec, True
     else:
         policy = C.policy_client_class()(args.policy_url)
-        meta = policy.metadata()
+        meta = policy.metadata
         cams, size, n_exec, with_depth = meta.cameras, tuple(meta.image_size), meta.n_exec, meta.with_depth
     cam_map = {c: C.CAMERAS.get(c, c) for c in cams}
     suite = bench.get_benchmark(args.suite)(task_order_index=0)

@@ -224,7 +224,7 @@ def main(argv=None) -> int:
         p.error(f"unknown tasks {unknown}; the 24 atomic tasks: {', '.join(ATOMIC_TASKS)}")
     require_robocasa()
     policy = C.policy_client_class()(args.policy_url)
-    meta = policy.metadata()
+    meta = policy.metadata
     cams = {c: CAMERAS.get(c, c) for c in meta.cameras}
     out_path = Path(args.out) / "robocasa.json"
     results = {"policy": args.policy_url, "robocasa": ROBOCASA_VERSION, "trials": args.trials,

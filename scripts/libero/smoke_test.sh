@@ -34,7 +34,7 @@ echo "== regenerate: LIBERO-format demo -> RGB-D HDF5 (LIBERO env) -> LeRobot da
     --keep-failed
 "$spy" -m sawam.sim.cli regenerate --source "$tmp/rendered.hdf5" --out "$tmp/dataset" --quiet
 "$spy" -c "
-from sawam.data.lerobot import LeRobotDataset
+from sawam.formats.lerobot import LeRobotDataset
 ds = LeRobotDataset('$tmp/dataset'); ep = ds.episode(0)
 assert len(ds) == 2 and ep.depth['agentview'].shape[1:] == (64, 64), (len(ds), ep.depth['agentview'].shape)
 print('dataset ok:', len(ds), 'episodes, lengths', ds.lengths(), 'cameras', ds.cameras)"

@@ -13,6 +13,7 @@ _EXPORTS = {
     "DepthCodec": ".depth", "LatentLayout": ".layout", "Slot": ".layout", "SlotKind": ".layout",
     "MinMaxNormalizer": ".normalize", "Normalization": ".normalize", "PRESETS": ".config",
     "SAWAMConfig": ".config", "preset": ".config", "SAWAMPolicy": ".policy",
+    "Policy": ".protocols", "PolicyMetadata": ".protocols",
 }
 
 

@@ -1,7 +1,8 @@
 """Named keys of observations and training batches, and their shape contracts.
 
-Observation (``SAWAMPolicy.predict_chunk``):
-    RGB          {camera: B,3,H,W uint8}  (B,H,W,3 is accepted and transposed)
+Observation (``SAWAMPolicy.predict_chunk``; checked once, where it enters, by
+:class:`sawam.observation.Observation`, which holds it typed and reads as this mapping too):
+    RGB          {camera: B,3,H,W uint8}  (B,H,W,3 is accepted; an ``Observation`` holds B,H,W,3 views)
     DEPTH        {camera: B,H,W float metres}; 0 / NaN / inf are holes (only with depth)
     PROPRIO      B,P float, dataset units
     INSTRUCTION  list of B strings (or one string for the whole batch)
@@ -36,3 +37,42 @@ TRAINING_KEYS = OBSERVATION_KEYS + (FUTURE_RGB, FUTURE_DEPTH, FUTURE_PROPRIO, AC
 def to_numpy(x) -> np.ndarray:
     """A policy output (torch tensor on any device, or array-like) as a numpy array, without importing torch."""
     return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+
+
+def _batch_of(obs) -> int:
+    proprio = obs.get(PROPRIO)
+    if proprio is None:
+        raise KeyError(f"observation has no {PROPRIO!r} (expected B,P)")
+    return int(np.shape(proprio)[0])
+
+
+def concat_observations(observations: list) -> dict:
+    """One observation batch from several (each in the contract above, numpy arrays): images and proprio
+    concatenated along the batch axis in order, instructions expanded to one string per sample.
+    Every observation must have the same cameras."""
+    if not observations:
+        raise ValueError("concat_observations: no observations")
+    first = observations[0]
+    out: dict = {}
+    for key in (RGB, DEPTH):
+        if key not in first:
+            continue
+        cams = list(first[key])
+        for i, o in enumerate(observations):
+            if list(o.get(key, {})) != cams:
+                raise ValueError(f"observation {i}: {key!r} cameras {list(o.get(key, {}))} differ from the first's {cams}")
+        out[key] = {c: np.concatenate([np.asarray(o[key][c]) for o in observations]) for c in cams}
+    out[PROPRIO] = np.concatenate([np.asarray(o[PROPRIO]) for o in observations])
+    texts: list = []
+    for o in observations:
+        text, n = o.get(INSTRUCTION), _batch_of(o)
+        texts += [text] * n if isinstance(text, str) else list(text)
+    out[INSTRUCTION] = texts
+    return out
+
+
+def take_sample(tree, k: int):
+    """Sample ``k`` of a batched output (nested dicts of ``B,...`` arrays or tensors), as a batch of one."""
+    if isinstance(tree, dict):
+        return {key: take_sample(v, k) for key, v in tree.items()}
+    return tree[k: k + 1]

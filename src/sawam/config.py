@@ -13,6 +13,7 @@ set or ``from_scratch`` says so.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 import types
 import typing
@@ -183,8 +184,6 @@ class DiTConfig:
     def from_diffusers_kwargs(cls, kwargs: Mapping[str, Any]) -> "DiTConfig":
         """Inverse of :meth:`to_diffusers_kwargs`; absent keys take diffusers' defaults; ``concat_padding_mask``
         is ignored (we always drop the padding channel); unsupported options raise."""
-        import inspect
-
         from diffusers import CosmosTransformer3DModel
 
         params = inspect.signature(CosmosTransformer3DModel.__init__).parameters

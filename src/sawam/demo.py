@@ -23,8 +23,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from .analysis.worldmodel import evaluate_world_model, save_examples
-from .data.stats import open_dataset
 from .experiment import CHECKPOINT_ASSET, TOKENIZER_ASSET, DemoConfig
+from .formats.dataset import open_dataset
 from .pipeline import ensure_data, evaluate_policy, log, shipped_policy, train_variant
 from .policy import SAWAMPolicy
 
@@ -70,7 +70,7 @@ def write_report(cfg: DemoConfig, results: dict[str, dict], runs: dict[str, Path
     lines = [f"# sawam demo: {cfg.task}", "",
              f"{cfg.episodes} scripted demonstrations (collection seed {cfg.collect_seed}), cameras "
              f"{', '.join(cfg.cameras)} at {cfg.image_size} px; {cfg.eval_episodes} closed-loop evaluation episodes "
-             f"(seed {cfg.eval_seed}). {how} Wall time {wall / 60:.1f} min.", "",
+             f"(seeds {', '.join(map(str, cfg.evaluation_seeds))}). {how} Wall time {wall / 60:.1f} min.", "",
              "| model | success | 95% interval | mean episode length |", "|---|---|---|---|"]
     for name, rep in results.items():
         lo, hi = rep["ci95"]

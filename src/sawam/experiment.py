@@ -6,6 +6,7 @@ A variant is RGB-only or RGB-D with one depth normalisation; its run directory i
 """
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,13 +30,20 @@ class DemoConfig:
     draws: int = 2  # augmented draws per frame in the latent cache
     eval_episodes: int = 20
     eval_seed: int = 100  # evaluation episodes: episode_seed(100, i), disjoint from the collection seeds
+    eval_seeds: tuple[int, ...] = ()  # several evaluation seeds (each ``eval_episodes`` episodes); () = (eval_seed,)
     collect_seed: int = 1000
     workers: int = 2
+    eval_batch: int = 1  # environments in lockstep per evaluation worker (sawam.sim.lockstep)
     videos: int = 2
     horizon: int | None = None  # evaluation episode limit (None: the task's)
     baseline: bool = False
     from_scratch: bool = False  # train instead of evaluating the shipped checkpoint
     progress: bool = True
+
+    @property
+    def evaluation_seeds(self) -> tuple[int, ...]:
+        """The evaluation seeds: ``eval_seeds`` when given, else ``(eval_seed,)``."""
+        return tuple(self.eval_seeds) or (self.eval_seed,)
 
     def policy_config(self, with_depth: bool, depth_mode: str = "log") -> SAWAMConfig:
         """The one config of a variant's run: the ``tiny`` preset with the shipped tokenizer and this protocol."""
@@ -60,7 +68,8 @@ def variant_name(with_depth: bool, depth_mode: str = "log") -> str:
     return "sawam" if depth_mode == "log" else f"sawam_{depth_mode}"
 
 
-PROTOCOL_FIELDS = ("task", "episodes", "steps", "batch_size", "draws", "eval_episodes", "eval_seed", "workers")
+PROTOCOL_FIELDS = ("task", "episodes", "steps", "batch_size", "draws", "eval_episodes", "eval_seed", "workers",
+                   "eval_batch")
 
 
 def add_protocol_arguments(p, steps: int | None = None) -> None:
@@ -73,13 +82,28 @@ def add_protocol_arguments(p, steps: int | None = None) -> None:
     p.add_argument("--draws", type=int, default=d.draws)
     p.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
     p.add_argument("--eval-seed", type=int, default=d.eval_seed)
+    p.add_argument("--eval-seeds", type=_seed_list, default=(),
+                   help="comma list of evaluation seeds, --eval-episodes each (overrides --eval-seed)")
     p.add_argument("--workers", type=int, default=d.workers)
+    p.add_argument("--eval-batch", type=int, default=d.eval_batch,
+                   help="environments per evaluation worker stepped in lockstep, chunks predicted as one batch")
     p.add_argument("--quiet", action="store_true")
+
+
+def _seed_list(text: str) -> tuple[int, ...]:
+    try:
+        seeds = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"expected distinct seeds, got {text!r}")
+    return seeds
 
 
 def protocol_config(a, **kw) -> DemoConfig:
     """A :class:`DemoConfig` from :func:`add_protocol_arguments`' options (plus ``kw``)."""
-    return DemoConfig(out=Path(a.out), progress=not a.quiet, **{f: getattr(a, f) for f in PROTOCOL_FIELDS}, **kw)
+    return DemoConfig(out=Path(a.out), progress=not a.quiet, eval_seeds=tuple(getattr(a, "eval_seeds", ()) or ()),
+                      **{f: getattr(a, f) for f in PROTOCOL_FIELDS}, **kw)
 
 
 __all__ = ["ABLATION_VARIANTS", "CHECKPOINT_ASSET", "PROTOCOL_FIELDS", "TOKENIZER_ASSET", "DemoConfig", "add_protocol_arguments",

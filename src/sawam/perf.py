@@ -12,8 +12,9 @@ text width ``di`` (``text_in_dim``). A multiply-add is 2 FLOPs; per sample:
     text projection      2 Lt di dt                       (only with text_in_dim)
     per block (x num_layers):
       AdaLN-LoRA x3      3 * 2 T (d r + r 3d)             (per latent frame, as sawam's fused forward and the
-                                                           original Cosmos code run it; diffusers' own forward
-                                                           repeats it for every token: L/T times the work)
+                                                           original Cosmos code run it; diffusers' own forward,
+                                                           ``modulation="token"``, repeats it for every token:
+                                                           L/T times the work, here and in the final layer)
       self-attn proj     2 L d 3d + 2 L d d               (QKV, out)
       self-attn          2 * 2 L L d                      (QK^T and A V over all heads)
       cross-attn proj    2 L d d + 2 Lt dt 2d + 2 L d d   (Q, KV from the text, out)
@@ -22,7 +23,8 @@ text width ``di`` (``text_in_dim``). A multiply-add is 2 FLOPs; per sample:
     final layer          2 T (d r + r 2d) + 2 L d (C_out pt ph pw)
 
 Norms, RoPE, activations and the elementwise preconditioning are not counted (memory-bound, as in
-``torch.utils.flop_counter.FlopCounterMode``, which tests/test_perf.py checks this against). A training
+``torch.utils.flop_counter.FlopCounterMode``, which tests/test_perf_flops.py checks this against: equal
+for the fused and for diffusers' forward, and for a forward + backward). A training
 step counts the forward plus a backward of twice the forward (weight and input gradients), less the input
 gradients of the layers that read the inputs (patch embed, the timestep MLP's first layer, the text
 projection, or without one the cross-attention K/V): model FLOPs, so recomputation under gradient
@@ -38,6 +40,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from . import batch as K
 from .config import DiTConfig, SAWAMConfig
@@ -101,43 +104,51 @@ def dit_tokens(dit: DiTConfig, frames: int, latent_hw: tuple[int, int]) -> int:
     return (frames // pt) * (h // ph) * (w // pw)
 
 
+MODULATIONS = ("frame", "token")
+
+
 def dit_forward_flops(dit: DiTConfig, frames: int, latent_hw: tuple[int, int], text_tokens: int,
-                      batch: int = 1) -> DiTFlops:
+                      batch: int = 1, modulation: str = "frame") -> DiTFlops:
     """FLOPs of one forward of the DiT ``dit`` on ``batch`` sequences of ``frames`` latent frames of
-    ``latent_hw`` with ``text_tokens`` text positions (module docstring for the formula)."""
+    ``latent_hw`` with ``text_tokens`` text positions (module docstring for the formula).
+
+    ``modulation``: ``"frame"`` (sawam's fused forward, :mod:`sawam.models.fast_dit`: the AdaLN-LoRA
+    MLPs once per latent frame) or ``"token"`` (diffusers' own forward, ``Denoiser.reference_dit``:
+    once per token)."""
+    if modulation not in MODULATIONS:
+        raise ValueError(f"modulation must be one of {MODULATIONS}, got {modulation!r}")
     L, Lt, B = dit_tokens(dit, frames, latent_hw), int(text_tokens), int(batch)
     d, r, n = dit.hidden_size, dit.adaln_lora_dim, dit.num_layers
     m = int(d * dit.mlp_ratio)
     dt = dit.text_embed_dim
     p = math.prod(dit.patch_size)
-    per_frame_rows = frames  # the time embedding runs once per latent frame (timesteps B,1,T,1,1)
+    T = frames // dit.patch_size[0]  # the time embedding runs once per latent frame (timesteps B,1,T,1,1)
+    mod_rows = T if modulation == "frame" else L  # rows the modulation MLPs run on
     f = dict(
         patch_embed=2 * L * dit.in_channels * p * d,
-        time_embed=2 * per_frame_rows * (d * d + d * 3 * d),
+        time_embed=2 * T * (d * d + d * 3 * d),
         text_proj=2 * Lt * dit.text_in_dim * dt if dit.text_in_dim not in (None, dt) else 0,
-        adaln=n * 3 * 2 * per_frame_rows * (d * r + r * 3 * d),
+        adaln=n * 3 * 2 * mod_rows * (d * r + r * 3 * d),
         self_attn_proj=n * (2 * L * d * 3 * d + 2 * L * d * d),
         self_attn=n * 2 * 2 * L * L * d,
         cross_attn_proj=n * (2 * L * d * d + 2 * Lt * dt * 2 * d + 2 * L * d * d),
         cross_attn=n * 2 * 2 * L * Lt * d,
         mlp=n * 2 * 2 * L * d * m,
-        final=2 * per_frame_rows * (d * r + r * 2 * d) + 2 * L * d * dit.out_channels * p,
+        final=2 * mod_rows * (d * r + r * 2 * d) + 2 * L * d * dit.out_channels * p,
     )
     text_path = f["text_proj"] if f["text_proj"] else n * 2 * Lt * dt * 2 * d  # projection, else cross K/V
-    f["no_input_grad"] = f["patch_embed"] + 2 * per_frame_rows * d * d + text_path
+    f["no_input_grad"] = f["patch_embed"] + 2 * T * d * d + text_path
     return DiTFlops(tokens=L, text_tokens=Lt, batch=B, **{k: float(v * B) for k, v in f.items()})
 
 
-def policy_dit_flops(cfg: SAWAMConfig, batch: int = 1) -> DiTFlops:
+def policy_dit_flops(cfg: SAWAMConfig, batch: int = 1, modulation: str = "frame") -> DiTFlops:
     """One DiT forward of a policy with config ``cfg``: every slot of its layout, its latent size and
-    ``cfg.text.max_tokens`` text positions."""
-    return dit_forward_flops(cfg.dit, len(cfg.layout()), cfg.latent_hw, cfg.text.max_tokens, batch)
+    ``cfg.text.max_tokens`` text positions (``modulation``: as :func:`dit_forward_flops`)."""
+    return dit_forward_flops(cfg.dit, len(cfg.layout()), cfg.latent_hw, cfg.text.max_tokens, batch, modulation)
 
 
 def count_flops(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> tuple[int, Any]:
     """``(FLOPs counted by torch.utils.flop_counter.FlopCounterMode, fn's result)`` for one call."""
-    from torch.utils.flop_counter import FlopCounterMode
-
     with FlopCounterMode(display=False) as counter:
         out = fn(*args, **kwargs)
     return counter.get_total_flops(), out
@@ -257,28 +268,17 @@ def _straightforward_predict_chunk(policy, obs: Mapping[str, Any], *, seed: int 
     the policy's own choice, so only what is computed differs; False: contiguous, as Cosmos does).
     """
     policy.eval()
-    pc, lay, cfg, tok_cfg = policy.cfg.policy, policy.layout, policy.cfg.diffusion, policy.cfg.tokenizer
+    pc, lay, cfg, enc = policy.cfg.policy, policy.layout, policy.cfg.diffusion, policy.encoder
     pix = policy._pixels(obs, future=False, crop=policy.cfg.train.augment if crop is None else crop)
     b = next(iter(pix.values())).shape[0]
     dev = policy.device
     proprio = policy.normalization.proprio.normalize(policy._vector(obs, K.PROPRIO, pc.proprio_dim, b))
     text = policy.text(policy._instructions(obs, b), dev)
-    black = torch.full((b, 3, *pc.image_size), tok_cfg.blank_value, device=dev)
-
-    def frame(slot) -> torch.Tensor:  # what Cosmos-Policy feeds the VAE for each slot at inference
-        return pix[f"{slot.kind.value}/{slot.camera}"] if slot.is_image else black
-
-    if tok_cfg.mode == "sequence":
-        raw = policy.tokenizer.encode_sequence(torch.stack([frame(s) for s in lay.slots[1:]], dim=1),
-                                               blank_value=tok_cfg.blank_value)
-    else:
-        images = torch.cat([frame(s) for s in lay.slots])
-        if channels_last is None:
-            lat = policy._encode_images(images)
-        else:
-            lat = policy.tokenizer.encode_images(
-                images.contiguous(memory_format=torch.channels_last) if channels_last else images)
-        raw = torch.stack(list(lat.view(len(lay), b, *lat.shape[1:])), dim=2)
+    black = torch.full((b, 3, *pc.image_size), policy.cfg.tokenizer.blank_value, device=dev)
+    # what Cosmos-Policy feeds the VAE for each slot at inference: every slot's frame given, none left out
+    frames = {s.name: pix[f"{s.kind.value}/{s.camera}"] if s.is_image else black for s in lay.slots}
+    raw = enc.encode_sequence(frames, channels_last=enc.vae_channels_last(dev) if channels_last is None
+                              else channels_last)
     cond = policy._pack(raw, {"proprio": proprio})
     cond_frames = ~lay.target_frames(dev)
     noise = torch.randn(cond.shape, generator=policy._rng(seed)).to(dev)
@@ -293,5 +293,5 @@ def _straightforward_predict_chunk(policy, obs: Mapping[str, Any], *, seed: int 
     return policy._chunk_outputs(x0, raw, return_future)
 
 
-__all__ = ["DiTFlops", "ModuleTimer", "count_flops", "dit_forward_flops", "dit_tokens", "interleaved",
-           "matmul_peak", "median", "policy_dit_flops", "sync"]
+__all__ = ["MODULATIONS", "DiTFlops", "ModuleTimer", "count_flops", "dit_forward_flops", "dit_tokens",
+           "interleaved", "matmul_peak", "median", "policy_dit_flops", "sync"]

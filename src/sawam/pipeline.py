@@ -14,8 +14,8 @@ import json
 import shutil
 from pathlib import Path
 
-from .data.lerobot import LeRobotDataset
 from .experiment import CHECKPOINT_ASSET, DemoConfig, variant_name
+from .formats.lerobot import LeRobotDataset
 from .sim.collect import collect
 from .sim.evaluate import EvalConfig, evaluate, format_report
 from .train.builder import RunSpec, build_run, resume_point
@@ -90,14 +90,15 @@ def evaluate_policy(cfg: DemoConfig, run: Path) -> dict:
         rep = json.loads(done.read_text())
         c = rep.get("config", {})
         if (rep.get("task"), c.get("episodes"), c.get("seeds"), c.get("horizon")) == \
-                (cfg.task, cfg.eval_episodes, [cfg.eval_seed], cfg.horizon):
+                (cfg.task, cfg.eval_episodes, list(cfg.evaluation_seeds), cfg.horizon):
             log(cfg, f"{name}: reusing {done}")
             return rep
-    ecfg = EvalConfig(cfg.task, episodes=cfg.eval_episodes, seeds=(cfg.eval_seed,), workers=cfg.workers, threads=1,
+    ecfg = EvalConfig(cfg.task, episodes=cfg.eval_episodes, seeds=cfg.evaluation_seeds, workers=cfg.workers,
+                      batch=cfg.eval_batch, threads=1,
                       horizon=cfg.horizon,
                       videos=cfg.videos, video_dir=str(cfg.out / "videos" / name), out=str(run / "eval.json"),
                       progress=cfg.progress)
-    log(cfg, f"{name}: evaluating on {cfg.eval_episodes} episodes with {cfg.workers} workers")
+    log(cfg, f"{name}: evaluating on {cfg.eval_episodes} episodes x seeds {list(cfg.evaluation_seeds)} with {cfg.workers} workers")
     report = evaluate(str(run / "policy"), ecfg)
     log(cfg, format_report(report))
     return report

@@ -23,6 +23,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -31,17 +32,22 @@ from .compiling import enable_cache as enable_compile_cache
 from .config import SAWAMConfig
 from .depth import DepthCodec
 from .diffusion import karras_sigmas, sample_2ab, sample_training_sigma, weighted_x0_loss
-from .images import as_tensor, model_to_rgb, resize_depth, rgb_channels_first, rgb_to_model
+from .images import as_tensor, model_to_rgb, resize_depth, rgb_to_model
 from .io import atomic_dir, read_json, read_safetensors, write_json, write_safetensors
 from .layout import SlotKind, tile
+from .models.slot_encoder import slot_encoder
 from .models.text import CACHE_ONLY_KINDS, CachedEmbeddingsOnly
 from .models.text_cache import InstructionEmbedder, TextEmbeddingCache
 from .normalize import Normalization
+from .observation import Observation, channels_first, validate_images
+from .protocols import PolicyMetadata
 
 FORMAT_VERSION = 1
 
 
 class SAWAMPolicy(nn.Module):
+    needs_observation = True  # sawam.protocols.Policy: it reads the cameras, proprio and instruction
+
     def __init__(self, cfg: SAWAMConfig, tokenizer, denoiser, normalization: Normalization,
                  codec: DepthCodec | None = None, text: InstructionEmbedder | None = None) -> None:
         super().__init__()
@@ -66,7 +72,7 @@ class SAWAMPolicy(nn.Module):
         self._generator: torch.Generator | None = None
         self._inference: _InferenceBuffers | None = None  # built by predict_chunk; never saved
         self._inference_dtype: torch.dtype = torch.float32
-        self._vae_channels_last: bool | None = None  # None: channels-last VAE input on CPU only (measured there)
+        self.encoder = slot_encoder(self.cfg, tokenizer, self.layout)  # pixels <-> slot latents (tokenizer mode)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -109,40 +115,54 @@ class SAWAMPolicy(nn.Module):
     def device(self) -> torch.device:
         return next(self.denoiser.parameters()).device
 
+    @property
+    def metadata(self) -> PolicyMetadata:
+        """:class:`~sawam.protocols.PolicyMetadata` of ``cfg.policy`` (the instruction always conditions it)."""
+        pc = self.cfg.policy
+        return PolicyMetadata(cameras=tuple(pc.cameras), image_size=tuple(pc.image_size), action_dim=pc.action_dim,
+                              proprio_dim=pc.proprio_dim, action_horizon=pc.action_horizon, n_exec=pc.n_exec,
+                              with_depth=pc.with_depth, action_space=pc.action_space, uses_instruction=True)
+
+    @property
+    def latent_frame_shape(self) -> tuple[int, int, int]:
+        """``C,h,w`` of one latent frame (VAE channels, latent height and width)."""
+        return self._frame_shape()
+
     # ------------------------------------------------------------------ observation -> pixels
     def _pixels(self, obs: Mapping[str, Any], future: bool, crop: bool = False) -> dict[str, torch.Tensor]:
         """Image slots' model inputs ``B,3,H,W`` in [-1,1], keyed by slot name.
 
-        ``crop``: the test-time view of a policy trained with augmentation (the centred 90%-area crop,
-        resized to the model's size), so a raw camera image is seen as the training crops were.
+        ``obs``: an :class:`~sawam.observation.Observation` (checked: read as it is) or a training batch
+        (:mod:`sawam.batch` keys; its current or ``future`` images are checked here by
+        :func:`~sawam.observation.validate_images`). ``crop``: the test-time view of a policy trained with
+        augmentation (the centred 90%-area crop, resized to the model's size), so a raw camera image is seen as
+        the training crops were.
         """
         if crop:
             from .data.augment import center_crop
-        rgb_key, depth_key = (K.FUTURE_RGB, K.FUTURE_DEPTH) if future else (K.RGB, K.DEPTH)
+        if isinstance(obs, Observation) and not future:
+            obs_rgb, obs_depth = obs.rgb, obs.depth
+        else:
+            obs_rgb, obs_depth, _ = validate_images(obs, meta=self.metadata, resize=True, future=future)
         size, dev, out = self.cfg.policy.image_size, self.device, {}
         for slot in self.layout.image_slots(future):
             cam = slot.camera
-            key = rgb_key if slot.kind is SlotKind.RGB else depth_key
-            group = obs.get(key)
-            if not isinstance(group, Mapping) or cam not in group:
-                have = sorted(group) if isinstance(group, Mapping) else None
-                raise KeyError(f"observation[{key!r}] has no camera {cam!r} (cameras given: {have}; "
-                               f"expected: {list(self.cfg.policy.cameras)})")
-            x = as_tensor(group[cam], f"{key}/{cam}").to(dev)
             if slot.kind is SlotKind.RGB:
-                x = rgb_channels_first(x, f"{key}/{cam}")
+                x = channels_first(obs_rgb[cam])  # B,3,H,W uint8 with the strides it was given in
+                x = (torch.from_numpy(x) if isinstance(x, np.ndarray) else x).to(dev)
                 out[slot.name] = rgb_to_model(center_crop(x, size) if crop else x, size)
             else:
-                if x.ndim != 3:
-                    raise ValueError(f"{key}/{cam}: expected depth B,H,W in metres, got shape {tuple(x.shape)}")
-                x = x.to(torch.float32)
+                x = as_tensor(obs_depth[cam], f"depth/{cam}").to(dev).to(torch.float32)
                 out[slot.name] = self.codec.encode(center_crop(x, size) if crop else resize_depth(x, size), cam)
-        sizes = {n: v.shape[0] for n, v in out.items()}
-        if len(set(sizes.values())) > 1:
-            raise ValueError(f"cameras disagree on the batch size: {sizes}")
         return out
 
     def _vector(self, obs: Mapping[str, Any], key: str, size: int, batch: int) -> torch.Tensor:
+        """``B,size`` float32 on the device: an Observation's proprio (checked already), or a batch's vector."""
+        if isinstance(obs, Observation) and key == K.PROPRIO:
+            v = as_tensor(obs.proprio, key).to(self.device, torch.float32)
+            if v.shape != (batch, size):
+                raise ValueError(f"{key}: expected shape ({batch}, {size}), got {tuple(v.shape)}")
+            return v
         if key not in obs:
             raise KeyError(f"observation has no {key!r} (expected B,{size})")
         v = as_tensor(obs[key], key).to(self.device, torch.float32)
@@ -153,6 +173,8 @@ class SAWAMPolicy(nn.Module):
         return v
 
     def _instructions(self, obs: Mapping[str, Any], batch: int) -> list[str]:
+        if isinstance(obs, Observation):
+            return list(obs.instruction)
         text = obs.get(K.INSTRUCTION)
         texts = [text] * batch if isinstance(text, str) else list(text or [])
         if len(texts) != batch or not all(isinstance(t, str) for t in texts):
@@ -162,18 +184,17 @@ class SAWAMPolicy(nn.Module):
     # ------------------------------------------------------------------ pixels -> latents
     def _encode(self, pixels: Mapping[str, torch.Tensor], upto: int) -> torch.Tensor:
         """Raw latents ``B,C,upto,h,w`` of slots ``[0, upto)``; vector slots hold placeholders."""
-        slots = self.layout.slots[:upto]
-        batch = next(iter(pixels.values())).shape[0]
-        h, w = self.cfg.policy.image_size
-        black = torch.full((batch, 3, h, w), self.cfg.tokenizer.blank_value, device=self.device)
-        if self.cfg.tokenizer.mode == "sequence":
-            frames = torch.stack([pixels.get(s.name, black) for s in slots[1:]], dim=1)
-            return self.tokenizer.encode_sequence(frames, blank_value=self.cfg.tokenizer.blank_value)
-        names = [s.name for s in slots if s.name in pixels]
-        lat = self.tokenizer.encode_images(torch.cat([black[:1]] + [pixels[n] for n in names]))
-        blank, rest = lat[:1], lat[1:].view(len(names), batch, *lat.shape[1:])
-        by_name = dict(zip(names, rest))
-        return torch.stack([by_name.get(s.name, blank.expand(batch, -1, -1, -1)) for s in slots], dim=2)
+        return self.encoder.encode_sequence(pixels, upto)
+
+    @property
+    def _vae_channels_last(self) -> bool | None:
+        """The VAE input layout at inference (``self.encoder.channels_last``): None, channels-last on CPU only
+        (measured there); True / False force it."""
+        return self.encoder.channels_last
+
+    @_vae_channels_last.setter
+    def _vae_channels_last(self, value: bool | None) -> None:
+        self.encoder.channels_last = value
 
     @torch.no_grad()
     def encode_latents(self, batch: Mapping[str, Any]) -> torch.Tensor:
@@ -277,10 +298,40 @@ class SAWAMPolicy(nn.Module):
             self._generator = torch.Generator().manual_seed(self._generator_seed)
         return self._generator
 
+    def noise_generator(self, seed: int | None = None) -> torch.Generator:
+        """A CPU generator for ``predict_chunk(generator=...)``: seeded with ``seed``, or the config's seed, so
+        it draws what a freshly ``reset`` policy draws."""
+        return torch.Generator().manual_seed(self.cfg.seed if seed is None else int(seed))
+
+    def _draw_noise(self, out: torch.Tensor, seed: int | None,
+                    generator: torch.Generator | Sequence[torch.Generator] | None) -> torch.Tensor:
+        """Fill the CPU buffer ``out: B,...`` with standard normal noise: from ``seed``, from ``generator`` (one
+        for the batch, or one per sample: sample ``i`` then draws exactly what it would draw alone from
+        ``generator[i]``), else from the policy's own stream (restarted by ``reset``)."""
+        if generator is None:
+            return torch.randn(out.shape, generator=self._rng(seed), out=out)
+        if seed is not None:
+            raise ValueError("predict_chunk: pass seed or generator, not both")
+        if isinstance(generator, torch.Generator):
+            return torch.randn(out.shape, generator=generator, out=out)
+        gens = list(generator)
+        if len(gens) != out.shape[0] or not all(isinstance(g, torch.Generator) for g in gens):
+            raise ValueError(f"predict_chunk: generator must be one torch.Generator or {out.shape[0]} of them "
+                             f"(one per sample), got {len(gens)} objects")
+        for row, g in zip(out, gens):
+            torch.randn(row.shape, generator=g, out=row)
+        return out
+
     @torch.inference_mode()
     def predict_chunk(self, obs: Mapping[str, Any], *, return_future: bool = False, seed: int | None = None,
+                      generator: torch.Generator | Sequence[torch.Generator] | None = None,
                       num_steps: int | None = None, crop: bool | None = None) -> dict[str, Any]:
-        """One action chunk per sample.
+        """One action chunk per sample of ``obs`` (an :class:`~sawam.observation.Observation`, or a mapping in the
+        :mod:`sawam.batch` contract, checked once here; images of another size are resized).
+
+        Sampling noise: from ``seed``; else from ``generator`` (a CPU ``torch.Generator`` for the batch, or a
+        sequence of one per sample, so a batch of independent episodes draws what each would draw alone);
+        else from the policy's own stream, restarted by ``reset(seed)``.
 
         ``crop``: apply the test-time centre crop (default: when the policy was trained with
         augmentation, ``cfg.train.augment``); pass False for images already cropped by the data pipeline.
@@ -296,6 +347,7 @@ class SAWAMPolicy(nn.Module):
         if self.training or self.denoiser.training or self.denoiser.dit.training:
             self.eval()  # a walk over every submodule: skipped when already in eval mode (the tokenizer always is)
         pc, cfg = self.cfg.policy, self.cfg.diffusion
+        obs = Observation.from_mapping(obs, meta=self.metadata, resize=True)  # the one check (shapes only if built)
         pix = self._pixels(obs, future=False, crop=self.cfg.train.augment if crop is None else crop)
         b = next(iter(pix.values())).shape[0]
         proprio = self.normalization.proprio.normalize(self._vector(obs, K.PROPRIO, pc.proprio_dim, b))
@@ -305,7 +357,7 @@ class SAWAMPolicy(nn.Module):
         cond, raw = self._conditioning(pix, proprio, bufs)
         cond_frames = bufs.cond_frames
         noise = bufs.noise(cond.shape)
-        torch.randn(noise.shape, generator=self._rng(seed), out=noise)
+        self._draw_noise(noise, seed, generator)
         x = torch.where(cond_frames.view(1, 1, -1, 1, 1), cond, cfg.sigma_max * noise.to(self.device))
         sigmas, sigma_batch = bufs.schedule(num_steps or cfg.num_steps, b)
 
@@ -330,36 +382,13 @@ class SAWAMPolicy(nn.Module):
                       bufs: "_InferenceBuffers") -> tuple[torch.Tensor, torch.Tensor]:
         """The ``B,C,T,h,w`` conditioning sequence (the prefix written into a reused buffer, the denoised
         slots zero): what ``_pack(_encode(pix, n), {"proprio": ...})`` computes, without encoding the blank
-        frame again or building a new sequence every call. Also returns the raw prefix latents
-        ``B,C,n,h,w`` that ``_decode_future`` reads in ``sequence`` mode (otherwise a view of the buffer)."""
-        lay, n, blank_value = self.layout, self.layout.num_conditioning, self.cfg.tokenizer.blank_value
-        b = proprio.shape[0]
-        cond = bufs.cond(b)
-        if self.cfg.tokenizer.mode == "sequence":
-            black = bufs.black(b)
-            frames = torch.stack([pix.get(s.name, black) for s in lay.slots[1:n]], dim=1)
-            raw = self.tokenizer.encode_sequence(frames, blank_value=blank_value)
-            cond[:, :, :n] = raw
-        else:  # all conditioning images in one VAE call; the other prefix slots hold the blank latent
-            names = [s.name for s in lay.slots[:n] if s.name in pix]
-            lat = self._encode_images(torch.cat([pix[name] for name in names]))
-            by_name = dict(zip(names, lat.view(len(names), b, *lat.shape[1:])))
-            blank = bufs.blank_latent(self)
-            for s in lay.slots[:n]:
-                cond[:, :, s.index] = by_name.get(s.name, blank)
-            raw = cond[:, :, :n]
+        frame again or building a new sequence every call (``self.encoder.encode_prefix``). Also returns the
+        raw prefix latents ``B,C,n,h,w`` that ``_decode_future`` takes."""
+        lay, n = self.layout, self.layout.num_conditioning
+        cond = bufs.cond(proprio.shape[0])
+        raw = self.encoder.encode_prefix(pix, n, out=cond[:, :, :n], memo=bufs.encoder_memo)
         cond[:, :, lay.index("proprio")] = tile(proprio, self._frame_shape())
         return cond, raw
-
-    def _encode_images(self, images: torch.Tensor) -> torch.Tensor:
-        """``tokenizer.encode_images`` at inference, with channels-last input where that is faster (CPU:
-        oneDNN's convolutions and the VAE's RMS norm over channels; latents agree to ~3e-7)."""
-        channels_last = self._vae_channels_last
-        if channels_last is None:
-            channels_last = images.device.type == "cpu"
-        if channels_last:
-            images = images.contiguous(memory_format=torch.channels_last)
-        return self.tokenizer.encode_images(images)
 
     def _inference_buffers(self) -> "_InferenceBuffers":
         bufs = self._inference
@@ -414,17 +443,11 @@ class SAWAMPolicy(nn.Module):
         return super().load_state_dict(*args, **kwargs)
 
     def _decode_future(self, x0: torch.Tensor, raw: torch.Tensor) -> dict[str, Any]:
+        """The future RGB / depth / proprio of a denoised sequence ``x0: B,C,T,h,w`` (``raw``: the prefix
+        latents of ``_conditioning``), in the units ``predict_chunk`` returns."""
         lay = self.layout
         slots = lay.image_slots(future=True)
-        if self.cfg.tokenizer.mode == "sequence":
-            # decode the whole causal sequence; vector slots get the placeholder latent of the prefix
-            placeholder = raw[:, :, lay.index("proprio")]
-            seq = torch.stack([placeholder if s.is_vector else x0[:, :, s.index] for s in lay.slots], dim=2)
-            video = self.tokenizer.decode_clip(seq)  # B,3,1+4(T-1),H,W; slot k -> frames 4k-3 .. 4k
-            images = {s.name: video[:, :, 4 * s.index - 3: 4 * s.index + 1].mean(dim=2) for s in slots}
-        else:
-            flat = self.tokenizer.decode_images(torch.cat([x0[:, :, s.index] for s in slots]))
-            images = dict(zip((s.name for s in slots), flat.chunk(len(slots))))
+        images = self.encoder.decode_future(x0, raw)
         rgb = {s.camera: model_to_rgb(images[s.name]) for s in slots if s.kind is SlotKind.RGB}
         depth = {s.camera: self.codec.decode(images[s.name], s.camera) for s in slots if s.kind is SlotKind.DEPTH}
         out = {K.FUTURE_RGB: rgb, K.FUTURE_PROPRIO: self.normalization.proprio.unnormalize(
@@ -440,7 +463,7 @@ class SAWAMPolicy(nn.Module):
         self._generator = None
 
     def select_action(self, obs: Mapping[str, Any]) -> torch.Tensor:
-        """``B,D``: the next action; a new chunk is predicted every ``n_exec`` calls."""
+        """``B,D``: the next action; a new chunk is predicted (``predict_chunk(obs)``) every ``n_exec`` calls."""
         if self._queue is None or self._queue.shape[1] == 0:
             self._queue = self.predict_chunk(obs)[K.ACTIONS][:, : self.cfg.policy.n_exec]
         action, self._queue = self._queue[:, 0], self._queue[:, 1:]
@@ -492,8 +515,9 @@ class SAWAMPolicy(nn.Module):
 
 class _InferenceBuffers:
     """What ``predict_chunk`` would otherwise rebuild every call, for one device: the condition mask,
-    the sampling schedules and per-batch sigma tensors, the placeholder image and blank latent, the
-    instruction embeddings and the conditioning / noise buffers (per batch size). Plain attributes, not
+    the sampling schedules and per-batch sigma tensors, the slot encoder's constants (``encoder_memo``: the
+    placeholder image and blank latent), the instruction embeddings and the conditioning / noise buffers
+    (per batch size). Plain attributes, not
     module buffers: never in a state dict or a checkpoint. The policy drops the whole object on ``.to()``,
     dtype changes and ``load_state_dict``."""
 
@@ -505,10 +529,9 @@ class _InferenceBuffers:
         self.frame_shape = policy._frame_shape()
         self.num_slots = len(policy.layout)
         self.cond_frames = ~policy.layout.target_frames(device)
-        self._blank: dict[bool | None, torch.Tensor] = {}
+        self.encoder_memo: dict = {}  # SlotEncoder.encode_prefix's constants (a few tensors)
         self._cond: dict[int, torch.Tensor] = {}
         self._noise: dict[tuple[int, ...], torch.Tensor] = {}
-        self._black: dict[int, torch.Tensor] = {}
         self._schedules: dict[tuple[int, int], tuple[torch.Tensor, dict[float, torch.Tensor]]] = {}
         self._text: OrderedDict[tuple, torch.Tensor] = OrderedDict()
 
@@ -532,23 +555,6 @@ class _InferenceBuffers:
         key = tuple(shape)
         buf = self._noise.get(key)
         return buf if buf is not None else self._put(self._noise, key, torch.empty(key))
-
-    def black(self, batch: int) -> torch.Tensor:
-        """``B,3,H,W`` placeholder image (the vector slots' frames in ``sequence`` mode)."""
-        img = self._black.get(batch)
-        if img is None:
-            img = self._put(self._black, batch, torch.full((batch, 3, *self.cfg.policy.image_size),
-                                                           self.cfg.tokenizer.blank_value, device=self.device))
-        return img
-
-    def blank_latent(self, policy: SAWAMPolicy) -> torch.Tensor:
-        """``1,C,h,w``: the latent of the blank frame, encoded once. Encoded as a batch of two because the
-        VAE's batch-of-one kernels round differently (~3e-7) from the batched ones that encode it next to
-        other images everywhere else (``encode_latents``, the full-sequence reference in sawam.perf)."""
-        key = policy._vae_channels_last  # the VAE input layout changes the rounding too
-        if key not in self._blank:
-            self._blank[key] = policy._encode_images(self.black(2))[:1]
-        return self._blank[key]
 
     def schedule(self, steps: int, batch: int) -> tuple[torch.Tensor, dict[float, torch.Tensor]]:
         """The Karras noise levels and, per level, the ``B`` sigma tensor the denoiser takes."""

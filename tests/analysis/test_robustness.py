@@ -1,6 +1,7 @@
 """``sawam robustness``: the table's arithmetic, its validation, and the command end to end on the shipped Lift
 SA-WAM checkpoint and the scripted expert (1 episode per cell, short horizon)."""
 import json
+import math
 import os
 from pathlib import Path
 
@@ -150,3 +151,81 @@ def test_seeds_pool_into_one_table(tmp_path):
         assert [e["episode_seed"] for e in cell["episodes_detail"]] == [p["episodes_detail"][0]["episode_seed"]
                                                                        for p in parts]
     assert "run seeds 7, 8" in (out / "robustness.md").read_text()
+
+
+def _cells(out: Path) -> dict[tuple[str, str], dict]:
+    table = json.loads((out / "robustness.json").read_text())
+    return {(c["axis"], c["policy"]): c for c in table["cells"]}
+
+
+def _outcomes(cells: dict) -> dict:
+    return {k: [(e["episode_seed"], e["success"], e["length"]) for e in c["episodes_detail"]] for k, c in cells.items()}
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_failure_records_resume_and_sawam_failure(tmp_path, capsys):
+    """``--failure-records``: SA-WAM (world-model predictor) and the expert (static predictor), 2 episodes of
+    run seed 300 on nominal and layout_mild with a 40-step budget. A first run without records writes none;
+    asking for them re-plays those cells with the same outcomes and writes one record per episode carrying its
+    success flag; later runs reuse the cells (with or without the option, the records are kept); a missing
+    record re-plays only its cell, and a stale file there is removed; ``sawam failure`` reads the folders and
+    gets the cells' errors, outcomes and AUC."""
+    from sawam.analysis.robustness import records_dir
+    from sawam.cli import main
+    from sawam.sim.failure import roc_report
+    from sawam.sim.records import iter_records
+
+    out = tmp_path / "rob"
+    args = ["robustness", "--policy", f"sawam={SAWAM}", "--policy", "expert", "--task", "Lift", "--episodes", "2",
+            "--seed", "300", "--axis", "layout_mild:layout=0.03", "--axes", "layout_mild", "--horizon", "40",
+            "--threads", "1", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    plain = _cells(out)
+    assert not (out / "failure_records").exists() and not any("failure_records" in c for c in plain.values())
+
+    assert main(args + ["--failure-records"]) == 0
+    table = json.loads((out / "robustness.json").read_text())
+    assert table["cells_reused"] == 0  # cells without records are played again
+    cells = _cells(out)
+    assert _outcomes(cells) == _outcomes(plain)  # asking for records changes no outcome
+    for (axis, policy), c in cells.items():
+        folder = records_dir(out, policy, axis)
+        assert c["failure_records"]["dir"] == folder.relative_to(out).as_posix()
+        recs = {Path(r.path.split("#")[0]).name: r for r in iter_records(folder)}
+        assert sorted(recs) == sorted(c["failure_records"]["files"]) and len(recs) == 2
+        for e in c["episodes_detail"]:
+            r = recs[e["failure_record"]]
+            assert r.success == e["success"] and r.meta["episode_seed"] == e["episode_seed"]
+            assert r.meta["policy"] == (str(SAWAM) if policy == "sawam" else "expert")
+            if e["object_error"] is None:
+                assert math.isnan(r.error())
+            else:
+                assert r.error() == pytest.approx(e["object_error"], rel=1e-5)
+                assert r.meta["predictor"] == ("world_model" if policy == "sawam" else "static")
+    assert "failure records (`sawam failure --rollouts`): 8 in" in (out / "robustness.md").read_text()
+
+    assert main(args + ["--failure-records"]) == 0
+    assert json.loads((out / "robustness.json").read_text())["cells_reused"] == 4
+    assert main(args) == 0  # without the option: reused as they are, records kept
+    assert json.loads((out / "robustness.json").read_text())["cells_reused"] == 4 and _cells(out) == cells
+
+    folder = records_dir(out, "expert", "layout_mild")
+    gone = folder / cells["layout_mild", "expert"]["failure_records"]["files"][0]
+    gone.unlink()
+    stale = folder / "Lift_seed300_ep007.json"
+    stale.write_text(json.dumps({"success": False, "object_error": 1.0}))
+    assert main(args + ["--failure-records"]) == 0
+    assert json.loads((out / "robustness.json").read_text())["cells_reused"] == 3
+    assert gone.is_file() and not stale.exists() and _outcomes(_cells(out)) == _outcomes(cells)
+    assert _cells(out)["layout_mild", "expert"]["failure_records"] == cells["layout_mild", "expert"]["failure_records"]
+    capsys.readouterr()
+
+    folders = [str(records_dir(out, p, a)) for a, p in cells]
+    assert main(["failure", "--rollouts", *folders, "--out", str(tmp_path / "failure"), "--examples", "0"]) == 0
+    rep = json.loads((tmp_path / "failure" / "results.json").read_text())
+    rows = [e for c in cells.values() for e in c["episodes_detail"]]
+    errors = [math.nan if e["object_error"] is None else e["object_error"] for e in rows]
+    assert (rep["n"], rep["n_success"]) == (8, sum(e["success"] for e in rows))
+    assert rep["n_finite"] == sum(math.isfinite(x) for x in errors)
+    expect = roc_report(errors, [e["success"] for e in rows])  # the expert fails layout_mild's first episode
+    assert rep["auc"] == pytest.approx(expect["auc"]) and rep["roc"]["n_failure"] == expect["n_failure"] >= 1

@@ -13,13 +13,13 @@ from sawam.analysis.worldmodel import (
     evaluate_world_model,
     held_out_episodes,
     markdown_comparison,
-    policy_view,
     sample_steps,
     save_examples,
 )
+from sawam.data.augment import policy_view
 from sawam.data.samples import future_index
 from sawam.depth import DepthCodec
-from tests.data.rgbd_episodes import make_episode, write_robomimic
+from tests.formats.rgbd_episodes import make_episode, write_robomimic
 from tests.helpers import micro_config
 
 

@@ -1,6 +1,7 @@
 """Augmentation: one draw for every image of a sample, RGB and depth stay aligned, holes never blend."""
 import dataclasses
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from sawam.data.augment import (
     center_crop,
     color_jitter,
     draw_params,
+    policy_view,
     seeded_generator,
 )
 
@@ -120,3 +122,22 @@ def test_center_crop_is_the_central_90_percent():
     assert torch.equal(center_crop(img, area=1.0), img)  # area 1: the identity
     x = torch.from_numpy(np.random.default_rng(0).uniform(0.2, 2, (2, 24, 24)).astype(np.float32))
     assert torch.equal(center_crop(x, area=1.0), x)
+
+
+def test_policy_view_resizes_or_crops_rgb_depth_and_mask_alike():
+    """The truth in the policy's view: without the crop a plain resize (depth and mask nearest, so the 4x4 box of
+    an 8x8 image becomes the central 2x2 and no value is invented); with it exactly ``center_crop`` of each."""
+    cfg = SimpleNamespace(policy=SimpleNamespace(image_size=(4, 4)))  # all it reads
+    rgb, depth = box_scene(8, 8, (2, 6, 2, 6))
+    mask = depth[0] < 1.0
+    r, d, m = policy_view(cfg, rgb, depth, mask[None])
+    assert r.shape == (1, 3, 4, 4) and r.dtype == torch.uint8 and m.dtype == torch.bool
+    block = torch.zeros(4, 4, dtype=torch.bool)
+    block[1:3, 1:3] = True
+    assert torch.equal(m[0], block) and torch.equal(d[0], torch.where(block, 0.6, 1.5))
+    inside = r[0][block.expand(3, 4, 4)]  # RGB: antialiased bilinear as the policy's input, so edges blend
+    assert (inside > 150).all() and (r[0][~block.expand(3, 4, 4)] < 40).all() and inside.max() < 230
+    rc, dc, mc = policy_view(cfg, rgb, depth, mask[None], crop_view=True)
+    assert torch.equal(rc, center_crop(rgb, (4, 4))) and torch.equal(dc, center_crop(depth, (4, 4)))
+    assert torch.equal(mc, center_crop(mask[None].float(), (4, 4)) > 0.5)
+    assert policy_view(cfg, rgb)[1:] == (None, None)

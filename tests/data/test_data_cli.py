@@ -7,10 +7,9 @@ import numpy as np
 import pytest
 
 from sawam.data.cli import register
-from sawam.data.hdf5 import HDF5Dataset, HDF5Mapping
-from sawam.data.lerobot import LeRobotDataset, check_lerobot_v3
-
-from .rgbd_episodes import make_episodes, write_robomimic
+from sawam.formats.hdf5 import HDF5Dataset, HDF5Mapping
+from sawam.formats.lerobot import LeRobotDataset, check_lerobot_v3
+from tests.formats.rgbd_episodes import make_episodes, write_robomimic
 
 
 def run(*argv) -> int:
@@ -84,7 +83,7 @@ def test_renames_only_when_asked_and_say_so(raw, tmp_path, capsys):
 
 def test_lerobot_state_names_label_the_hdf5_split(tmp_path, capsys):
     """A LeRobot state whose names are not obs keys is written as one 'proprio' key, names kept."""
-    from sawam.data.lerobot import LeRobotWriter
+    from sawam.formats.lerobot import LeRobotWriter
 
     eps = make_episodes(2)
     for ep in eps:

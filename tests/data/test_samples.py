@@ -7,8 +7,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from sawam import batch as K
-from sawam.data.episode import Episode
 from sawam.data.samples import GAMMA, SampleIndex, TrainingDataset, build_sample, collate
+from sawam.formats.episode import Episode
 from tests.helpers import micro_config
 
 

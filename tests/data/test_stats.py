@@ -5,13 +5,12 @@ import numpy as np
 import pytest
 
 from sawam.data import stats as S
-from sawam.data.episode import Episode
-from sawam.data.hdf5 import HDF5Dataset, write_hdf5
-from sawam.data.lerobot import LeRobotDataset, LeRobotWriter
 from sawam.depth import DepthCodec
+from sawam.formats.episode import Episode
+from sawam.formats.hdf5 import HDF5Dataset, write_hdf5
+from sawam.formats.lerobot import LeRobotDataset, LeRobotWriter
 from sawam.normalize import Normalization
-
-from .rgbd_episodes import make_episodes
+from tests.formats.rgbd_episodes import make_episodes
 
 
 class ListSource:
@@ -131,19 +130,3 @@ def test_load_or_compute_caches_next_to_dataset(tmp_path, monkeypatch):
     monkeypatch.setattr(S, "compute_stats", lambda *a, **k: calls.append(1) or real(*a, **k))
     S.load_or_compute_stats(ds)
     assert calls == [1]
-
-
-def test_open_dataset_dispatch(tmp_path):
-    eps = make_episodes(1)
-    write_hdf5(tmp_path / "a.h5", eps)
-    assert isinstance(S.open_dataset(tmp_path / "a.h5"), HDF5Dataset)
-    with LeRobotWriter(tmp_path / "lr", fps=10) as w:
-        w.add_episode(eps[0])
-    assert isinstance(S.open_dataset(tmp_path / "lr", cameras=["wrist"]), LeRobotDataset)
-    with pytest.raises(FileNotFoundError, match="not a LeRobot v3 dataset"):
-        S.open_dataset(tmp_path)
-    with pytest.raises(FileNotFoundError, match="no such dataset"):
-        S.open_dataset(tmp_path / "missing.zarr")
-    (tmp_path / "x.txt").write_text("")
-    with pytest.raises(ValueError, match="expected a LeRobot v3 folder or an .hdf5/.h5 file"):
-        S.open_dataset(tmp_path / "x.txt")

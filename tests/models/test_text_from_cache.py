@@ -11,12 +11,12 @@ import pytest
 import torch
 
 from sawam.cli import main
-from sawam.data.lerobot import LeRobotWriter
+from sawam.formats.lerobot import LeRobotWriter
 from sawam.models import text as text_mod
 from sawam.models.text import CachedEmbeddingsOnly, MissingTextEmbeddingError, T5TextEncoder
 from sawam.models.text_cache import TextEmbeddingCache
 from sawam.policy import SAWAMPolicy, instruction_embedder
-from tests.data.rgbd_episodes import INSTRUCTIONS, make_episodes
+from tests.formats.rgbd_episodes import INSTRUCTIONS, make_episodes
 from tests.helpers import MICRO, micro_config, synthetic_batch
 from tests.models.test_text import _write_tiny_t5
 

@@ -117,7 +117,7 @@ def test_waypoint_outputs_are_unit_quaternions_locally_and_served(trained):
     metres = {"front": mm["front"].astype(np.float32) * np.float32(0.001)}
     with TestClient(create_app(policy)) as tc:
         client = PolicyClient(http_client=tc)
-        meta = client.metadata()
+        meta = client.server_metadata()
         assert meta.action_names == WAYPOINT_NAMES and meta.action_space == "abs_eef_waypoint"
         assert (meta.action_horizon, meta.n_exec, meta.cameras) == (3, 2, ("front",))
         got = client.predict_chunk({**obs, "depth": mm}, seed=3)["actions"]

@@ -283,7 +283,7 @@ def test_cli_serve_loads_a_saved_policy(policy, observations, tmp_path):
     assert (lim.request_timeout_s, lim.max_num_steps, lim.header_timeout_s, lim.text_cache_bytes) == (5, 8, 2.5, 1 << 19)
     assert lim.max_sessions == 64 and lim.body_timeout_s == 30
     with ServerThread(app) as srv, PolicyClient(srv.url, token="t") as c:
-        assert c.metadata().cameras == policy.cfg.policy.cameras
+        assert c.metadata.cameras == policy.cfg.policy.cameras
         assert np.array_equal(c.predict_chunk(observations[1], seed=4)["actions"],
                               policy.predict_chunk(observations[1], seed=4)["actions"].numpy())
     exposed = parser.parse_args(["serve", "--policy", str(path), "--host", "0.0.0.0"])

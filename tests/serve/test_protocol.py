@@ -1,7 +1,5 @@
 """The wire protocol alone: array encoding, decoding limits, observation validation, no torch on the client side."""
 import ast
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +14,7 @@ def meta(**kw):
     base = {"cameras": ("front",), "image_size": (16, 16), "with_depth": True, "depth_bounds_m": {"front": (0.3, 1.5)},
             "action_dim": 8, "proprio_dim": 8, "action_horizon": 3, "n_exec": 2, "action_space": "abs_eef_waypoint",
             "with_value": True, "num_steps": 5}
-    return P.PolicyMetadata(**{**base, **kw})
+    return P.ServerMetadata(**{**base, **kw})
 
 
 def observation(b=2, unit="mm"):
@@ -107,39 +105,41 @@ def test_metadata_round_trips_and_plausibility_bound_matches_the_codec():
 
     assert P.MAX_PLAUSIBLE_METRES == MAX_PLAUSIBLE_METRES
     m = meta()
-    assert P.PolicyMetadata.from_wire(P.unpack(P.pack(m.to_wire(), P.JSON), P.JSON)) == m
+    assert P.ServerMetadata.from_wire(P.unpack(P.pack(m.to_wire(), P.JSON), P.JSON)) == m
 
 
 def test_client_side_modules_never_import_torch():
+    """The files ``from sawam.client import PolicyClient`` loads import nothing but these (and each other);
+    tests/serve/test_client.py imports them with torch unimportable."""
     allowed = {"__future__", "base64", "collections", "json", "math", "re", "dataclasses", "typing", "os", "uuid",
-               "msgpack", "numpy", "httpx"}
-    for name in ("protocol.py", "client.py"):
-        tree = ast.parse((SERVE / name).read_text())
+               "msgpack", "numpy", "httpx", "importlib", "types"}
+    client_side = {"sawam.protocols", "sawam.observation", "sawam.batch", "sawam.serve", "sawam.serve.protocol",
+                   "sawam.serve.client"}
+    src = SERVE.parents[1]
+    files = {"sawam": src / "sawam" / "__init__.py", "sawam.client": src / "sawam" / "client.py",
+             "sawam.protocols": src / "sawam" / "protocols.py", "sawam.observation": src / "sawam" / "observation.py",
+             "sawam.batch": src / "sawam" / "batch.py", "sawam.serve": SERVE / "__init__.py",
+             "sawam.serve.protocol": SERVE / "protocol.py", "sawam.serve.client": SERVE / "client.py"}
+    for module, path in files.items():
+        package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+        tree = ast.parse(path.read_text())
+        typing_only = {id(n) for block in ast.walk(tree) if isinstance(block, ast.If)
+                       and isinstance(block.test, ast.Name) and block.test.id == "TYPE_CHECKING"
+                       for n in ast.walk(block)}  # annotations only: never executed
+        in_functions = {id(n) for f in ast.walk(tree) if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef))
+                        for n in ast.walk(f)}  # run only when called: torch there only if given tensors
         for node in ast.walk(tree):
+            if id(node) in typing_only:
+                continue
             if isinstance(node, ast.Import):
                 mods = [a.name.split(".")[0] for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level:
+                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1])
+                target = f"{base}.{node.module}" if node.module else base
+                assert target in client_side, (module, target)
+                continue
             elif isinstance(node, ast.ImportFrom):
-                mods = [] if node.level else [node.module.split(".")[0]]
-                assert node.level == 0 or node.module == "protocol", (name, node.module)
+                mods = [node.module.split(".")[0]]
             else:
                 continue
-            assert set(mods) <= allowed, (name, mods)
-    # a vendored copy of the two files runs with torch unimportable (a simulator env with other pins)
-    probe = f"""
-import importlib.abc, importlib.util, sys, types
-class NoTorch(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path, target=None):
-        if name.split('.')[0] in ('torch', 'sawam'):
-            raise ImportError('blocked: ' + name)
-sys.meta_path.insert(0, NoTorch())
-pkg = types.ModuleType('vendored'); pkg.__path__ = [{str(SERVE)!r}]; sys.modules['vendored'] = pkg
-for mod in ('protocol', 'client'):
-    spec = importlib.util.spec_from_file_location('vendored.' + mod, {str(SERVE)!r} + '/' + mod + '.py')
-    m = importlib.util.module_from_spec(spec); sys.modules[spec.name] = m; spec.loader.exec_module(m)
-import numpy as np
-obs = sys.modules['vendored.client'].encode_observation({{'depth': {{'c': np.zeros((1, 2, 2), np.uint16)}}}})
-assert obs['depth_unit'] == 'mm' and 'torch' not in sys.modules
-print('ok')
-"""
-    r = subprocess.run([sys.executable, "-c", probe], check=False, capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
+            assert set(mods) <= allowed | ({"torch"} if id(node) in in_functions else set()), (module, mods)

@@ -9,6 +9,7 @@ from fastapi.testclient import TestClient
 
 from sawam import SAWAMPolicy
 from sawam.client import PolicyClient, PolicyServerError
+from sawam.protocols import Policy
 from sawam.serve.protocol import JSON, MAX_DEPTH, MAX_NODES, MSGPACK, PROTOCOL_VERSION, SESSION_HEADER, pack
 from sawam.serve.server import create_app
 from tests.helpers import codec_for, micro_config, numpy_obs, synthetic_batch
@@ -58,13 +59,14 @@ def error(r, status):
 
 
 def test_metadata_describes_the_policy(client, policy):
-    meta = client.metadata()
+    meta = client.server_metadata()
     pc = policy.cfg.policy
     assert meta.cameras == pc.cameras and meta.image_size == pc.image_size and meta.with_depth
     assert (meta.action_dim, meta.proprio_dim, meta.action_horizon, meta.n_exec) == (7, 9, 8, 4)
     assert meta.depth_bounds_m == policy.codec.bounds and set(meta.depth_units) == {"m", "mm"}
     assert meta.max_body_bytes == 200_000 and meta.protocol_version == PROTOCOL_VERSION == 2
     assert (meta.max_batch, meta.max_num_steps, meta.max_instruction_chars, meta.request_timeout_s) == (16, 32, 1000, 30)
+    assert client.metadata == policy.metadata == meta.policy and isinstance(client, Policy)  # sawam.protocols
 
 
 @pytest.mark.parametrize("wire", ["msgpack", "json"])

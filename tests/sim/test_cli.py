@@ -29,7 +29,7 @@ def test_eval_command_writes_json(tmp_path, capsys):
 
 
 def test_collect_and_regenerate_commands(tmp_path, capsys):
-    from sawam.data.lerobot import LeRobotDataset
+    from sawam.formats.lerobot import LeRobotDataset
 
     assert main(["collect", "--task", "Lift", "--episodes", "1", "--out", str(tmp_path / "d"), "--cameras", "wrist",
                  "--image-size", "32", "--tail", "2", "--quiet", "--masks"]) == 0
@@ -39,3 +39,19 @@ def test_collect_and_regenerate_commands(tmp_path, capsys):
                  "--cameras", "agentview", "--quiet"]) == 0
     ep = LeRobotDataset(tmp_path / "r").episode(0)
     assert ep.depth["agentview"].shape[1:] == (48, 32) and ep.meta["task"] == "Lift"
+
+
+def test_libero_eval_runs_the_installed_harness_module(tmp_path, capfd):
+    """The command runs ``python -m sawam.sim.libero_eval`` (the package, never the repository's scripts/) in the
+    named python; a python without sawam is refused by name. This environment has sawam but no LIBERO: the
+    harness itself then stops with its own message, which shows it was the package module that ran."""
+    import sys
+
+    fake = tmp_path / "bare-python"  # a python that cannot see sawam (no site-packages, no editable install)
+    fake.write_text(f"#!/bin/sh\nexec {sys.executable} -S \"$@\"\n")
+    fake.chmod(0o755)
+    base = ["libero-eval", "--suite", "libero_spatial", "--policy-url", "zero", "--out", str(tmp_path / "out")]
+    with pytest.raises(ValueError, match=r"bare-python cannot import sawam\.sim\.libero_eval: install sawam"):
+        main([*base, "--libero-python", str(fake)])
+    assert main([*base, "--libero-python", sys.executable, "--trials", "1"]) == 1
+    assert "has no LIBERO" in capfd.readouterr().err

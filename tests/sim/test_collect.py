@@ -17,7 +17,7 @@ def lift_dataset(tmp_path_factory):
 
 
 def test_collect_writes_a_readable_rgbd_dataset(lift_dataset):
-    from sawam.data.lerobot import LeRobotDataset
+    from sawam.formats.lerobot import LeRobotDataset
 
     ds = LeRobotDataset(lift_dataset)
     assert len(ds) == 2 and set(ds.cameras) == {"wrist", "agentview"}
@@ -37,9 +37,9 @@ def test_collect_writes_a_readable_rgbd_dataset(lift_dataset):
 
 
 def test_collect_masks_beside_the_dataset(lift_dataset):
-    from sawam.analysis.masks import attach_masks, read_episode_masks
     from sawam.analysis.worldmodel import episode_masks
-    from sawam.data.lerobot import LeRobotDataset
+    from sawam.formats.lerobot import LeRobotDataset
+    from sawam.formats.masks import attach_masks, read_episode_masks
     from sawam.sim.env import MASK_LABELS
 
     ds = LeRobotDataset(lift_dataset)
@@ -61,7 +61,7 @@ def test_collect_masks_beside_the_dataset(lift_dataset):
 def test_collect_resumes(lift_dataset, tmp_path):
     import shutil
 
-    from sawam.data.lerobot import LeRobotDataset
+    from sawam.formats.lerobot import LeRobotDataset
     from sawam.sim.collect import collect
 
     root = tmp_path / "lift"
@@ -83,7 +83,7 @@ def test_collect_resumes(lift_dataset, tmp_path):
 
 
 def test_regenerate_rerenders_from_states(lift_dataset, tmp_path):
-    from sawam.data.lerobot import LeRobotDataset
+    from sawam.formats.lerobot import LeRobotDataset
     from sawam.sim.regenerate import regenerate
 
     out = tmp_path / "regen"
@@ -101,8 +101,8 @@ def test_regenerate_rerenders_from_states(lift_dataset, tmp_path):
 
 
 def test_regenerate_drops_noops_and_failed_replays(lift_dataset, tmp_path):
-    from sawam.data.episode import Episode
-    from sawam.data.lerobot import LeRobotDataset
+    from sawam.formats.episode import Episode
+    from sawam.formats.lerobot import LeRobotDataset
     from sawam.sim.regenerate import _Episodes, noop_mask, regenerate
 
     acts = np.array([[0.1] * 6 + [-1], [0] * 6 + [-1], [0] * 6 + [1], [0] * 6 + [1]], np.float32)

@@ -34,7 +34,7 @@ def test_expert_succeeds_random_fails(tmp_path):
 def test_worker_count_does_not_change_results(tmp_path):
     """Also with failure records (the expert gets the static predictor; a horizon of 30 steps after the grasp
     runs past its success, so records need steps after the episode ended): they change no outcome either."""
-    from sawam.analysis.records import iter_records
+    from sawam.sim.records import iter_records
 
     cfg = dict(episodes=2, seeds=(5, 6), progress=False, image_size=(32, 32), failure_horizon=30)
     plain = evaluate("expert:0.2", EvalConfig("Lift", workers=1, **cfg))

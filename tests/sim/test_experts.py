@@ -58,3 +58,34 @@ def test_expert_solves_perturbed_initial_states(task, axis):
     finally:
         env.close()
 
+
+
+def test_expert_predict_chunk_is_its_next_action(lift_env):
+    """The protocol's predict_chunk: the action select_action would take, as a 1x1x7 chunk, advancing the phase
+    machine and the noise stream the same way; seed= / generator= draw the noise from their own streams."""
+    import numpy as np
+    import torch
+
+    from sawam.sim.experts import ExpertPolicy
+
+    lift_env.reset(seed=11)
+    stepped, chunked = ExpertPolicy("Lift", noise=0.05, seed=4), ExpertPolicy("Lift", noise=0.05, seed=4)
+    for e in (stepped, chunked):
+        e.attach(lift_env)
+    for _ in range(3):  # same env state for both: the expert reads the simulator only
+        a, chunk = stepped.select_action(), chunked.predict_chunk(None)["actions"]
+        assert chunk.shape == (1, 1, 7)
+        np.testing.assert_array_equal(chunk[0, 0], a)
+    assert stepped.t_phase == chunked.t_phase == 3
+    by_seed = [ExpertPolicy("Lift", seed=0) for _ in range(2)]
+    by_gen = [ExpertPolicy("Lift", seed=0) for _ in range(2)]
+    for e in by_seed + by_gen:
+        e.attach(lift_env)
+    s = [e.predict_chunk(None, seed=9)["actions"] for e in by_seed]
+    g = [e.predict_chunk(None, generator=[torch.Generator().manual_seed(9)])["actions"] for e in by_gen]
+    np.testing.assert_array_equal(s[0], s[1])
+    np.testing.assert_array_equal(g[0], g[1])
+    assert not np.array_equal(s[0], g[0])  # numpy and torch streams differ; each is reproducible
+    fresh = ExpertPolicy("Lift", seed=0)
+    fresh.attach(lift_env)  # by_seed[0] used seed=9 once: its own stream is still at its first draw
+    np.testing.assert_array_equal(by_seed[0].select_action(), fresh.select_action())

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from sawam.analysis.failure import view_intrinsics
-from sawam.analysis.records import iter_records, read_record
 from sawam.data.augment import center_crop
 from sawam.sim.evaluate import EvalConfig, evaluate
+from sawam.sim.failure import view_intrinsics
+from sawam.sim.records import iter_records, read_record
 
 
 class GraspAt:

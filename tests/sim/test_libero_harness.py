@@ -64,7 +64,7 @@ def test_protocol_warmup_chunks_and_budget():
 
 def test_rendered_hdf5_to_dataset(tmp_path):
     h5py = pytest.importorskip("h5py")
-    from sawam.data.lerobot import LeRobotDataset
+    from sawam.formats.lerobot import LeRobotDataset
     from sawam.sim.regenerate import regenerate
 
     path = tmp_path / "rendered.hdf5"

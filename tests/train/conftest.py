@@ -1,8 +1,8 @@
 """What the training tests share: a small RGB-D LeRobot dataset written once per test module."""
 import pytest
 
-from sawam.data.lerobot import LeRobotWriter
-from tests.data.rgbd_episodes import make_episodes
+from sawam.formats.lerobot import LeRobotWriter
+from tests.formats.rgbd_episodes import make_episodes
 
 
 @pytest.fixture(scope="module")

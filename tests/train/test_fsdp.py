@@ -21,14 +21,14 @@ import torch.distributed as tdist
 import torch.multiprocessing as mp
 
 from sawam import preset
-from sawam.data.lerobot import LeRobotWriter
+from sawam.formats.lerobot import LeRobotWriter
 from sawam.io import read_json, read_safetensors, write_json
 from sawam.policy import SAWAMPolicy
 from sawam.train import checkpoint as ckpt
 from sawam.train import fsdp
 from sawam.train.distributed import DistInfo, Parallel
 from sawam.train.loop import TRAINER_STATE
-from tests.data.rgbd_episodes import make_episodes
+from tests.formats.rgbd_episodes import make_episodes
 from tests.helpers import MICRO, codec_for, micro_config, synthetic_batch
 
 REPO = Path(__file__).resolve().parents[2]

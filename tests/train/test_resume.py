@@ -12,11 +12,11 @@ import pytest
 import torch
 
 from sawam.cli import main
-from sawam.data.lerobot import LeRobotWriter
 from sawam.data.stats import DatasetStats, stats_path
+from sawam.formats.lerobot import LeRobotWriter
 from sawam.io import read_json, read_safetensors
 from sawam.policy import SAWAMPolicy
-from tests.data.rgbd_episodes import make_episode
+from tests.formats.rgbd_episodes import make_episode
 from tests.train.test_train import _sets
 
 

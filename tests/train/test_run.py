@@ -6,10 +6,11 @@ import shutil
 
 import pytest
 
-from sawam.data.lerobot import LeRobotWriter
-from sawam.data.stats import compute_stats, open_dataset
+from sawam.data.stats import compute_stats
+from sawam.formats.dataset import open_dataset
+from sawam.formats.lerobot import LeRobotWriter
 from sawam.train import run as run_state
-from tests.data.rgbd_episodes import make_episode
+from tests.formats.rgbd_episodes import make_episode
 
 
 def _stats(root, seeds):

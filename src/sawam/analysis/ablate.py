@@ -79,7 +79,7 @@ def write_ablation(cfg: DemoConfig, rows: dict[str, dict]) -> Path:
     head = (f"# Ablation: depth normalisation ({cfg.task})\n\n"
             f"tiny preset, cameras {', '.join(cfg.cameras)} at {cfg.image_size} px, {cfg.steps} steps at batch "
             f"{cfg.batch_size}, {cfg.draws} augmented draws per frame; closed loop on {cfg.eval_episodes} episodes "
-            f"of evaluation seed {cfg.eval_seed} (one seed).\n\n")
+            f"of each evaluation seed {', '.join(map(str, cfg.evaluation_seeds))}.\n\n")
     (out / "ablation.md").write_text(head + table + "\n")
     (out / "ablation.json").write_text(json.dumps(
         {v: {"run": r["run"], "metrics": r["metrics"],

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from ..batch import to_numpy
+from ..sim.evaluate import episode_seed
 
 Obs = dict[str, Any]
 
@@ -86,8 +87,6 @@ def record_observations(policy, env, seed: int, episodes: int, steps: Sequence[i
     """Per episode, ``{t: observation}`` at each step of ``steps`` of the policy's own rollout: the
     episodes of ``sawam eval --seeds seed,`` played the same way (reset once, chunks of ``n_exec``);
     the rollout goes on after a success."""
-    from ..sim.evaluate import episode_seed
-
     _require_chunks(policy)
     if not steps or min(steps) < 0:
         raise ValueError(f"steps must be non-negative, got {list(steps)}")

@@ -130,9 +130,9 @@ def cmd_worldmodel(args) -> int:
 
 # ---------------------------------------------------------------------------------------------- failure
 def cmd_failure(args) -> int:
+    from ..sim.failure import markdown_roc, roc_report
+    from ..sim.records import iter_records
     from . import plots
-    from .failure import markdown_roc, roc_report
-    from .records import iter_records
     from .report import Report
 
     records = list(iter_records(*args.rollouts))

@@ -27,7 +27,10 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from safetensors.torch import load_file
 from torch import nn
+
+from .metrics import to_hwc
 
 CHANNELS = (64, 192, 384, 256, 256)
 TAPS = (1, 4, 7, 9, 11)  # indices of the ReLUs after conv1..conv5 in alexnet().features
@@ -110,8 +113,6 @@ class LPIPS(nn.Module):
 
     def distance(self, pred, true) -> float:
         """LPIPS of two uint8-range images (``H,W,3`` or ``3,H,W``, numpy or torch)."""
-        from .metrics import to_hwc
-
         a, b = (torch.from_numpy(np.ascontiguousarray(to_hwc(x), dtype=np.float32)).permute(2, 0, 1)[None] / 127.5 - 1.0
                 for x in (pred, true))
         return float(self(a, b)[0])
@@ -131,8 +132,6 @@ def _read(path: str | os.PathLike) -> dict[str, torch.Tensor]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such LPIPS/AlexNet weight file")
     if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
         sd = load_file(str(path))
     else:
         sd = torch.load(path, map_location="cpu", weights_only=True)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from ..depth import valid_mask
+from .metrics import to_hwc
 
 DEPTH_CMAP = "turbo"
 ERROR_CMAP = "magma"
@@ -93,7 +94,7 @@ def plot_error_vs_depth(result, path, metric_label: str = "AbsRel [%]") -> Path:
 
 
 def plot_roc(report: Mapping[str, Any], path, title: str = "failure detection") -> Path:
-    """ROC of :func:`~sawam.analysis.failure.roc_report`: TPR = detected failures, FPR = flagged successes."""
+    """ROC of :func:`~sawam.sim.failure.roc_report`: TPR = detected failures, FPR = flagged successes."""
     fig = _figure(4.2, 4.0)
     ax = fig.add_subplot(1, 1, 1)
     ax.plot(report["fpr"], report["tpr"], lw=2, label=f"AUC = {report['auc']:.3f}")
@@ -135,7 +136,6 @@ def save_prediction_grid(rows: Sequence[Mapping[str, Any]], path, title: str | N
     titles the row."""
     if not rows:
         raise ValueError("save_prediction_grid needs at least one row")
-    from .metrics import to_hwc
 
     with_rgb = any(r.get("pred_rgb") is not None for r in rows)
     with_depth = any(r.get("pred_depth") is not None for r in rows)

@@ -16,6 +16,17 @@ one cell per (axis, policy): successes, Wilson 95% interval, drop from nominal i
 episode), ``robustness.md`` (the table) and ``robustness.png`` (bars with the intervals). Each finished cell
 is also written to ``cells/POLICY__AXIS.json`` as it completes; a rerun with the same settings reuses
 matching cells (an interrupted run resumes) and recomputes those whose settings differ.
+
+Failure records (``failure_records=True``, ``--failure-records``): every evaluated cell also writes one
+``sawam-rollout-v1`` record per episode (:mod:`sawam.sim.probe`, as ``sawam eval --failure-records``) into
+``failure_records/POLICY/AXIS/``, the folders ``sawam failure --rollouts`` reads; the cell lists its record
+files (``failure_records``) and each episode row gets its ``grasp_step``, ``object_error`` and record name.
+Each such cell is one :func:`~sawam.sim.evaluate.evaluate` (``evaluate_perturbations`` offers no records), of
+the policy spec (a folder or server is loaded / connected once per cell). Resume: without the option a
+matching cell is reused whether or not it has records; with it, a matching cell is reused only when all its
+record files exist, otherwise it is played again with records (the outcomes are the same: records change
+no action) and replaces the cell; record files of the cell's folder that the new cell does not list (an
+earlier run with other settings) are removed before the cell is written.
 """
 from __future__ import annotations
 
@@ -29,7 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from ..io import atomic_path
-from ..sim.evaluate import EvalConfig, evaluate_perturbations, load_policy, wilson_interval
+from ..sim.evaluate import EvalConfig, evaluate, evaluate_perturbations, load_policy, wilson_interval
 from ..sim.perturb import AXES, parse_perturbations
 
 FORMAT = "sawam-robustness-v1"
@@ -41,7 +52,8 @@ class RobustnessConfig:
     """``policies``: name -> policy spec (a folder, ``expert[:NOISE]``, ``random``, ``http://...``);
     ``axes``: axis names evaluated besides nominal (default: all of :data:`AXES`); ``axis_specs``: name ->
     perturbation string, overriding or adding axes; ``episodes`` per cell, from run seed ``seed``;
-    ``horizon``: step budget (None: the task's); ``threads``: torch threads (same value: identical results)."""
+    ``horizon``: step budget (None: the task's); ``threads``: torch threads (same value: identical results);
+    ``failure_records``: also write the failure-probe records of every evaluated cell (module docstring)."""
 
     task: str
     policies: Mapping[str, Any]
@@ -53,7 +65,9 @@ class RobustnessConfig:
     horizon: int | None = None
     threads: int | None = 1
     workers: int = 1
+    batch: int = 1  # environments in lockstep per process (sawam.sim.lockstep); same results
     progress: bool = True
+    failure_records: bool = False
 
     def __post_init__(self) -> None:
         if not self.policies:
@@ -118,8 +132,12 @@ def _cached_cell(path: Path, key: Mapping[str, Any]) -> dict[str, Any] | None:
 
 
 def _episode_rows(report: Mapping[str, Any]) -> list[dict[str, Any]]:
-    keep = ("index", "episode_seed", "success", "length", "perturbation")
-    return [{k: r[k] for k in keep if k in r} for r in report["episodes_detail"]]
+    keep = ("index", "episode_seed", "success", "length", "perturbation", "grasp_step", "object_error")
+    rows = [{k: r[k] for k in keep if k in r} for r in report["episodes_detail"]]
+    for row, r in zip(rows, report["episodes_detail"]):
+        if r.get("failure_record"):
+            row["failure_record"] = Path(r["failure_record"]).name
+    return rows
 
 
 def _cell(report: Mapping[str, Any]) -> dict[str, Any]:
@@ -128,11 +146,40 @@ def _cell(report: Mapping[str, Any]) -> dict[str, Any]:
             "episodes_detail": _episode_rows(report)}
 
 
+def records_dir(out: str | os.PathLike, policy: str, axis: str) -> Path:
+    """The folder of one cell's failure records (``sawam failure --rollouts`` reads it)."""
+    return Path(out) / "failure_records" / policy / axis
+
+
+def _has_records(cell: Mapping[str, Any], out: Path) -> bool:
+    """Whether a stored cell lists one failure record per episode and all those files exist."""
+    if "skipped" in cell:
+        return True  # nothing was played, nothing to record
+    info = cell.get("failure_records")
+    if not isinstance(info, Mapping) or len(info.get("files", ())) != cell.get("episodes"):
+        return False
+    return all((out / info["dir"] / f).is_file() for f in info["files"])
+
+
+def _records_info(report: Mapping[str, Any], folder: Path, out: Path) -> dict[str, Any]:
+    """The cell's ``failure_records`` entry; removes record files of ``folder`` that this cell does not list."""
+    files = [Path(r["failure_record"]).name for r in report["episodes_detail"] if r.get("failure_record")]
+    if len(files) != report["episodes"]:
+        raise RuntimeError(f"{folder}: {len(files)} failure records for {report['episodes']} episodes")
+    for f in folder.iterdir():
+        if f.suffix in (".npz", ".json") and not f.name.startswith(".") and f.name not in files:
+            f.unlink()  # a record of an earlier run with other settings: `sawam failure` would read it
+    summary = report.get("failure_records", {})
+    return {"dir": folder.relative_to(out).as_posix(), "camera": summary.get("camera"), "files": files,
+            "with_error": summary.get("with_error"), "no_grasp": summary.get("no_grasp")}
+
+
 def _policy_cells(cfg: RobustnessConfig, name: str, axes: Mapping[str, Mapping[str, float]],
                   out: Path) -> tuple[dict[str, Any], dict[str, dict[str, Any]], int]:
     """``(policy info, axis -> cell, cells reused)`` of one policy: stored cells whose settings match are
     reused, the language cell of a policy that ignores its instruction is skipped, the rest are evaluated with
-    one policy load (:func:`~sawam.sim.evaluate.evaluate_perturbations`) and each is written as it finishes."""
+    one policy load (:func:`~sawam.sim.evaluate.evaluate_perturbations`; with failure records one
+    :func:`~sawam.sim.evaluate.evaluate` per cell) and each is written as it finishes."""
     spec = cfg.policies[name]
     policy = load_policy(spec, cfg.task)  # once: what it reads, and (one worker) the object that plays
     text = conditions_on_text(policy)
@@ -143,6 +190,8 @@ def _policy_cells(cfg: RobustnessConfig, name: str, axes: Mapping[str, Mapping[s
     todo, reused = {}, 0
     for axis, perturb in axes.items():
         cached = _cached_cell(path[axis], keys[axis])
+        if cached is not None and cfg.failure_records and not _has_records(cached, out):
+            cached = None  # results without records: played again, with them
         if cached is not None:
             cells[axis], reused = cached, reused + 1
         elif perturb.get("language", 0) > 0 and not text:
@@ -153,14 +202,26 @@ def _policy_cells(cfg: RobustnessConfig, name: str, axes: Mapping[str, Mapping[s
 
     def finished(axis: str, report: Mapping[str, Any]) -> None:
         cells[axis] = {"key": keys[axis], **_cell(report)}
+        if cfg.failure_records:
+            cells[axis]["failure_records"] = _records_info(report, records_dir(out, name, axis), out)
         _write_json(path[axis], cells[axis])
         if cfg.progress:
-            print(f"robustness {cfg.task}: {name} / {axis}: {_cell_text(cells[axis])}", flush=True)
+            rec = cells[axis].get("failure_records")
+            note = f"; {rec['with_error']} records with an object error in {rec['dir']}" if rec else ""
+            print(f"robustness {cfg.task}: {name} / {axis}: {_cell_text(cells[axis])}{note}", flush=True)
 
     if todo:
         ecfg = EvalConfig(task=cfg.task, episodes=cfg.episodes, seeds=(cfg.seed,), horizon=cfg.horizon,
-                          workers=cfg.workers, threads=cfg.threads, progress=cfg.progress)
-        evaluate_perturbations(policy if cfg.workers <= 1 else spec, ecfg, todo, on_report=finished)
+                          workers=cfg.workers, batch=cfg.batch, threads=cfg.threads, progress=cfg.progress)
+        if not cfg.failure_records:
+            evaluate_perturbations(policy if cfg.workers <= 1 else spec, ecfg, todo, on_report=finished)
+            return info, {a: cells[a] for a in axes}, reused
+        play = spec if isinstance(spec, (str, os.PathLike)) or cfg.workers > 1 else policy
+        if play is not policy and hasattr(policy, "close"):
+            policy.close()  # each cell's evaluate() loads (and closes) its own
+        for axis, perturb in todo.items():
+            rec = str(records_dir(out, name, axis))
+            finished(axis, evaluate(play, dataclasses.replace(ecfg, perturb=perturb, failure_records=rec)))
     elif hasattr(policy, "close"):
         policy.close()
     return info, {a: cells[a] for a in axes}, reused
@@ -303,6 +364,10 @@ def markdown_table(table: Mapping[str, Any]) -> str:
     for n, p in table["policies"].items():
         lines.append(f"- `{n}`: `{p['spec']}`" + ("" if p["conditions_on_text"] else
                                                   " (ignores the instruction: no language cell)"))
+    recs = [c["failure_records"] for c in table["cells"] if c.get("failure_records")]
+    if recs:
+        lines.append(f"- failure records (`sawam failure --rollouts`): {sum(len(r['files']) for r in recs)} in "
+                     f"`failure_records/POLICY/AXIS/`, {sum(r['with_error'] or 0 for r in recs)} with an object error")
     bad = [a for a, ok in table["identical_episodes"].items() if not ok]
     if bad:
         lines.append(f"- WARNING: the policies did not play identical episodes on axes {bad}")

@@ -30,6 +30,8 @@ import torch
 
 from ..depth import MODES, DepthCodec, valid_mask
 from ..depth_fit import fit_codec
+from ..images import model_to_rgb, resize_depth, rgb_to_model
+from ..io import read_json
 from .metrics import WRIST_RANGES, DepthErrors, psnr
 
 WRIST_HINTS = ("wrist", "eye_in_hand", "hand")
@@ -168,8 +170,6 @@ def rgb_roundtrip_psnr(rgb: Mapping[str, np.ndarray], tokenizer, batch_size: int
     """PSNR (dB, 8-bit scale, MSE pooled over frames) of ``rgb[camera]`` (``N,H,W,3`` uint8) through
     ``tokenizer`` and back, per camera and ``"all"``: what the depth round trip costs the RGB, when a
     tokenizer is trained for it."""
-    from ..images import model_to_rgb, rgb_to_model
-
     def pixels(a: np.ndarray) -> np.ndarray:  # every pixel of every frame as one image, for metrics.psnr
         return a.reshape(-1, 1, 3)
 
@@ -198,8 +198,6 @@ def sample_rgb_frames(source, picks: Sequence[tuple[int, int]], cameras: Sequenc
     """The RGB ``{camera: N,H,W,3 uint8}`` of ``picks`` (``(episode, step)``, e.g. from
     :func:`sample_depth_frames`), episodes ascending and steps in pick order (the order of
     :func:`sample_depth_frames`' frames); ``size``: resize (antialiased bilinear, as the policy does)."""
-    from ..images import model_to_rgb, rgb_to_model
-
     out: dict[str, list] = {}
     for e, steps in _steps_by_episode(picks):
         ep = source.episode(e)
@@ -218,8 +216,6 @@ def sample_depth_frames(source, frames: int, cameras: Sequence[str] | None = Non
     """``frames`` (episode, step) pairs drawn uniformly without replacement over all steps of ``source``;
     returns ``({camera: N,H,W float32 metres}, [(episode, step), ...])``. ``size``: resize (nearest, holes
     stay holes) to ``(h, w)``."""
-    from ..images import resize_depth
-
     lengths = np.asarray(source.lengths(), np.int64)
     total = int(lengths.sum())
     if total == 0:
@@ -249,7 +245,6 @@ def load_tokenizer(spec: str, vae_config: str | None = None) -> tuple[Any, dict]
     Wan2.1 ``.pth`` (``vae_config``: diffusers kwargs JSON, default the release architecture)."""
     if spec == "identity":
         return IdentityTokenizer(), {"kind": "identity"}
-    from ..io import read_json
     from ..models.tokenizer import WanTokenizer
 
     path = Path(spec)

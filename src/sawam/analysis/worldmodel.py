@@ -15,7 +15,7 @@ over the mask. Groups: ``F`` = mean over the fixed (non-wrist) cameras, ``W`` = 
 Masks: ``mask_fn(episode_index, episode, step) -> {camera: H,W bool} | None`` at the episode's resolution;
 the default :func:`episode_masks` reads ``episode.meta["masks"][camera]`` (``T,H,W``, nonzero = inside;
 for Table II the union of robot, gripper and target-object segmentation), which
-:func:`sawam.analysis.masks.attach_masks` fills from the dataset's ``masks/`` files (``sawam collect --masks``).
+:func:`sawam.formats.masks.attach_masks` fills from the dataset's ``masks/`` files (``sawam collect --masks``).
 """
 from __future__ import annotations
 
@@ -27,9 +27,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..data.augment import policy_view
+from ..data.samples import SampleIndex, future_index
+from ..formats.masks import attach_masks
 from .lpips import UNAVAILABLE
-from .masks import attach_masks
 from .metrics import DepthErrors, crop, mask_bbox, masked_ssim, psnr, ssim
+from .plots import save_prediction_grid
 from .roundtrip import wrist_camera
 
 IMAGE_METRICS = ("psnr", "ssim", "lpips", "psnr_m", "ssim_m", "lpips_m")
@@ -46,8 +49,6 @@ def episode_masks(episode_index: int, episode, step: int) -> dict[str, np.ndarra
 
 def held_out_episodes(source, cfg) -> list[int]:
     """The validation episodes of training (``SampleIndex(split="val")`` with the config's fraction and seed)."""
-    from ..data.samples import SampleIndex
-
     if cfg.train.val_fraction <= 0:
         raise ValueError("the policy was trained without held-out episodes (train.val_fraction = 0): pass episodes=")
     idx = SampleIndex(source.lengths(), split="val", val_fraction=cfg.train.val_fraction, seed=cfg.seed)
@@ -62,25 +63,6 @@ def sample_steps(source, episodes: Sequence[int], samples: int, seed: int = 0) -
         raise ValueError(f"episodes {list(episodes)} have no steps")
     pick = np.random.default_rng(seed).choice(len(pairs), size=min(samples, len(pairs)), replace=False)
     return sorted(pairs[i] for i in pick)
-
-
-def policy_view(cfg, rgb: torch.Tensor, depth: torch.Tensor | None = None, mask: torch.Tensor | None = None,
-                crop_view: bool = False) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-    """Truth in the policy's view: ``rgb N,3,H,W uint8``, ``depth N,H,W`` metres, ``mask N,H,W`` bool ->
-    the same at ``cfg.policy.image_size`` (module docstring)."""
-    from ..data.augment import center_crop
-    from ..images import model_to_rgb, resize_depth, rgb_to_model
-
-    size = tuple(cfg.policy.image_size)
-    if crop_view:
-        rgb = center_crop(rgb, size)
-        depth = None if depth is None else center_crop(depth.to(torch.float32), size)
-        mask = None if mask is None else center_crop(mask.to(torch.float32), size) > 0.5
-    else:
-        rgb = model_to_rgb(rgb_to_model(rgb, size))
-        depth = None if depth is None else resize_depth(depth.to(torch.float32), size)
-        mask = None if mask is None else resize_depth(mask.to(torch.float32), size) > 0.5
-    return rgb, depth, mask
 
 
 @dataclass
@@ -134,7 +116,7 @@ def evaluate_world_model(policy, source, episodes: Sequence[int] | None = None, 
                          mask_fn: MaskFn | None = episode_masks, lpips=None, examples: int = 4,
                          name: str | None = None) -> WorldModelResult:
     """Evaluate ``policy`` (a :class:`~sawam.policy.SAWAMPolicy` or any object with ``cfg`` and
-    ``predict_chunk``) on ``source`` (an :class:`~sawam.data.episode.EpisodeSource`).
+    ``predict_chunk``) on ``source`` (an :class:`~sawam.formats.episode.EpisodeSource`).
 
     ``steps``: explicit (episode, step) pairs (share them between policies for a side-by-side table);
     else ``samples`` pairs drawn with ``seed`` from ``episodes`` (default: the policy's held-out episodes).
@@ -156,8 +138,6 @@ def evaluate_world_model(policy, source, episodes: Sequence[int] | None = None, 
     for e, t in steps:
         by_ep.setdefault(int(e), []).append(int(t))
     call = 0
-    from ..data.samples import future_index
-
     for e, ts in by_ep.items():
         ep = source.episode(e)
         if mask_fn is episode_masks:
@@ -289,6 +269,4 @@ def markdown_comparison(results: Sequence[WorldModelResult]) -> str:
 
 def save_examples(res: WorldModelResult, path) -> Any:
     """PNG grid of the stored examples: true / predicted RGB and (with depth) colour-mapped depth and error."""
-    from .plots import save_prediction_grid
-
     return save_prediction_grid(res.examples, path, title=f"{res.name}: prediction at t' vs truth")

@@ -1,5 +1,3 @@
-"""Datasets: one Episode interface, readers/writers for LeRobot v3 and robomimic-style HDF5, statistics,
-training samples, augmentation and caches."""
-from .episode import Episode, EpisodeSource, iter_episodes
+"""Training data: dataset statistics, training samples and their collate, augmentation, the latent cache.
 
-__all__ = ["Episode", "EpisodeSource", "iter_episodes"]
+Datasets themselves (the ``Episode`` interface, LeRobot v3 / HDF5 readers and writers) are :mod:`sawam.formats`."""

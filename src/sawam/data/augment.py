@@ -29,6 +29,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from ..images import model_to_rgb, resize_depth, rgb_to_model
+
 VERSION = 1  # bump when the maths below changes: latent caches built with another version are refused
 _GRAY = (0.299, 0.587, 0.114)
 
@@ -143,6 +145,22 @@ def center_crop(x: torch.Tensor, out_size: tuple[int, int] | None = None, area: 
     out_size = tuple(out_size) if out_size is not None else tuple(x.shape[-2:])
     p = AugmentParams.center(area)
     return apply_rgb(x, p, out_size) if x.dtype == torch.uint8 else apply_depth(x, p, out_size)
+
+
+def policy_view(cfg, rgb: torch.Tensor, depth: torch.Tensor | None = None, mask: torch.Tensor | None = None,
+                crop_view: bool = False) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    """Truth in the policy's view: ``rgb N,3,H,W uint8``, ``depth N,H,W`` metres, ``mask N,H,W`` bool ->
+    the same at ``cfg.policy.image_size`` (:mod:`sawam.analysis.worldmodel`, :mod:`sawam.sim.probe`)."""
+    size = tuple(cfg.policy.image_size)
+    if crop_view:
+        rgb = center_crop(rgb, size)
+        depth = None if depth is None else center_crop(depth.to(torch.float32), size)
+        mask = None if mask is None else center_crop(mask.to(torch.float32), size) > 0.5
+    else:
+        rgb = model_to_rgb(rgb_to_model(rgb, size))
+        depth = None if depth is None else resize_depth(depth.to(torch.float32), size)
+        mask = None if mask is None else resize_depth(mask.to(torch.float32), size) > 0.5
+    return rgb, depth, mask
 
 
 # ---------------------------------------------------------------------------------------------- colour

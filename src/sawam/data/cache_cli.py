@@ -27,7 +27,7 @@ def register(subparsers) -> None:
     src.add_argument("--preset", help="a named preset (its tokenizer; the codec is fitted on --data)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dotted config override")
     p.add_argument("--data", required=True, help="a LeRobot v3 folder or an HDF5 file")
-    p.add_argument("--mapping", help="HDF5 key-mapping preset (see sawam.data.hdf5.HDF5Mapping.preset)")
+    p.add_argument("--mapping", help="HDF5 key-mapping preset (see sawam.formats.hdf5.HDF5Mapping.preset)")
     p.add_argument("--out", required=True, help="the cache folder to write (replaced atomically)")
     p.add_argument("--draws", type=int, default=1, help="augmented draws per frame (default 1)")
     p.add_argument("--no-augment", action="store_true", help="cache the test-time centre crop instead")
@@ -42,13 +42,13 @@ def register(subparsers) -> None:
 
 
 def open_source(path: str, cameras=None, mapping: str | None = None):
-    """The EpisodeSource for ``path`` (``sawam.data.stats.open_dataset``: a LeRobot v3 folder or an HDF5 file;
+    """The EpisodeSource for ``path`` (``sawam.formats.dataset.open_dataset``: a LeRobot v3 folder or an HDF5 file;
     ``mapping`` names an ``HDF5Mapping`` preset)."""
-    from .stats import open_dataset
+    from ..formats.dataset import open_dataset
 
     kw = {"cameras": cameras}
     if mapping:
-        from .hdf5 import HDF5Mapping
+        from ..formats.hdf5 import HDF5Mapping
 
         kw["mapping"] = HDF5Mapping.preset(mapping)
     return open_dataset(path, **kw)

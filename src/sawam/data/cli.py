@@ -20,7 +20,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-MAPPING_PRESETS = ("robosuite", "libero", "robocasa")  # sawam.data.hdf5.PRESETS (not imported here: h5py)
+MAPPING_PRESETS = ("robosuite", "libero", "robocasa")  # sawam.formats.hdf5.PRESETS (not imported here: h5py)
 HDF5_SUFFIXES = (".hdf5", ".h5")
 
 
@@ -46,7 +46,7 @@ def _mapping(args, path=None, keep_names: bool = False):
     """The HDF5Mapping of the command line: ``--mapping`` preset, else the one a sawam-written file records,
     else (``keep_names``, as ``convert`` does) one camera per ``obs/<prefix>_image`` named as its prefix, else
     the default mapping; then ``--camera`` etc. on top."""
-    from .hdf5 import HDF5Mapping
+    from ..formats.hdf5 import HDF5Mapping
 
     if args.mapping:
         m = HDF5Mapping.preset(args.mapping)
@@ -97,7 +97,7 @@ def _depth_notice(src) -> str | None:
 
 def open_from_args(args, path: str, keep_names: bool = False):
     """The dataset at ``path`` read with the :func:`add_read_options` of ``args`` (HDF5: the mapping they give)."""
-    from .stats import open_dataset
+    from ..formats.dataset import open_dataset
 
     cameras = tuple(c for c in args.cameras.split(",") if c) if args.cameras else None
     if Path(path).suffix.lower() in HDF5_SUFFIXES:
@@ -137,7 +137,7 @@ def split_proprio_names(names) -> tuple[tuple[str, ...], tuple[int, ...]] | None
 def _hdf5_out_mapping(args, src, first):
     """The mapping a LeRobot/HDF5 source is written to HDF5 with: camera names kept (obs prefix = name)
     unless ``--mapping``/``--camera`` say otherwise; proprio split by its names (``key.i``), else one key."""
-    from .hdf5_mapping import GENERIC_PROPRIO_KEY
+    from ..formats.hdf5_mapping import GENERIC_PROPRIO_KEY
 
     m = _mapping(args)
     explicit = bool(args.mapping or args.camera)
@@ -179,7 +179,7 @@ def cmd_convert(args) -> int:
             yield ep
 
     if to == "lerobot":
-        from .lerobot import LeRobotDataset, LeRobotWriter
+        from ..formats.lerobot import LeRobotDataset, LeRobotWriter
 
         with atomic_dir(dst) as tmp:  # nothing appears at dst unless the whole conversion succeeds
             writer = LeRobotWriter(tmp, fps=fps, robot_type=args.robot_type, rgb_storage=args.rgb_storage,
@@ -189,7 +189,7 @@ def cmd_convert(args) -> int:
             writer.finalize()
         out = LeRobotDataset(dst)
     else:
-        from .hdf5 import HDF5Dataset, write_hdf5
+        from ..formats.hdf5 import HDF5Dataset, write_hdf5
 
         first = src.episode(0, rgb=False) if hasattr(src, "frame") else src.episode(0)
         m = replace(_hdf5_out_mapping(args, src, first), fps=fps)

@@ -16,8 +16,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from ..depth import valid_mask
+from ..formats.episode import EpisodeSource
 from ..io import atomic_path
-from .episode import EpisodeSource
 
 HOLE_COLOUR = "magenta"
 DEPTH_CMAP = "turbo"

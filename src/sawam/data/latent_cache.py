@@ -14,10 +14,11 @@ D draws: with augmentation draw ``d`` of episode ``e`` uses ``draw_params(seeded
 every frame of the episode, so a sample's current and future images (and all cameras) share one draw, as
 Cosmos-Policy augments. Without augmentation D = 1 and the frames are the test-time centre crop.
 
-Kinds: ``tokenizer.mode="independent"`` encodes each image alone, so frames are cached once and sequences are
-assembled in layout order at read time (vector slots get the blank latent, as ``encode_latents`` does).
-``"sequence"`` encodes the slots in one causal pass, so a frame's latent depends on everything before it:
-per-frame caching would be wrong, and whole per-sample sequences are cached instead (T/S times larger).
+Kinds (the slot encoder's ``cache_kind``, :mod:`sawam.models.slot_encoder`): ``tokenizer.mode="independent"``
+encodes each image alone, so frames are cached once and sequences are assembled in layout order at read time
+(vector slots get the blank latent, as ``encode_latents`` does). ``"sequence"`` encodes the slots in one causal
+pass, so a frame's latent depends on everything before it: per-frame caching would be wrong, and whole
+per-sample sequences are cached instead (T/S times larger).
 
 Keys (``open`` refuses a mismatch and names it): the dataset (``source.fingerprint()`` when it has one, else
 the sizes and mtimes of its files, else a hash of its content), ``tokenizer.fingerprint()``,
@@ -43,6 +44,7 @@ import torch
 from ..depth import DepthCodec
 from ..images import resize_depth, rgb_to_model
 from ..io import atomic_dir, read_json, write_json
+from ..models.slot_encoder import slot_encoder
 from . import augment as A
 from .samples import build_vectors, future_index, transform_views
 from .stats import dataset_fingerprint
@@ -193,8 +195,10 @@ class LatentCache:
         for k, v in want["config"].items():
             if have["config"].get(k) != v:
                 diffs.append(f"config {k} differs (cache {have['config'].get(k)!r}, now {v!r})")
-        if man["kind"] != ("sample" if cfg.tokenizer.mode == "sequence" else "frame"):
-            diffs.append(f"cache kind {man['kind']!r} does not fit tokenizer.mode {cfg.tokenizer.mode!r}")
+        kind = slot_encoder(cfg, tokenizer).cache_kind
+        if man["kind"] != kind:
+            diffs.append(f"cache kind {man['kind']!r} does not fit tokenizer.mode {cfg.tokenizer.mode!r} "
+                         f"(which caches {kind!r})")
         if diffs:
             raise ValueError(f"latent cache {out_dir} is stale or was built for another setup: " + "; ".join(diffs)
                              + f". Rebuild it: {rebuild}")
@@ -223,13 +227,10 @@ class LatentCache:
             raise ValueError("this config uses depth: pass a depth codec (or a policy that has one)")
         if n_draws < 1 or (not augment and n_draws != 1):
             raise ValueError(f"n_draws must be >= 1 (exactly 1 without augmentation), got {n_draws}")
-        kind = "sample" if cfg.tokenizer.mode == "sequence" else "frame"
-        lengths = [int(n) for n in source.lengths()]
-        n_total, lay, slots = sum(lengths), cfg.layout(), _frame_slots(cfg)
-        z, (h, w) = cfg.tokenizer.vae.z_dim, cfg.latent_hw
-        shape = (n_draws, n_total, len(slots), z, h, w) if kind == "frame" else (n_draws, n_total, z, len(lay), h, w)
-        dev, size = tok.device, tuple(cfg.policy.image_size)
-        black = torch.full((1, 3, *size), float(cfg.tokenizer.blank_value), device=dev)
+        enc = slot_encoder(cfg, tok)
+        kind, lengths, slots = enc.cache_kind, [int(n) for n in source.lengths()], _frame_slots(cfg)
+        n_total, horizon = sum(lengths), cfg.policy.action_horizon
+        shape = (n_draws, n_total, *enc.cache_row_shape())
         meta = {"lengths": lengths, "success": [], "instruction": []}
         t0, done, shown = time.perf_counter(), 0, 0.0
         root = Path(str(source.path))
@@ -254,18 +255,11 @@ class LatentCache:
                     par = A.draw_params(A.seeded_generator(seed, e, d)) if augment else A.AugmentParams.center(crop_area)
                     fstep = max(1, batch_size // len(slots))
                     pix = _episode_inputs(ep, cfg, codec, par, fstep)
-                    if kind == "frame":
-                        for s0 in range(0, ep.length, fstep):
-                            chunk = torch.cat([pix[n][s0:s0 + fstep] for n in slots]).to(dev)
-                            z_ = tok.encode_images(chunk).unflatten(0, (len(slots), -1)).transpose(0, 1)
-                            lat[d, off + s0: off + s0 + z_.shape[0]] = z_.cpu().numpy()
-                    else:
-                        step = max(1, batch_size // (4 * len(lay) - 3))
-                        for s0 in range(0, ep.length, step):
-                            frames = _sequence_frames(pix, lay, range(s0, min(ep.length, s0 + step)), ep.length,
-                                                      cfg.policy.action_horizon, black)
-                            z_ = tok.encode_sequence(frames.to(dev), blank_value=cfg.tokenizer.blank_value)
-                            lat[d, off + s0: off + s0 + z_.shape[0]] = z_.cpu().numpy()
+                    step = enc.cache_steps(batch_size)
+                    for s0 in range(0, ep.length, step):
+                        steps = range(s0, min(ep.length, s0 + step))
+                        z_ = enc.encode_cache_rows(pix, steps, [future_index(t, ep.length, horizon) for t in steps])
+                        lat[d, off + s0: off + s0 + z_.shape[0]] = z_.cpu().numpy()
                 done += ep.length
                 if progress and (time.perf_counter() - shown > 2.0 or e + 1 == len(source)):
                     shown = time.perf_counter()
@@ -275,8 +269,9 @@ class LatentCache:
             for arr in (lat, acts, prop):
                 arr.flush()
             del lat, acts, prop
-            if kind == "frame":
-                np.save(tmp / "blank.npy", tok.encode_images(black)[0].cpu().numpy().astype(dtype))
+            blank = enc.cache_blank()
+            if blank is not None:
+                np.save(tmp / "blank.npy", blank.cpu().numpy().astype(dtype))
             man = {"format": FORMAT, "version": VERSION, "kind": kind, "n_draws": n_draws, "augment": bool(augment),
                    "seed": seed, "crop_area": crop_area, "dtype": dtype, "frame_slots": slots, "shape": list(shape),
                    "keys": _keys(source, tok, codec, cfg, kind, fp=fp), "episodes": meta, "source_path": str(source.path),
@@ -307,13 +302,3 @@ def _episode_inputs(ep, cfg, codec, params, chunk: int) -> dict[str, torch.Tenso
     for name, xs in parts.items():
         out[name] = torch.cat(xs)
     return out
-
-
-def _sequence_frames(pix, lay, steps, length: int, horizon: int, black: torch.Tensor) -> torch.Tensor:
-    """``B,S,3,h,w``: the slots after the blank frame, as ``SAWAMPolicy._encode`` stacks them (vector slots black)."""
-    rows = []
-    for t in steps:
-        tf = future_index(t, length, horizon)
-        rows.append(torch.stack([pix[f"{s.kind.value}/{s.camera}"][tf if s.future else t] if s.is_image
-                                 else black[0].cpu() for s in lay.slots[1:]]))
-    return torch.stack(rows)

@@ -35,8 +35,8 @@ import torch
 from torch.utils.data import Dataset
 
 from .. import batch as K
+from ..formats.episode import Episode, EpisodeSource
 from .augment import AugmentParams, apply_depth, apply_rgb, draw_params, seeded_generator
-from .episode import Episode, EpisodeSource
 
 GAMMA = 0.99
 IMAGE_KEYS = (K.RGB, K.DEPTH, K.FUTURE_RGB, K.FUTURE_DEPTH)

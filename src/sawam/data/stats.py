@@ -32,10 +32,10 @@ from pathlib import Path
 import numpy as np
 
 from ..depth import DepthCodec, DepthHistogram, valid_mask
+from ..formats.episode import Episode, EpisodeSource
+from ..formats.lerobot_schema import SAWAM_STATS_PATH, STAGING_DIR
 from ..io import read_json, write_json
 from ..normalize import MinMaxNormalizer, Normalization
-from .episode import Episode, EpisodeSource
-from .lerobot_schema import INFO_PATH, SAWAM_STATS_PATH, STAGING_DIR
 
 QUANTILE_RESERVOIR = 100_000
 STATS_VERSION = 1
@@ -261,26 +261,3 @@ def load_or_compute_stats(source: EpisodeSource, *, depth_mode: str = "log", rec
         except OSError as e:
             warnings.warn(f"{path}: could not save dataset statistics ({e})", stacklevel=2)
     return st
-
-
-def open_dataset(path, **kw) -> EpisodeSource:
-    """A LeRobot v3 folder -> ``LeRobotDataset``; a ``.hdf5``/``.h5`` file -> ``HDF5Dataset``.
-
-    Keyword arguments go to the reader (``cameras=``; ``mapping=`` for HDF5, ignored for LeRobot). Only the
-    reader of the format being opened is imported (LeRobot: pyarrow + PyAV; HDF5: h5py).
-    """
-    p = Path(path)
-    if p.is_dir():
-        if not (p / INFO_PATH).is_file():
-            raise FileNotFoundError(f"{p}: a folder without {INFO_PATH}, so not a LeRobot v3 dataset")
-        from .lerobot import LeRobotDataset
-
-        kw.pop("mapping", None)
-        return LeRobotDataset(p, **kw)
-    if p.suffix.lower() in (".hdf5", ".h5"):
-        from .hdf5 import HDF5Dataset
-
-        return HDF5Dataset(p, **kw)
-    if not p.exists():
-        raise FileNotFoundError(f"{p}: no such dataset")
-    raise ValueError(f"{p}: expected a LeRobot v3 folder or an .hdf5/.h5 file")

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors import safe_open
 
 from sawam.io import read_safetensors, write_safetensors
 
@@ -182,8 +183,6 @@ class TextEmbeddingCache:
             ValueError: the file is truncated/corrupt or not a sawam text cache (message names the file),
                 or it was written by an encoder with another fingerprint (message names both).
         """
-        from safetensors import safe_open
-
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"text embedding cache {str(path)!r}: no such file")

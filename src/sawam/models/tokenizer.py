@@ -156,9 +156,10 @@ class WanTokenizer(torch.nn.Module):
         f = self.spatial_factor
         if H % f or W % f:
             raise ValueError(f"H and W must be divisible by {f}; got H={H}, W={W}")
-        if not bool(torch.isfinite(x).all()):
+        # one device sync for the whole check: min/max propagate NaN, and any inf is an extreme
+        lo, hi = torch.stack(torch.aminmax(x)).tolist()
+        if not (math.isfinite(lo) and math.isfinite(hi)):
             raise ValueError(f"pixels contain NaN or Inf values ({layout})")
-        lo, hi = float(x.min()), float(x.max())
         if lo < -1.001 or hi > 1.001:
             raise ValueError(f"pixel values must be in the expected range [-1, 1]; got min {lo:.4g}, max {hi:.4g} "
                              "(map uint8 images with x / 127.5 - 1)")

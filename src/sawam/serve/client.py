@@ -3,7 +3,8 @@
     from sawam.client import PolicyClient
 
     with PolicyClient("http://gpu-box:8777", token="...") as policy:     # token: or $SAWAM_SERVE_TOKEN
-        meta = policy.metadata()                                          # cameras, image size, units, n_exec
+        meta = policy.metadata                                            # cameras, image size, dims, n_exec
+        units = policy.server_metadata().depth_bounds_m                   # + depth bounds, units, limits
         policy.reset(seed=0)
         while not done:
             action = policy.select_action(obs)                            # B,D numpy; a chunk every n_exec
@@ -17,9 +18,15 @@ own action queue and noise stream): the server issues its id (``POST /session``)
 that needs one (``reset``, ``select_action``, ``predict_chunk`` without ``seed``); ``session=`` resumes an
 id a server issued before. ``close()`` closes the session it opened. A session the server expired or evicted
 makes the next ``select_action`` / ``predict_chunk`` raise :class:`PolicyServerError` (status 410, the
-message says why); ``reset`` then opens a new session, since a reset discards the old state anyway. This
-module needs numpy, msgpack and httpx only -- never torch -- so it runs in a simulator's environment with
-other pins. Server-side refusals raise :class:`PolicyServerError` with the HTTP status and the server's message.
+message says why); ``reset`` then opens a new session, since a reset discards the old state anyway. It
+implements :class:`sawam.protocols.Policy`; the noise is drawn on the server, so ``predict_chunk`` seeds
+through ``seed`` (or the session's stream, see :meth:`reset`) and refuses a local ``generator``.
+
+This module needs numpy, msgpack and httpx only -- never torch -- so it runs in a simulator's environment with
+other pins (``import sawam`` and :mod:`sawam.protocols` load no torch either): install sawam there without its
+dependencies and add the ``client`` extra's packages (``pip install --no-deps sawam`` then ``pip install numpy
+msgpack httpx``; scripts/libero/setup_env.sh does it). Server-side refusals raise :class:`PolicyServerError` with
+the HTTP status and the server's message.
 """
 from __future__ import annotations
 
@@ -30,12 +37,13 @@ from typing import Any
 import httpx
 import numpy as np
 
+from ..protocols import PolicyMetadata
 from .protocol import (
     JSON,
     MSGPACK,
     PROTOCOL_VERSION,
     SESSION_HEADER,
-    PolicyMetadata,
+    ServerMetadata,
     pack,
     unpack,
 )
@@ -81,11 +89,14 @@ def encode_observation(obs: Mapping[str, Any]) -> dict:
 
 
 class PolicyClient:
-    """Same ``predict_chunk`` / ``select_action`` / ``reset`` as :class:`sawam.SAWAMPolicy`, against a server.
+    """Same ``predict_chunk`` / ``select_action`` / ``reset`` / ``metadata`` as :class:`sawam.SAWAMPolicy`
+    (:class:`sawam.protocols.Policy`), against a server.
 
     ``http_client``: an ``httpx.Client`` to use instead of opening one (e.g. fastapi's ``TestClient``);
     ``wire``: ``"msgpack"`` (default) or ``"json"``.
     """
+
+    needs_observation = True
 
     def __init__(self, url: str = DEFAULT_URL, *, token: str | None = None, session: str | None = None,
                  timeout: float = 60.0, wire: str = "msgpack", http_client: httpx.Client | None = None) -> None:
@@ -101,7 +112,7 @@ class PolicyClient:
         self._own = http_client is None
         self.http = http_client or httpx.Client(base_url=url.rstrip("/"), timeout=timeout)
         self.headers = headers
-        self._meta: PolicyMetadata | None = None
+        self._meta: ServerMetadata | None = None
 
     # ------------------------------------------------------------------ plumbing
     def _check(self, r: httpx.Response) -> httpx.Response:
@@ -148,7 +159,14 @@ class PolicyClient:
     def health(self) -> dict:
         return self._check(self.http.get("/health")).json()
 
-    def metadata(self, refresh: bool = False) -> PolicyMetadata:
+    @property
+    def metadata(self) -> PolicyMetadata:
+        """The served policy's :class:`~sawam.protocols.PolicyMetadata` (asked once, then cached)."""
+        return self.server_metadata().policy
+
+    def server_metadata(self, refresh: bool = False) -> ServerMetadata:
+        """``GET /metadata``: the policy's fields plus the server's depth bounds, units and limits (cached;
+        ``refresh`` asks again)."""
         if self._meta is None or refresh:
             headers = {k: v for k, v in self.headers.items() if k != "Content-Type"}
             r = self._check(self.http.get("/metadata", headers={**headers, "Accept": JSON}))
@@ -156,14 +174,19 @@ class PolicyClient:
             if meta.get("protocol_version") != PROTOCOL_VERSION:
                 raise PolicyServerError(r.status_code, f"server speaks protocol {meta.get('protocol_version')}, "
                                                        f"this client {PROTOCOL_VERSION}")
-            self._meta = PolicyMetadata.from_wire(meta)
+            self._meta = ServerMetadata.from_wire(meta)
         return self._meta
 
     def predict_chunk(self, obs: Mapping[str, Any], *, return_future: bool = False, seed: int | None = None,
-                      num_steps: int | None = None, future_depth_unit: str = "m") -> dict[str, Any]:
+                      generator: Any = None, num_steps: int | None = None,
+                      future_depth_unit: str = "m") -> dict[str, Any]:
         """``actions: B,H,D`` float32 (and ``value``; with ``return_future`` ``future_rgb``, ``future_depth``
         in float32 metres, ``future_proprio``). Same observation and ``seed``: the local policy's chunk, bit
-        for bit. Without ``seed`` the noise comes from this client's session stream (see :meth:`reset`)."""
+        for bit. Without ``seed`` the noise comes from this client's session stream (see :meth:`reset`).
+        ``generator``: refused (``ValueError``): the server draws the noise, a local generator cannot reach it."""
+        if generator is not None:
+            raise ValueError("PolicyClient.predict_chunk: a generator cannot travel to the server (the noise is drawn "
+                             "there); pass seed=, or reset(seed) this client's session stream")
         out = self._post("/act", {"v": PROTOCOL_VERSION, "mode": "chunk", "obs": encode_observation(obs),
                                   "seed": seed, "return_future": return_future, "num_steps": num_steps,
                                   "future_depth_unit": future_depth_unit},

@@ -159,11 +159,11 @@ def _render(h: int, w: int, obj: np.ndarray, goal: np.ndarray | None, eef: np.nd
 
 def synthetic_keystep_episodes(n_episodes: int, image_size: tuple[int, int] = (32, 32), seed: int = 0,
                                camera: str = "front") -> list:
-    """``n_episodes`` UR5-like key-step demonstrations (:class:`sawam.data.Episode`): pick (2 subgoals) or
+    """``n_episodes`` UR5-like key-step demonstrations (:class:`sawam.formats.episode.Episode`): pick (2 subgoals) or
     pick-and-place (4 subgoals), 3-11 key steps each. Observation t is taken at waypoint t-1 (the start
     pose for t = 0); action t is waypoint t; proprio is the current 8-D pose in the action's layout.
     ``meta``: ``n_subgoals`` and, per step, the number of subgoals reached once action t is executed."""
-    from ..data.episode import Episode
+    from ..formats.episode import Episode
 
     rng = np.random.default_rng(seed)
     h, w = image_size

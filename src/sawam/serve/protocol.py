@@ -25,7 +25,8 @@ evict another's. ``POST /reset`` ``{"v": 2, "session", "seed"}``; ``DELETE /sess
 naming an unknown id gets 404, an evicted or expired one 410 (the message says which). A chunk request without
 a session is stateless (noise from ``seed``, else from the config's seed); ``mode="step"`` needs a session.
 Errors (4xx/5xx) are JSON: ``{"error": {"status", "message", "field"}}``. ``GET /metadata``:
-:class:`PolicyMetadata` as JSON.
+:class:`ServerMetadata` as JSON (the policy's :class:`~sawam.protocols.PolicyMetadata` fields, flat, plus
+the server's units and limits).
 """
 from __future__ import annotations
 
@@ -39,6 +40,9 @@ from typing import Any
 
 import msgpack
 import numpy as np
+
+from ..observation import Observation, ObservationError, ObservationSizeError
+from ..protocols import PolicyMetadata
 
 PROTOCOL_VERSION = 2
 MSGPACK, JSON = "application/x-msgpack", "application/json"
@@ -200,8 +204,10 @@ def content_type_of(header: str | None) -> str:
 
 # ----------------------------------------------------------------------------- typed messages
 @dataclass(frozen=True)
-class PolicyMetadata:
-    """What a client needs to build observations (``GET /metadata``)."""
+class ServerMetadata:
+    """What a client needs to build observations (``GET /metadata``): the served policy's
+    :class:`~sawam.protocols.PolicyMetadata` fields (:attr:`policy`; validated on construction) and the
+    server's depth bounds, units and limits."""
 
     cameras: tuple[str, ...]
     image_size: tuple[int, int]
@@ -215,6 +221,7 @@ class PolicyMetadata:
     with_value: bool
     num_steps: int
     action_names: tuple[str, ...] = ()
+    uses_instruction: bool = True
     action_units: str = "dataset units"
     proprio_units: str = "dataset units"
     depth_units: dict[str, str] = field(default_factory=lambda: dict(DEPTH_UNITS))
@@ -228,11 +235,19 @@ class PolicyMetadata:
     preset: str = ""
     protocol_version: int = PROTOCOL_VERSION
 
+    def __post_init__(self) -> None:
+        _ = self.policy  # validates the policy's fields (a MetadataError names the bad one)
+
+    @property
+    def policy(self) -> PolicyMetadata:
+        """The served policy's :class:`~sawam.protocols.PolicyMetadata` (what ``PolicyClient.metadata`` is)."""
+        return PolicyMetadata(**{f.name: getattr(self, f.name) for f in fields(PolicyMetadata)})
+
     def to_wire(self) -> dict:
         return asdict(self)
 
     @classmethod
-    def from_wire(cls, d: Mapping) -> "PolicyMetadata":
+    def from_wire(cls, d: Mapping) -> "ServerMetadata":
         names = {f.name for f in fields(cls)}
         kw = {k: v for k, v in d.items() if k in names}
         for k in ("cameras", "image_size", "action_names"):
@@ -334,70 +349,42 @@ def _array(x: Any, where: str) -> np.ndarray:
     return x
 
 
-def _batch(where: str, b: int, seen: dict[str, int]) -> None:
-    seen[where] = b
-    if len(set(seen.values())) > 1:
-        raise ProtocolError(f"batch sizes disagree: {seen}", 422, where)
-
-
-def validate_observation(obs: Mapping, meta: PolicyMetadata) -> dict:
-    """Check an observation against ``meta``; returns numpy arrays the policy takes directly: RGB uint8,
-    depth float32 metres with every hole set to 0, proprio float32. Errors name the field and expectation."""
+def validate_observation(obs: Mapping, meta: ServerMetadata) -> Observation:
+    """Check an observation against ``meta``: the wire's own rules here (known keys, the declared depth unit,
+    depth plausibility, instruction limits, the batch limit), the observation contract in
+    :meth:`Observation.from_mapping <sawam.observation.Observation.from_mapping>` (cameras, shapes, dtypes,
+    image size unless ``meta.allow_resize``, proprio width and finiteness). Returns the
+    :class:`~sawam.observation.Observation` the policy takes as it is: RGB uint8, depth float32 metres with
+    every hole set to 0, proprio float32. Errors are 422 :class:`ProtocolError` naming the field
+    (``obs.rgb/front``) and what was expected."""
     unknown = sorted(set(obs) - set(OBS_KEYS))
     if unknown:
         raise ProtocolError(f"unknown observation keys {unknown} (expected {list(OBS_KEYS)})", 422, f"obs.{unknown[0]}")
-    h, w = meta.image_size
-    seen: dict[str, int] = {}
-    out: dict[str, Any] = {"rgb": {}}
-    rgb = obs.get("rgb")
-    if not isinstance(rgb, dict):
-        raise ProtocolError(f"obs.rgb must map camera -> uint8 B,3,H,W (cameras {list(meta.cameras)})", 422, "obs.rgb")
-    sizes = {}
-    for cam in meta.cameras:
-        where = f"obs.rgb/{cam}"
-        if cam not in rgb:
-            raise ProtocolError(f"obs.rgb has no camera {cam!r} (given: {sorted(rgb)}; expected: {list(meta.cameras)})",
-                                422, where)
-        x = _array(rgb[cam], where)
-        if x.dtype != np.uint8:
-            raise ProtocolError(f"{where}: expected uint8 pixels, got {x.dtype}", 422, where)
-        if x.ndim != 4 or 3 not in (x.shape[1], x.shape[3]):
-            raise ProtocolError(f"{where}: expected shape B,3,H,W (or B,H,W,3), got {x.shape}", 422, where)
-        hw = x.shape[2:] if x.shape[1] == 3 else x.shape[1:3]
-        if min(hw) < 1:
-            raise ProtocolError(f"{where}: images need at least 1x1 pixels, got shape {x.shape}", 422, where)
-        if not meta.allow_resize and hw != (h, w):
-            raise ProtocolError(f"{where}: expected {h}x{w} images (B,3,{h},{w}), got {x.shape}; resize on the "
-                                "client or start the server with --allow-resize", 422, where)
-        sizes[cam] = hw
-        _batch(where, x.shape[0], seen)
-        out["rgb"][cam] = x
-    b = next(iter(seen.values()))
-    if b < 1 or b > meta.max_batch:
-        raise ProtocolError(f"batch size {b} is outside [1, {meta.max_batch}]", 422, "obs")
+    parts = {k: obs[k] for k in ("rgb", "proprio") if k in obs}
+    parts["instruction"] = _instruction(obs.get("instruction"), meta.max_instruction_chars)
     if meta.with_depth:
-        out["depth"] = _depth(obs, meta, sizes, seen)
-    p = _array(obs.get("proprio"), "obs.proprio") if "proprio" in obs else None
-    if p is None:
-        raise ProtocolError(f"observation has no 'proprio' (expected float32 B,{meta.proprio_dim})", 422, "obs.proprio")
-    if not np.issubdtype(p.dtype, np.floating):
-        raise ProtocolError(f"obs.proprio: expected float32, got {p.dtype}", 422, "obs.proprio")
-    if p.shape != (b, meta.proprio_dim):
-        raise ProtocolError(f"obs.proprio: expected shape ({b}, {meta.proprio_dim}), got {p.shape}", 422, "obs.proprio")
-    if not np.isfinite(p).all():
-        bad = np.argwhere(~np.isfinite(p))[:3].tolist()
-        raise ProtocolError(f"obs.proprio: contains NaN or inf at [sample, dim] {bad}", 422, "obs.proprio")
-    out["proprio"] = p.astype(np.float32)
-    text = obs.get("instruction")
-    texts = [text] if isinstance(text, str) else text
-    if not isinstance(texts, list) or len(texts) not in (1, b) or not all(isinstance(t, str) and t for t in texts):
-        raise ProtocolError(f"obs.instruction: expected one non-empty string or a list of {b}, got {text!r}"[:300],
-                            422, "obs.instruction")
-    for i, t in enumerate(texts):
-        _check_instruction(t, f"obs.instruction[{i}]" if isinstance(text, list) else "obs.instruction",
-                           meta.max_instruction_chars)
-    out["instruction"] = text if isinstance(text, str) else list(texts) * (b if len(texts) == 1 else 1)
+        parts["depth"] = _depth(obs, meta)
+    try:
+        out = Observation.from_mapping(parts, meta=meta.policy, resize=meta.allow_resize, where="obs")
+    except ObservationSizeError as e:
+        raise ProtocolError(f"{e}; resize on the client or start the server with --allow-resize", 422,
+                            e.field) from None
+    except ObservationError as e:
+        raise ProtocolError(str(e), 422, e.field) from None
+    if out.batch_size > meta.max_batch:
+        raise ProtocolError(f"batch size {out.batch_size} is outside [1, {meta.max_batch}]", 422, "obs")
     return out
+
+
+def _instruction(text: Any, limit: int) -> str | list[str]:
+    """One string, or one per sample (a list of one: the same for every sample); each non-empty, within ``limit``."""
+    texts = [text] if isinstance(text, str) else text
+    if not isinstance(texts, list) or not texts or not all(isinstance(t, str) and t for t in texts):
+        raise ProtocolError(f"obs.instruction: expected one non-empty string or a list of one per sample, got "
+                            f"{text!r}"[:300], 422, "obs.instruction")
+    for i, t in enumerate(texts):
+        _check_instruction(t, f"obs.instruction[{i}]" if isinstance(text, list) else "obs.instruction", limit)
+    return texts[0] if len(texts) == 1 else texts
 
 
 def _check_instruction(t: str, where: str, limit: int) -> None:
@@ -411,7 +398,9 @@ def _check_instruction(t: str, where: str, limit: int) -> None:
                             "obs.instruction") from None
 
 
-def _depth(obs: Mapping, meta: PolicyMetadata, sizes: dict, seen: dict[str, int]) -> dict[str, np.ndarray]:
+def _depth(obs: Mapping, meta: ServerMetadata) -> dict[str, np.ndarray]:
+    """``obs.depth`` in float32 metres (from its declared unit), every hole 0; refused when its median is far
+    outside the policy's depth bounds (the wrong unit). Shapes are the observation contract's to check."""
     depth, unit = obs.get("depth"), obs.get("depth_unit")
     if not isinstance(depth, dict):
         raise ProtocolError(f"obs.depth must map camera -> B,H,W depth (this policy uses depth for "
@@ -431,10 +420,6 @@ def _depth(obs: Mapping, meta: PolicyMetadata, sizes: dict, seen: dict[str, int]
         if unit == "m" and x.dtype not in (np.float32, np.float64):
             hint = " (uint16 is millimetres: declare depth_unit='mm')" if x.dtype == np.uint16 else ""
             raise ProtocolError(f"{where}: depth_unit 'm' needs float32 metres, got {x.dtype}{hint}", 422, where)
-        if x.ndim != 3 or x.shape[1:] != sizes[cam]:
-            hw = "x".join(map(str, sizes[cam]))
-            raise ProtocolError(f"{where}: expected shape B,H,W matching rgb/{cam} ({hw}), got {x.shape}", 422, where)
-        _batch(where, x.shape[0], seen)
         m = x.astype(np.float32) * np.float32(0.001) if unit == "mm" else x.astype(np.float32)
         ok = np.isfinite(m) & (m > 0)
         m = np.where(ok, m, np.float32(0.0))

@@ -7,6 +7,11 @@
     GET    /health    liveness and counters (no token needed)
     GET    /metadata  cameras, image size, depth bounds/units, action/proprio dims and units, chunk length, limits
 
+The policy is driven through :class:`sawam.protocols.Policy` only (``predict_chunk`` with ``seed=`` or a
+session's ``generator=``, ``metadata``); sessions' noise streams come from its public ``noise_generator(seed)``,
+and :func:`metadata_for` adds what the wire metadata says beyond the protocol (depth bounds, value head,
+denoising steps, preset) from its public ``cfg`` and ``codec``.
+
 Guarantees: every model call runs on one worker thread, in arrival order, so concurrent clients never
 interleave; at most ``max_pending`` requests wait (then 503). A session is an independent copy of the local
 policy's inference state (its own action queue and noise stream), so ``step`` requests reproduce
@@ -52,10 +57,11 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
+from ..observation import Observation
 from .keystep import (
+    ACTION_SPACE,
     WAYPOINT_NAMES,
     WAYPOINT_UNITS,
-    is_waypoint_policy,
     postprocess_waypoints,
 )
 from .limits import ServerLimits
@@ -65,8 +71,8 @@ from .protocol import (
     PROTOCOL_VERSION,
     SESSION_HEADER,
     ActRequest,
-    PolicyMetadata,
     ProtocolError,
+    ServerMetadata,
     content_type_of,
     pack,
     parse_reset,
@@ -88,20 +94,21 @@ class DeadlineExceeded(ProtocolError):
                          "model was stopped; its session is unchanged", 504, None)
 
 
-def metadata_for(policy, *, allow_resize: bool = False, limits: ServerLimits | None = None) -> PolicyMetadata:
+def metadata_for(policy, *, allow_resize: bool = False, limits: ServerLimits | None = None) -> ServerMetadata:
+    """``GET /metadata`` of ``policy``: its :attr:`~sawam.protocols.Policy.metadata`, plus depth bounds (its codec),
+    value head, denoising steps, depth mode and preset (its ``cfg``), units, and the server's ``limits``."""
     limits = limits or ServerLimits()
-    cfg, pc = policy.cfg, policy.cfg.policy
-    waypoint = is_waypoint_policy(cfg)
+    pm, cfg = policy.metadata, policy.cfg
+    waypoint = pm.action_space == ACTION_SPACE
     units = ("x,y,z metres (base frame); qx,qy,qz,qw unit quaternion, qw >= 0; gripper 0 open .. 1 closed"
-             if waypoint else f"{pc.action_space}, dataset units")
+             if waypoint else f"{pm.action_space}, dataset units")
     bounds = {c: tuple(b) for c, b in policy.codec.bounds.items()} if policy.codec is not None else {}
-    return PolicyMetadata(
-        cameras=tuple(pc.cameras), image_size=tuple(pc.image_size), with_depth=pc.with_depth, depth_bounds_m=bounds,
-        action_dim=pc.action_dim, proprio_dim=pc.proprio_dim, action_horizon=pc.action_horizon, n_exec=pc.n_exec,
-        action_space=pc.action_space, with_value=pc.with_value, num_steps=cfg.diffusion.num_steps,
+    return ServerMetadata(
+        **{f.name: getattr(pm, f.name) for f in dataclasses.fields(pm)}, depth_bounds_m=bounds,
+        with_value=cfg.policy.with_value, num_steps=cfg.diffusion.num_steps,
         action_names=WAYPOINT_NAMES if waypoint else (), action_units=units,
         proprio_units=", ".join(f"{n} {u}" for n, u in zip(WAYPOINT_NAMES, WAYPOINT_UNITS))
-        if waypoint and pc.proprio_dim == len(WAYPOINT_NAMES) else "dataset units", depth_mode=pc.depth_mode,
+        if waypoint and pm.proprio_dim == len(WAYPOINT_NAMES) else "dataset units", depth_mode=cfg.policy.depth_mode,
         allow_resize=allow_resize, max_batch=limits.max_batch, max_body_bytes=limits.max_body_bytes,
         max_num_steps=limits.max_num_steps, max_instruction_chars=limits.max_instruction_chars,
         request_timeout_s=limits.request_timeout_s, preset=cfg.name)
@@ -115,16 +122,12 @@ class _Session:
     chunks: int = 0
 
 
-def _generator(seed: int) -> torch.Generator:
-    return torch.Generator().manual_seed(int(seed))
-
-
 class PolicyService:
     """Sessions and the single model worker. Methods named ``_in_worker_*`` run on the worker thread only."""
 
-    def __init__(self, policy, meta: PolicyMetadata, limits: ServerLimits) -> None:
+    def __init__(self, policy, meta: ServerMetadata, limits: ServerLimits) -> None:
         self.policy, self.meta, self.limits = policy, meta, limits
-        self.waypoint = is_waypoint_policy(policy.cfg)
+        self.waypoint = meta.action_space == ACTION_SPACE
         self.sessions: OrderedDict[str, _Session] = OrderedDict()  # least recently used first
         self.gone: OrderedDict[str, str] = OrderedDict()  # recently expired / evicted id -> why (bounded)
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sawam-model")
@@ -211,7 +214,7 @@ class PolicyService:
                                       f"the least recently used one (idle {idle:.1f} s) when a new one was opened",
                                  "sessions_evicted")
         sid = secrets.token_urlsafe(18)
-        self.sessions[sid] = _Session(_generator(self.policy.cfg.seed if seed is None else seed), now)
+        self.sessions[sid] = _Session(self.policy.noise_generator(seed), now)
         self.counts["sessions_opened"] += 1
         return {"v": PROTOCOL_VERSION, "session": sid, "seed": seed, "ttl_s": lim.session_ttl_s}
 
@@ -230,29 +233,23 @@ class PolicyService:
         self.sessions.move_to_end(sid)
         return sess
 
-    def _in_worker_predict(self, obs: dict, sess: _Session | None, seed: int | None, **kw) -> dict:
-        """``policy.predict_chunk``; without a seed the noise comes from the session's stream, exactly as a local
-        policy draws from its own (we lend the session's generator to the policy for the call), and without a
-        session from the config's seed (a freshly reset policy's first chunk)."""
+    def _in_worker_predict(self, obs: Observation, sess: _Session | None, seed: int | None, **kw) -> dict:
+        """``policy.predict_chunk`` of ``obs`` (built by ``validate_observation``: a policy reads it without checking
+        it again): from ``seed``; else from the session's noise stream (``generator=``, advanced
+        exactly as a local policy's own stream is), and without a session from a fresh stream of the policy's
+        default seed (a freshly reset policy's first chunk). The policy's own stream is never touched."""
         self.counts["model_calls"] += 1
-        if sess is None and seed is None:
-            seed = self.policy.cfg.seed
-        if seed is not None or not hasattr(self.policy, "_generator"):
-            if seed is None:  # a policy without a lendable stream: derive per-call seeds from the session's
-                seed = int(torch.randint(0, 2**62, (1,), generator=sess.generator))
+        if seed is not None:
             out = self.policy.predict_chunk(obs, seed=seed, **kw)
         else:
-            saved, self.policy._generator = self.policy._generator, sess.generator
-            try:
-                out = self.policy.predict_chunk(obs, seed=None, **kw)
-            finally:
-                self.policy._generator = saved
+            stream = sess.generator if sess is not None else self.policy.noise_generator(None)
+            out = self.policy.predict_chunk(obs, generator=stream, **kw)
         if self.waypoint:
             out = {**out, "actions": postprocess_waypoints(out["actions"])}
         return out
 
-    def _in_worker_step(self, obs: dict, sess: _Session, sid: str) -> dict:
-        b = obs["proprio"].shape[0]
+    def _in_worker_step(self, obs: Observation, sess: _Session, sid: str) -> dict:
+        b = obs.batch_size
         new = sess.queue is None or sess.queue.shape[1] == 0
         if new:
             queue = self._in_worker_predict(obs, sess, None)["actions"][:, : self.meta.n_exec]
@@ -265,7 +262,7 @@ class PolicyService:
         action, sess.queue = queue[:, 0], queue[:, 1:]
         return {"action": _np(action), "new_chunk": new, "queued": int(sess.queue.shape[1])}
 
-    def _in_worker_act(self, req: ActRequest, obs: dict, submitted: float) -> dict:
+    def _in_worker_act(self, req: ActRequest, obs: Observation, submitted: float) -> dict:
         start = time.perf_counter()
         sess = None if req.session is None else self._in_worker_session(req.session)
         state = None if sess is None else sess.generator.get_state()
@@ -291,7 +288,7 @@ class PolicyService:
     def _in_worker_reset(self, sid: str, seed: int | None) -> dict:
         sess = self._in_worker_session(sid)
         sess.queue = None
-        sess.generator = _generator(self.policy.cfg.seed if seed is None else seed)
+        sess.generator = self.policy.noise_generator(seed)
         return {"v": PROTOCOL_VERSION, "session": sid, "seed": seed}
 
     def _in_worker_close(self, sid: str) -> dict:

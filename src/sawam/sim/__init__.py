@@ -11,6 +11,7 @@ is imported lazily by the modules that need it.
 from __future__ import annotations
 
 import ctypes.util
+import importlib
 import os
 
 
@@ -38,8 +39,6 @@ _LAZY = {
 
 def __getattr__(name: str):
     if name in _LAZY:
-        import importlib
-
         return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
     raise AttributeError(f"module 'sawam.sim' has no attribute {name!r}")
 

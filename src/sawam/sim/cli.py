@@ -5,13 +5,13 @@ Wire into the main parser with ``sawam.sim.cli.register(subparsers)``; each comm
 
     sawam collect --task Lift --episodes 50 [--out data/Lift] [--cameras wrist,agentview,side] [--image-size 128] [--masks]
     sawam eval --policy DIR|expert|random|http://host:port --task Lift --episodes 50 --seeds 3 \
-               [--workers 4] [--perturb depth_holes=0.05,rgb_noise=0.02] [--videos 2] [--out results/] \
+               [--workers 2] [--batch 4] [--perturb depth_holes=0.05,rgb_noise=0.02] [--videos 2] [--out results/] \
                [--failure-records DIR [--failure-camera wrist]] [--monitor 0.02]
     sawam regenerate --source data/lift --out data/lift_224 --image-size 224 [--mode states|actions]
     sawam libero-eval --suite libero_spatial --policy-url http://127.0.0.1:8777 --libero-python .venv-libero/bin/python
     sawam robustness --policy sawam=DIR --policy rgb_only=DIR2 --task Lift --episodes 10 --out results/rob \
                [--axes camera,lighting,appearance,sensor,robot_init,layout,language] [--axis NAME:SPEC] \
-               [--seed 100] [--horizon N] [--threads 1]
+               [--seed 100] [--horizon N] [--threads 1] [--failure-records]
 """
 from __future__ import annotations
 
@@ -66,7 +66,7 @@ def cmd_eval(args) -> int:
     for task in args.task.split(","):
         cfg = EvalConfig(task=task, episodes=args.episodes, seeds=_seeds(args.seeds), cameras=_cams(args.cameras),
                          image_size=args.image_size, horizon=args.horizon, n_exec=args.n_exec, workers=args.workers,
-                         threads=args.threads, perturb=args.perturb,
+                         batch=args.batch, threads=args.threads, perturb=args.perturb,
                          video_dir=str(out_dir / "videos") if out_dir and args.videos else None, videos=args.videos,
                          out=str(out_dir / f"eval_{task}.json") if out_dir else None, progress=not args.quiet,
                          failure_records=args.failure_records, failure_camera=args.failure_camera,
@@ -93,16 +93,22 @@ def cmd_regenerate(args) -> int:
     return 0
 
 
+LIBERO_HARNESS = "sawam.sim.libero_eval"  # run as ``python -m`` by the LIBERO environment's python
+
+
 def cmd_libero_eval(args) -> int:
-    """Run ``scripts/libero/libero_eval.py`` in the LIBERO environment as a client of a policy server."""
-    script = Path(__file__).resolve().parents[3] / "scripts" / "libero" / "libero_eval.py"
-    if not script.is_file():
-        raise FileNotFoundError(f"{script}: the LIBERO harness ships with the sawam source tree (scripts/libero)")
+    """Run :mod:`sawam.sim.libero_eval` in the LIBERO environment (its own python, where sawam is installed
+    without its dependencies) as a client of a policy server."""
     py = args.libero_python or os.environ.get("SAWAM_LIBERO_PYTHON")
     if not py:
         raise ValueError("--libero-python (or $SAWAM_LIBERO_PYTHON) must name the LIBERO environment's python "
                          "(see scripts/libero/README.md)")
-    cmd = [py, str(script), "--suite", args.suite, "--policy-url", args.policy_url, "--out", args.out,
+    probe = (f"import importlib.util, sys\ntry:\n    ok = importlib.util.find_spec({LIBERO_HARNESS!r}) is not None\n"
+             "except ImportError:\n    ok = False\nsys.exit(0 if ok else 1)")
+    if subprocess.call([py, "-c", probe]) != 0:
+        raise ValueError(f"{py} cannot import {LIBERO_HARNESS}: install sawam into the LIBERO environment without "
+                         "its dependencies (pip install --no-deps -e <sawam checkout>; scripts/libero/setup_env.sh)")
+    cmd = [py, "-m", LIBERO_HARNESS, "--suite", args.suite, "--policy-url", args.policy_url, "--out", args.out,
            "--trials", str(args.trials), "--seeds", args.seeds]
     if args.tasks:
         cmd += ["--tasks", args.tasks]
@@ -140,7 +146,8 @@ def cmd_robustness(args) -> int:
     cfg = RobustnessConfig(task=args.task, policies=_named_policies(args.policy), out=args.out,
                            axes=_cams(args.axes), axis_specs=_axis_specs(args.axis), episodes=args.episodes,
                            seed=args.seed, horizon=args.horizon, threads=args.threads, workers=args.workers,
-                           progress=not args.quiet)
+                           batch=args.batch,
+                           progress=not args.quiet, failure_records=args.failure_records)
     table = run_robustness_seeds(cfg, _seeds(args.seeds) if args.seeds else (args.seed,))
     print(markdown_table(table))
     print(f"results: {Path(args.out) / 'robustness.json'}, robustness.md, robustness.png "
@@ -176,6 +183,9 @@ def register(subparsers) -> None:
     p.add_argument("--horizon", type=int, help="max steps (default: the task's)")
     p.add_argument("--n-exec", type=int, help="actions executed per chunk (default: the policy's)")
     p.add_argument("--workers", type=int, default=1, help="parallel episode processes")
+    p.add_argument("--batch", type=int, default=1,
+                   help="environments stepped in lockstep per process, their chunks predicted in one batched call "
+                        "(sawam policies; same results as 1)")
     p.add_argument("--threads", type=int, help="torch threads per worker (same value: identical results)")
     p.add_argument("--perturb", help="e.g. depth_holes=0.05,rgb_noise=0.02,depth_noise=0.01,camera_pos=0.01,"
                                      "camera_rot=2,light=0.5,appearance=0.6,robot_init=0.15,layout=0.06,language=1 "
@@ -219,7 +229,10 @@ def register(subparsers) -> None:
     p.add_argument("--horizon", type=int, help="max steps (default: the task's)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (same value: identical results)")
     p.add_argument("--workers", type=int, default=1, help="parallel episode processes per cell")
+    p.add_argument("--batch", type=int, default=1, help="environments in lockstep per process (same results)")
     p.add_argument("--out", required=True, help="folder for robustness.json/.md/.png and cells/")
+    p.add_argument("--failure-records", action="store_true", help="also write each episode's failure record "
+                   "into OUT/failure_records/POLICY/AXIS/ (for sawam failure); cells without records are re-run")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(fn=cmd_robustness)
 

@@ -6,14 +6,14 @@ Attempt ``a`` (0, 1, 2, ...) plays the expert from ``episode_seed(seed, a)``; on
 are written (``keep_failures`` writes all), each ``tail`` steps past its first success so the final
 frames show the goal held. Every step is rendered (RGB-D, every camera) before its action.
 
-Episodes (see :class:`~sawam.data.episode.Episode`): rgb ``T,H,W,3`` uint8, depth ``T,H,W`` float32
+Episodes (see :class:`~sawam.formats.episode.Episode`): rgb ``T,H,W,3`` uint8, depth ``T,H,W`` float32
 metres, proprio ``T,9``, actions ``T,7`` (the noisy actions executed), intrinsics 3x3, extrinsics
 ``T,4,4`` camera-to-world (OpenCV), states ``T,S`` (time, qpos, qvel) for :mod:`sawam.sim.regenerate`,
 and meta (task, seeds, camera map, model fingerprint, fps).
 
 Masks (``masks=True``, ``sawam collect --masks``): every step is also rendered with segmentation
 (:meth:`SimEnv.observe`), and the episode's label maps (``T,H,W`` uint8 per camera: 0 background, 1 arm,
-2 gripper, 3 target object) go to ``<out>/masks/episode_<index:06d>.npz`` (:mod:`sawam.analysis.masks`),
+2 gripper, 3 target object) go to ``<out>/masks/episode_<index:06d>.npz`` (:mod:`sawam.formats.masks`),
 written before the episode itself, so a resumed run rewrites it identically. The dataset writers keep
 ``Episode.meta`` as JSON, not arrays, so the masks live beside the data; the episode's meta names the
 file (``masks_file``) and the classes (``mask_classes``), and ``sawam worldmodel`` reads it
@@ -33,6 +33,14 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
+from tqdm import tqdm
+
+from ..formats.episode import Episode
+from ..formats.lerobot import LeRobotWriter
+from ..formats.masks import masks_root, write_episode_masks
+from .env import MASK_LABELS, SimEnv
+from .evaluate import episode_seed
+from .experts import make_expert
 
 PROGRESS_FILE = "collect_progress.json"
 PROPRIO_NAMES = ["gripper_qpos_0", "gripper_qpos_1", "eef_x", "eef_y", "eef_z", "eef_qx", "eef_qy", "eef_qz", "eef_qw"]
@@ -40,7 +48,7 @@ ACTION_NAMES = ["dx", "dy", "dz", "dax", "day", "daz", "gripper"]
 
 
 class EpisodeSink(Protocol):
-    """Where episodes go (``sawam.data.lerobot.LeRobotWriter`` is one)."""
+    """Where episodes go (``sawam.formats.lerobot.LeRobotWriter`` is one)."""
 
     @property
     def num_episodes(self) -> int: ...
@@ -75,8 +83,6 @@ def run_expert_episode(env, expert, seed: int, render: bool = True, tail: int = 
 
 def to_episode(env, record: dict, success: bool, meta: dict):
     """Per-step frames/actions of one episode -> a validated :class:`Episode`."""
-    from ..data.episode import Episode
-
     frames = record["frames"]
     cams = list(env.cameras)
     ep = Episode(
@@ -99,9 +105,6 @@ def episode_meta(env, **extra) -> dict:
 
 def _write_masks(root: Path, index: int, env, record: dict, **info) -> dict:
     """Write episode ``index``'s segmentation labels beside the dataset; returns the meta that names them."""
-    from ..analysis.masks import masks_root, write_episode_masks
-    from .env import MASK_LABELS
-
     labels = {c: np.stack([f.masks[c] for f in record["frames"]]) for c in env.cameras}
     path = write_episode_masks(root, index, labels, MASK_LABELS, task=env.spec.name, **info)
     return {"masks_file": str(path.relative_to(masks_root(root).parent)), "mask_classes": dict(MASK_LABELS)}
@@ -125,16 +128,10 @@ def collect(task: str, out: str | os.PathLike, episodes: int = 50, *, cameras: S
             rgb_storage: str = "video", sink: EpisodeSink | None = None, progress: bool = True,
             masks: bool = False) -> dict:
     """Write ``episodes`` expert episodes of ``task`` to ``out``; returns a summary dict."""
-    from .env import SimEnv
-    from .evaluate import episode_seed
-    from .experts import make_expert
-
     root = Path(out)
     env = SimEnv(task, cameras=cameras, image_size=image_size)
     expert = make_expert(task, noise=noise)
     if sink is None:
-        from ..data.lerobot import LeRobotWriter
-
         sink = LeRobotWriter(root, fps=int(env.env.control_freq), robot_type="panda", rgb_storage=rgb_storage,
                              resume=resume)
     root.mkdir(parents=True, exist_ok=True)
@@ -153,8 +150,6 @@ def collect(task: str, out: str | os.PathLike, episodes: int = 50, *, cameras: S
     max_attempts = max_attempts or 3 * episodes + 20
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=episodes, initial=min(sink.num_episodes, episodes), desc=f"collect {task}", unit="ep")
     failures, t0 = int(state.get("failures", 0)), time.perf_counter()
     try:

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from ..observation import Observation
 from . import GL_BACKEND  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from .render import CameraRenderer, RenderSettings, SceneHook
 from .tasks import TaskSpec, task_spec
@@ -72,12 +73,12 @@ class Frame:
     meta: dict[str, Any] = field(default_factory=dict)
     masks: dict[str, np.ndarray] = field(default_factory=dict)
 
-    def policy_obs(self, instruction: str) -> dict[str, Any]:
-        """A batch of one in the :mod:`sawam.batch` contract: rgb ``1,H,W,3`` uint8, depth ``1,H,W``
-        metres, proprio ``1,9`` float32, instruction."""
-        return {"rgb": {c: v[None] for c, v in self.rgb.items()},
-                "depth": {c: v[None] for c, v in self.depth.items()},
-                "proprio": self.proprio[None].astype(np.float32), "instruction": instruction}
+    def policy_obs(self, instruction: str) -> Observation:
+        """A checked batch of one (:class:`~sawam.observation.Observation`, which reads as a :mod:`sawam.batch`
+        mapping too): rgb ``1,H,W,3`` uint8, depth ``1,H,W`` metres, proprio ``1,9`` float32, instruction."""
+        return Observation(rgb={c: v[None] for c, v in self.rgb.items()},
+                           depth={c: v[None] for c, v in self.depth.items()},
+                           proprio=self.proprio[None].astype(np.float32), instruction=instruction)
 
 
 def _quiet_robosuite() -> None:

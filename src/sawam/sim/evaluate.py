@@ -14,7 +14,10 @@ queue; the scene is rendered only when a new chunk is needed) and/or ``select_ac
 Failure analysis (:mod:`sawam.sim.probe`): ``failure_records=DIR`` writes one ``sawam-rollout-v1`` record
 per rollout (predicted vs realised depth of ``failure_camera`` inside the target object's mask, at the
 chunk predicted at / right after the grasp attempt) for ``sawam failure``; ``monitor=THRESHOLD`` runs
-:class:`~sawam.analysis.failure.FailureMonitor` online on every chunk and reports flagged rollouts.
+:class:`~sawam.sim.failure.FailureMonitor` online on every chunk and reports flagged rollouts.
+
+Lockstep (``batch=N``): each process steps N environments together and predicts the chunks they need in one
+batched ``predict_chunk`` (:mod:`sawam.sim.lockstep`; sawam policies only); same records as ``batch=1``.
 
 Determinism: episode ``i`` of seed ``s`` resets the env, the policy and the perturbations with
 ``episode_seed(s, i)``, so results do not depend on the worker count or order. Workers are spawned
@@ -23,39 +26,27 @@ counts when ``threads`` (torch threads per episode runner) is the same.
 """
 from __future__ import annotations
 
-import hashlib
 import json
-import math
+import multiprocessing as mp
 import os
 import pickle
-import sys
+import queue
 import time
-from collections.abc import Callable, Mapping, Sequence
-from contextlib import contextmanager
+import traceback
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
-from ..batch import to_numpy
-from .perturb import Perturbation, PerturbationSpec, parse_perturbations
+from ..intervals import wilson_interval
+from .episode import EpisodeRunner, episode_seed, load_policy, policy_env, policy_info, torch_threads
+from .lockstep import play_lockstep
+from .perturb import PerturbationSpec, parse_perturbations
 
-
-def episode_seed(seed: int, index: int) -> int:
-    """The seed of episode ``index`` under run seed ``seed`` (a 32-bit hash of both)."""
-    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score 95% interval of a success rate (well-behaved at 0% and 100%)."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+WORKER_POLL_S = 2.0  # how often a waiting evaluation checks that its workers are alive
 
 
 @dataclass
@@ -65,7 +56,8 @@ class EvalConfig:
     ``failure_records``: folder for one failure record per rollout; ``failure_camera``: its camera;
     ``failure_horizon``: steps from the evaluated chunk to the compared frame (None: the policy's
     ``action_horizon``; only policies without a world model may set another); ``monitor``: threshold (m)
-    of the online early-failure monitor (None: off)."""
+    of the online early-failure monitor (None: off). ``workers``: spawned processes (<= 1: this one);
+    ``batch``: environments stepped in lockstep per process, their chunks predicted as one batch."""
 
     task: str
     episodes: int = 50
@@ -75,6 +67,7 @@ class EvalConfig:
     horizon: int | None = None
     n_exec: int | None = None
     workers: int = 1
+    batch: int = 1
     threads: int | None = None
     perturb: PerturbationSpec | str | None = None
     video_dir: str | None = None
@@ -93,201 +86,9 @@ class EvalConfig:
         self.seeds = tuple(int(s) for s in self.seeds)
         if self.episodes < 1 or not self.seeds:
             raise ValueError("need episodes >= 1 and at least one seed")
-
-
-def load_policy(spec: Any, task: str):
-    """A policy object from a spec (see the module docstring)."""
-    from .experts import ExpertPolicy, RandomPolicy
-
-    if not isinstance(spec, (str, os.PathLike)):
-        is_policy = hasattr(spec, "select_action") or hasattr(spec, "predict_chunk")
-        return spec if is_policy and not isinstance(spec, type) else spec()
-    spec = str(spec)
-    if spec == "random":
-        return RandomPolicy()
-    if spec == "expert" or spec.startswith("expert:"):
-        return ExpertPolicy(task, noise=float(spec.partition(":")[2] or 0.05))
-    if spec.startswith(("http://", "https://")):
-        from ..client import PolicyClient
-
-        return PolicyClient(spec)
-    from ..policy import SAWAMPolicy
-
-    return SAWAMPolicy.from_pretrained(spec)
-
-
-def policy_info(policy) -> dict[str, Any]:
-    """cameras, image_size, n_exec of a SAWAMPolicy (``cfg.policy``), a PolicyClient (``metadata()``), or None."""
-    pc = getattr(getattr(policy, "cfg", None), "policy", None)
-    if pc is None and hasattr(policy, "metadata"):
-        pc = policy.metadata()
-    if pc is None:
-        return {"cameras": None, "image_size": None, "n_exec": getattr(policy, "n_exec", None)}
-    return {"cameras": tuple(pc.cameras), "image_size": tuple(pc.image_size), "n_exec": int(pc.n_exec)}
-
-
-def policy_env(task: str, info: dict[str, Any], cameras: Sequence[str] | None = None,
-               image_size: tuple[int, int] | None = None, horizon: int | None = None):
-    """The :class:`~sawam.sim.env.SimEnv` a policy acts in: ``cameras`` / ``image_size`` when given, else the
-    policy's (``policy_info``), else wrist + agentview at 128 px."""
-    from .env import SimEnv
-
-    return SimEnv(task, cameras=cameras or info["cameras"] or ("wrist", "agentview"),
-                  image_size=tuple(image_size or info["image_size"] or (128, 128)), horizon=horizon)
-
-
-def _hwc(img: np.ndarray) -> np.ndarray:
-    return np.transpose(img, (1, 2, 0)) if img.ndim == 3 and img.shape[0] == 3 and img.shape[-1] != 3 else img
-
-
-@contextmanager
-def _torch_threads(n: int | None):
-    if n is None or "torch" not in sys.modules:
-        yield
-        return
-    import torch
-
-    old = torch.get_num_threads()
-    torch.set_num_threads(int(n))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
-
-
-class EpisodeRunner:
-    """One env + one policy; ``run(seed, index)`` plays one episode and returns its record."""
-
-    def __init__(self, cfg: EvalConfig, policy_spec: Any) -> None:
-        self.cfg = cfg
-        self.policy = load_policy(policy_spec, cfg.task)
-        info = policy_info(self.policy)
-        self.n_exec = cfg.n_exec or info["n_exec"]
-        self.needs_obs = getattr(self.policy, "needs_observation", True)
-        self.chunked = self.needs_obs and hasattr(self.policy, "predict_chunk")
-        self.env = policy_env(cfg.task, info, cfg.cameras, cfg.image_size, cfg.horizon)
-        self.probe = None
-        if cfg.failure_records or cfg.monitor is not None:
-            from .probe import FailureProbe
-
-            name = str(policy_spec) if isinstance(policy_spec, (str, os.PathLike)) else type(self.policy).__name__
-            self.probe = FailureProbe(cfg, self.env, self.policy, {"spec": name}, self.chunked)
-
-    def _observe(self, pert: Perturbation | None, step: int, masks: bool = False, for_policy: bool = True):
-        """``(clean frame, policy frame)``: the render, and (``for_policy``) the render with the pixel
-        perturbations of env step ``step`` applied (drawn per step, so the same for every policy)."""
-        hook = pert.scene_hook if pert is not None and pert.needs_scene_hook else None
-        frame = self.env.observe(scene_hook=hook, masks=masks)
-        if not for_policy:
-            return frame, None
-        return frame, (frame if pert is None else pert.apply(frame, step=step))
-
-    def run(self, seed: int, index: int, perturb: PerturbationSpec | None = None) -> dict[str, Any]:
-        """Play episode ``index`` of run seed ``seed`` under ``perturb`` (None: ``cfg.perturb``)."""
-        from .video import RolloutVideo
-
-        cfg, env, policy = self.cfg, self.env, self.policy
-        spec = cfg.perturb if perturb is None else perturb
-        s = episode_seed(seed, index)
-        t0 = time.perf_counter()
-        pert = Perturbation(spec, s, env=env) if spec.active else None
-        if pert is not None:
-            pert.reset_env(env)  # the seeded reset, plus the robot-initial-state / object-layout perturbations
-        else:
-            env.reset(seed=s)
-        instruction = pert.instruction(env.spec) if pert is not None else env.instruction
-        policy.reset(seed=s)
-        if hasattr(policy, "attach"):
-            policy.attach(env)
-        chunked, probe = self.chunked, self.probe
-        if probe is not None:
-            probe.reset(seed, index, s)
-        video = None
-        if cfg.video_dir and index < cfg.videos:
-            video = RolloutVideo(Path(cfg.video_dir) / f"{cfg.task}_seed{seed}_ep{index:03d}.mp4",
-                                 with_future=chunked)
-        queue: list[np.ndarray] = []
-        futures: dict[int, tuple[dict, dict]] = {}
-        shown: tuple[dict, dict] = ({}, {})
-        success, renders, length, final, t = False, 0, None, None, -1
-        limit = env.horizon + 256  # after the episode ends, a pending failure record may need a few more steps
-        while t + 1 < limit:
-            t += 1
-            if length is not None and not (probe is not None and probe.record_pending):
-                break
-            live = length is None
-            frame = None
-            probe_due = probe is not None and probe.due(t)
-            wants = (video is not None and live) or (self.needs_obs and not (chunked and queue))
-            if wants or probe_due:
-                clean, frame = self._observe(pert, t, masks=probe_due, for_policy=wants)
-                renders += int(wants and live)
-                if probe_due:
-                    probe.on_frame(t, clean)
-            obs = frame.policy_obs(instruction) if frame is not None else None
-            if chunked:
-                if not queue:
-                    out = policy.predict_chunk(obs, return_future=video is not None or (probe is not None
-                                                                                        and probe.wants_future))
-                    acts = to_numpy(out["actions"])[0]
-                    queue = list(acts[: self.n_exec or len(acts)])
-                    if video is not None and "future_rgb" in out:
-                        futures[t + len(acts)] = ({c: _hwc(to_numpy(v)[0]) for c, v in out["future_rgb"].items()},
-                                                  {c: to_numpy(v)[0] for c, v in out.get("future_depth", {}).items()})
-                    if probe is not None:
-                        probe.on_chunk(t, out)
-                action = queue.pop(0)
-            else:
-                action = to_numpy(policy.select_action(obs)).reshape(-1)
-            if probe is not None and probe.on_action(t, action):  # static predictor: the frame at the grasp
-                probe.on_frame(t, clean if probe_due else self._observe(pert, t, masks=True, for_policy=False)[0])
-            if video is not None and live:
-                due = [k for k in futures if k <= t]
-                if due:
-                    shown = futures.pop(max(due))
-                    for k in due:
-                        futures.pop(k, None)
-                video.add(frame.rgb, frame.depth, *shown)
-            _, _, ok = env.step(action)
-            if live and (ok or t + 1 >= env.horizon):
-                success, length = bool(ok), t + 1
-                final = hashlib.sha1(np.ascontiguousarray(env.get_state()).tobytes()).hexdigest()[:12]
-                if probe is not None:
-                    probe.ended = True
-        path = video.write() if video is not None else None
-        rec = {"seed": int(seed), "index": int(index), "episode_seed": s, "success": bool(success),
-               "length": length, "renders": renders, "final_state": final, "wall_s": time.perf_counter() - t0,
-               "video": str(path) if path else None}
-        if pert is not None and pert.initial:
-            rec["perturbation"] = dict(pert.initial)  # the episode's instruction / joint offset / object centres
-        if probe is not None:
-            rec.update(probe.finish(success, length))
-        return rec
-
-    def close(self) -> None:
-        self.env.close()
-        if hasattr(self.policy, "close"):
-            self.policy.close()
-
-
-_RUNNER: EpisodeRunner | None = None
-
-
-def _init_worker(cfg: EvalConfig, spec: Any, threads: int | None) -> None:
-    global _RUNNER
-    if threads is not None:
-        try:
-            import torch
-
-            torch.set_num_threads(int(threads))
-        except ImportError:
-            pass
-    _RUNNER = EpisodeRunner(cfg, spec)
-
-
-def _work(item: tuple[int, tuple]) -> tuple[int, dict[str, Any]]:
-    position, job = item
-    return position, _RUNNER.run(*job)
+        if self.batch < 1 or self.workers < 0:
+            raise ValueError(f"EvalConfig: batch must be >= 1 and workers >= 0, got batch={self.batch}, "
+                             f"workers={self.workers}")
 
 
 def summarize(records: list[dict], cfg: EvalConfig) -> dict[str, Any]:
@@ -310,29 +111,85 @@ def summarize(records: list[dict], cfg: EvalConfig) -> dict[str, Any]:
 Job = tuple[int, int, "PerturbationSpec | None"]  # (run seed, episode index, perturbation or None: cfg's)
 
 
+def _play_here(cfg: EvalConfig, policy: Any, jobs: Iterator[tuple[int, Job]],
+               on_record: Callable[[int, dict], None]) -> None:
+    """Play ``jobs`` in this process: one runner, or ``cfg.batch`` runners in lockstep sharing one policy."""
+    runners = [EpisodeRunner(cfg, policy)]
+    try:
+        if cfg.batch <= 1:
+            for position, job in jobs:
+                on_record(position, runners[0].run(*job))
+            return
+        runners += [EpisodeRunner(cfg, policy, policy=runners[0].policy) for _ in range(cfg.batch - 1)]
+        play_lockstep(runners, jobs, on_record)
+    finally:
+        for r in runners:
+            r.close()
+
+
+def _worker(cfg: EvalConfig, policy: Any, threads: int, jobs_in, records_out) -> None:
+    """A spawned evaluation process: takes ``(position, job)`` from ``jobs_in`` until ``None`` and puts
+    ``("record", position, record)``, then ``("done", None, None)`` (or ``("error", None, traceback)``)."""
+    try:
+        try:
+            import torch
+
+            torch.set_num_threads(int(threads))
+        except ImportError:
+            pass
+        _play_here(cfg, policy, iter(jobs_in.get, None), lambda pos, rec: records_out.put(("record", pos, rec)))
+        records_out.put(("done", None, None))
+    except BaseException:
+        records_out.put(("error", None, traceback.format_exc()))
+
+
 def _play(policy: Any, cfg: EvalConfig, jobs: Sequence[Job], on_record: Callable[[int, dict], None]) -> None:
-    """Play ``jobs`` with one runner (``cfg.workers <= 1``) or a pool of spawned workers; calls
-    ``on_record(position of the job, record)`` as each episode finishes (in any order with workers)."""
+    """Play ``jobs`` in this process (``cfg.workers <= 1``) or in ``cfg.workers`` spawned processes (each with
+    its own env(s) and policy), ``cfg.batch`` environments in lockstep per process; calls ``on_record(position
+    of the job, record)`` as each episode finishes (in any order with workers)."""
     if cfg.workers <= 1:
-        with _torch_threads(cfg.threads):
-            runner = EpisodeRunner(cfg, policy)
-            try:
-                for position, job in enumerate(jobs):
-                    on_record(position, runner.run(*job))
-            finally:
-                runner.close()
+        with torch_threads(cfg.threads):
+            _play_here(cfg, policy, iter(enumerate(jobs)), on_record)
         return
-    import multiprocessing as mp
 
     try:
         pickle.dumps(policy)
     except Exception as e:
         raise TypeError(f"workers > 1 needs a picklable policy spec (a folder, 'expert', a factory); "
                         f"got {type(policy).__name__} ({e})") from e
+    ctx = mp.get_context("spawn")
+    jobs_in, records_out = ctx.Queue(), ctx.Queue()
+    for item in enumerate(jobs):
+        jobs_in.put(item)
+    for _ in range(cfg.workers):
+        jobs_in.put(None)
     threads = cfg.threads if cfg.threads is not None else 1
-    with mp.get_context("spawn").Pool(cfg.workers, _init_worker, (cfg, policy, threads)) as pool:
-        for position, rec in pool.imap_unordered(_work, list(enumerate(jobs))):
-            on_record(position, rec)
+    procs = [ctx.Process(target=_worker, args=(cfg, policy, threads, jobs_in, records_out), daemon=True)
+             for _ in range(cfg.workers)]
+    for p in procs:
+        p.start()
+    try:
+        done = 0
+        while done < len(procs):
+            try:
+                kind, position, payload = records_out.get(timeout=WORKER_POLL_S)
+            except queue.Empty:
+                dead = [p.exitcode for p in procs if p.exitcode not in (None, 0)]
+                if dead:
+                    raise RuntimeError(f"an evaluation worker died (exit code {dead[0]}) before finishing its "
+                                       "episodes") from None
+                continue
+            if kind == "error":
+                raise RuntimeError(f"an evaluation worker failed:\n{payload}")
+            if kind == "record":
+                on_record(position, payload)
+            else:
+                done += 1
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+            p.join()
 
 
 def _report(policy: Any, cfg: EvalConfig, records: list[dict], wall: float) -> dict[str, Any]:
@@ -413,7 +270,6 @@ def evaluate_perturbations(policy: Any, cfg: EvalConfig, perturbs: Mapping[str, 
 def _progress(total: int, cfg: EvalConfig):
     if not cfg.progress:
         return None
-    from tqdm import tqdm
 
     return tqdm(total=total, desc=f"eval {cfg.task}", unit="ep", dynamic_ncols=True)
 
@@ -459,3 +315,7 @@ def format_report(report: dict[str, Any]) -> str:
 
 
 PolicyFactory = Callable[[], Any]
+
+
+__all__ = ["EpisodeRunner", "EvalConfig", "episode_seed", "evaluate", "evaluate_perturbations", "format_report",
+           "load_policy", "policy_env", "policy_info", "summarize", "wilson_interval"]

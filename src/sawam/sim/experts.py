@@ -7,17 +7,26 @@ Actions are proportional moves towards the phase's end-effector target (see :mod
 for the 7-D action units) plus Gaussian noise of std ``noise`` on the six arm dimensions, clipped
 to [-1, 1]; the recorded actions are the noisy ones that were executed.
 
-Policy protocol (what :mod:`sawam.sim.evaluate` calls): ``attach(env)`` once per episode (privileged
-access), ``reset(seed)``, ``select_action(obs) -> (7,)``. :class:`RandomPolicy` ignores everything. Neither
-reads the instruction (``conditions_on_text = False``: the language robustness axis does not apply).
+Both implement :class:`sawam.protocols.Policy`, plus ``attach(env)`` once per episode (the expert's
+privileged access; the random policy ignores everything). They act in one simulator: ``select_action(obs)``
+returns ``(7,)`` (no batch axis, as collection steps the env with it); ``predict_chunk`` returns the next
+action(s) as a 1-step chunk ``B,1,D`` (``B = 1`` for the expert; the random policy takes ``B`` from the
+observation, 1 when it holds no arrays), and advances the policy exactly as ``select_action`` does. Their
+:attr:`metadata`: no cameras (``cameras = ()``, ``image_size = None``), ``proprio_dim = 0``, chunks of one
+action (``action_horizon = n_exec = 1``), ``delta_eef`` actions (the 7-D OSC_POSE of :mod:`sawam.sim.env`),
+``uses_instruction = False`` (also ``conditions_on_text = False``: the language robustness axis does not
+apply). Noise follows the protocol's seeding contract: ``reset(seed)`` restarts the numpy stream; one call's
+``seed=`` draws from a fresh numpy stream, ``generator=`` (torch, float64 draws) from that generator.
 """
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from ..protocols import PolicyMetadata
 
 POS_SCALE = 0.05  # metres of end-effector motion for an action of 1.0 (OSC_POSE output_max)
 ROT_SCALE = 0.5  # radians for an action of 1.0
@@ -105,11 +114,61 @@ EXPERT_TASKS = ("Lift", "Stack", "PickPlaceCan")
 PICK_PLACE_OBJECTS = ("can",)
 
 
+def _scripted_metadata(action_dim: int) -> PolicyMetadata:
+    """What the expert and the random policy declare: no images, no proprio, 1-step chunks of delta_eef."""
+    return PolicyMetadata(cameras=(), image_size=None, action_dim=action_dim, proprio_dim=0, action_horizon=1,
+                          n_exec=1, with_depth=False, action_space="delta_eef", uses_instruction=False)
+
+
+class _TorchDraws:
+    """``normal`` / ``uniform`` like a numpy Generator's (float64 numpy out), drawn from a ``torch.Generator``."""
+
+    def __init__(self, generator) -> None:
+        import torch
+
+        self.torch, self.generator = torch, generator
+
+    def normal(self, loc: float, scale: float, size) -> np.ndarray:
+        x = self.torch.randn(size, generator=self.generator, dtype=self.torch.float64).numpy()
+        return loc + scale * x
+
+    def uniform(self, low: float, high: float, size) -> np.ndarray:
+        x = self.torch.rand(size, generator=self.generator, dtype=self.torch.float64).numpy()
+        return low + (high - low) * x
+
+
+def _noise_sources(own: np.random.Generator, seed: int | None, generator: Any, batch: int, who: str) -> list:
+    """One noise source per sample for a ``predict_chunk`` call (the protocol's seeding contract): a fresh numpy
+    stream from ``seed``; ``generator`` (a ``torch.Generator`` for the batch, or one per sample); else ``own``."""
+    if seed is not None and generator is not None:
+        raise ValueError(f"{who}.predict_chunk: pass seed or generator, not both")
+    if seed is not None:
+        return [np.random.default_rng(int(seed))] * batch
+    if generator is None:
+        return [own] * batch
+    import torch
+
+    gens = [generator] * batch if isinstance(generator, torch.Generator) else list(generator)
+    if len(gens) != batch or not all(isinstance(g, torch.Generator) for g in gens):
+        raise ValueError(f"{who}.predict_chunk: generator must be one torch.Generator or {batch} of them (one per "
+                         f"sample), got {len(gens)} objects")
+    return [_TorchDraws(g) for g in gens]
+
+
+def _check_chunk_request(who: str, return_future: bool, num_steps: int | None) -> None:
+    if return_future:
+        raise ValueError(f"{who}.predict_chunk: return_future=True, but a scripted policy predicts no future frames")
+    if num_steps is not None:
+        raise ValueError(f"{who}.predict_chunk: num_steps={num_steps!r}, but a scripted policy has no denoising "
+                         "steps (pass None)")
+
+
 class ExpertPolicy:
     """Phase-machine expert for ``task``; ``noise``: action noise std on the arm dimensions."""
 
     needs_observation = False  # privileged: reads the simulator, never the cameras
     conditions_on_text = False  # the task is built in: the instruction is ignored
+    metadata = _scripted_metadata(7)
 
     def __init__(self, task: str, noise: float = 0.05, seed: int = 0, gain: float = 1.5):
         self.task, self.noise, self.gain = task, float(noise), float(gain)
@@ -136,8 +195,20 @@ class ExpertPolicy:
         return np.concatenate([pos, rot, [grip]])
 
     def select_action(self, obs: Any = None) -> np.ndarray:
+        """The next ``(7,)`` action (noise from the expert's own stream)."""
+        return self._step(self.rng)
+
+    def predict_chunk(self, obs: Any = None, *, return_future: bool = False, seed: int | None = None,
+                      generator: Any = None, num_steps: int | None = None) -> dict[str, np.ndarray]:
+        """``{"actions": 1,1,7}``: the next action as a chunk of one (one simulator: batch 1)."""
+        _check_chunk_request("ExpertPolicy", return_future, num_steps)
+        (noise,) = _noise_sources(self.rng, seed, generator, 1, "ExpertPolicy")
+        return {"actions": self._step(noise)[None, None]}
+
+    def _step(self, noise) -> np.ndarray:
+        """One phase-machine step; ``noise``: where the arm noise is drawn (``.normal(loc, scale, size)``)."""
         if self.sim_env is None:
-            raise RuntimeError("ExpertPolicy needs attach(sim_env) before select_action")
+            raise RuntimeError("ExpertPolicy needs attach(sim_env) before select_action / predict_chunk")
         env, g = self.sim_env.env, self.geom
         o = self.sim_env.raw_obs
         eef = np.asarray(o["robot0_eef_pos"], dtype=np.float64)
@@ -172,7 +243,7 @@ class ExpertPolicy:
                 self._go("lift")
         else:
             a = self._carry(eef, obj, r_cur, r_des)
-        a[:6] += self.rng.normal(0.0, self.noise, 6) if self.noise > 0 else 0.0
+        a[:6] += noise.normal(0.0, self.noise, 6) if self.noise > 0 else 0.0
         return np.clip(a, -1.0, 1.0)
 
     def _carry(self, eef, obj, r_cur, r_des) -> np.ndarray:
@@ -215,20 +286,42 @@ class ExpertPolicy:
 
 
 class RandomPolicy:
-    """Uniform random actions in [-1, 1]^7 (a floor for success rates)."""
+    """Uniform random actions in [-1, 1]^D (a floor for success rates)."""
 
     needs_observation = False
     conditions_on_text = False
 
     def __init__(self, seed: int = 0, action_dim: int = 7):
         self.action_dim = action_dim
+        self.metadata = _scripted_metadata(action_dim)
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:
         self.rng = np.random.default_rng(0 if seed is None else int(seed))
 
     def select_action(self, obs: Any = None) -> np.ndarray:
+        """The next ``(D,)`` action."""
         return self.rng.uniform(-1.0, 1.0, self.action_dim)
+
+    def predict_chunk(self, obs: Any = None, *, return_future: bool = False, seed: int | None = None,
+                      generator: Any = None, num_steps: int | None = None) -> dict[str, np.ndarray]:
+        """``{"actions": B,1,D}``; ``B``: the observation's batch (1 without arrays). Sample ``i`` draws
+        ``uniform(-1, 1, (1, D))`` from its source, so one generator per sample reproduces each alone."""
+        _check_chunk_request("RandomPolicy", return_future, num_steps)
+        sources = _noise_sources(self.rng, seed, generator, _batch_size(obs), "RandomPolicy")
+        return {"actions": np.stack([src.uniform(-1.0, 1.0, (1, self.action_dim)) for src in sources])}
+
+
+def _batch_size(obs: Any) -> int:
+    """``B`` of an observation (``proprio`` first, else the first camera's RGB); 1 when it holds no arrays."""
+    if not isinstance(obs, Mapping):
+        return 1
+    candidates = [obs.get("proprio"), *(obs.get("rgb") or {}).values()]
+    for x in candidates:
+        shape = getattr(x, "shape", None)
+        if shape:
+            return int(shape[0])
+    return 1
 
 
 def make_expert(task: str, noise: float = 0.05, seed: int = 0) -> ExpertPolicy:

@@ -13,8 +13,8 @@ Evaluated chunk: the first chunk predicted at a step ``t_c >= t_g`` (the chunk p
 when one is; until it is chosen every chunk is predicted with ``return_future=True``, and every chunk with
 the monitor on; asking for the future changes no action). Its predicted depth of ``camera`` depicts step ``t_c + H`` (``H``: the
 policy's ``action_horizon``); the depth and the target-object mask rendered at that step are put into
-the policy's view (:func:`sawam.analysis.worldmodel.policy_view`: the 90 % centre crop when the policy
-crops, else the resize), ``K`` with :func:`~sawam.analysis.failure.view_intrinsics`. Policies without a
+the policy's view (:func:`sawam.data.augment.policy_view`: the 90 % centre crop when the policy
+crops, else the resize), ``K`` with :func:`~sawam.sim.failure.view_intrinsics`. Policies without a
 predicted future depth (experts, random, RGB-only) get the *static* predictor: the depth observed at
 ``t_g`` stands for the prediction of step ``t_g + H`` (``meta["predictor"] == "static"``).
 
@@ -33,8 +33,13 @@ from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
+import torch
 
 from ..batch import to_numpy
+from ..data.augment import policy_view
+from .env import target_mask
+from .failure import FailureMonitor, object_error, view_intrinsics
+from .records import FORMAT, write_record
 
 DEFAULT_HORIZON = 8  # due offset for the static predictor when the policy declares no action_horizon
 
@@ -48,8 +53,8 @@ def policy_view_info(policy) -> dict[str, Any]:
     if pc is not None:
         return {"image_size": tuple(pc.image_size), "crop": bool(cfg.train.augment),
                 "action_horizon": int(pc.action_horizon), "crop_assumed": False}
-    if hasattr(policy, "metadata"):
-        m = policy.metadata()
+    m = getattr(policy, "metadata", None) if getattr(policy, "needs_observation", True) else None
+    if m is not None:  # sawam.protocols.PolicyMetadata (a PolicyClient's); experts / random observe nothing
         return {"image_size": tuple(m.image_size), "crop": bool(getattr(m, "test_time_crop", True)),
                 "action_horizon": int(m.action_horizon), "crop_assumed": not hasattr(m, "test_time_crop")}
     return {"image_size": None, "crop": False, "action_horizon": getattr(policy, "action_horizon", None),
@@ -60,8 +65,6 @@ class FailureProbe:
     """Grasp detection, the failure record and the online monitor of one runner (see the module docstring)."""
 
     def __init__(self, cfg, env, policy, info: dict[str, Any], chunked: bool) -> None:
-        from ..analysis.failure import FailureMonitor, view_intrinsics
-
         self.cfg, self.env = cfg, env
         self.camera = cfg.failure_camera
         if self.camera not in env.cameras:
@@ -168,17 +171,11 @@ class FailureProbe:
 
     def _in_view(self, frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Clean depth, target mask and RGB of the probe camera in the policy's view."""
-        from .env import target_mask
-
         d = frame.depth[self.camera]
         m = target_mask(frame.masks[self.camera])
         rgb = frame.rgb[self.camera]
         if tuple(d.shape) == self.size and not self.view["crop"]:
             return d, m, rgb
-        import torch
-
-        from ..analysis.worldmodel import policy_view
-
         cfg = SimpleNamespace(policy=SimpleNamespace(image_size=self.size))
         r, dv, mv = policy_view(cfg, torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1)))[None],
                                 torch.from_numpy(d)[None], torch.from_numpy(m)[None], self.view["crop"])
@@ -204,9 +201,6 @@ class FailureProbe:
 
     def finish(self, success: bool, length: int) -> dict[str, Any]:
         """Write the rollout's record (with ``failure_records``) and return its fields for the eval report."""
-        from ..analysis.failure import object_error
-        from ..analysis.records import FORMAT, write_record
-
         out: dict[str, Any] = {}
         if self.monitor is not None:
             hist = self.monitor.history

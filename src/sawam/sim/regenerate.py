@@ -4,7 +4,7 @@
     sawam regenerate --source data/lift --out data/lift_224 --image-size 224
 
 Sources: a dataset folder sawam can read (LeRobot v3) whose episodes carry ``states`` and
-``meta["task"]`` (everything ``sawam collect`` writes), or an :class:`~sawam.data.episode.EpisodeSource`,
+``meta["task"]`` (everything ``sawam collect`` writes), or an :class:`~sawam.formats.episode.EpisodeSource`,
 or a LIBERO-style HDF5 file rendered by ``scripts/libero/regenerate_libero.py`` in the LIBERO
 environment (:func:`read_rendered_hdf5`; those episodes already hold the new RGB-D and only get the
 no-op filter and the dataset writer here).
@@ -25,7 +25,14 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
+from tqdm import tqdm
+
+from ..formats.episode import Episode
+from ..formats.lerobot import LeRobotDataset, LeRobotWriter
+from .collect import to_episode
+from .env import SimEnv
 
 
 def noop_mask(actions: np.ndarray, eps: float = 1e-4) -> np.ndarray:
@@ -48,7 +55,6 @@ def _open_source(source) -> Any:
     path = Path(source)
     if path.is_file() and path.suffix in (".h5", ".hdf5"):
         return read_rendered_hdf5(path)
-    from ..data.lerobot import LeRobotDataset
 
     return LeRobotDataset(path)
 
@@ -81,10 +87,6 @@ def read_rendered_hdf5(path: str | os.PathLike) -> _Episodes:
         data/demo_N/obs/{CAM}_rgb T,H,W,3 uint8 (top-down), {CAM}_depth T,H,W float32 metres,
                         {CAM}_extrinsics T,4,4;  data/demo_N/intrinsics/{CAM} 3,3
     """
-    import h5py
-
-    from ..data.episode import Episode
-
     eps = []
     with h5py.File(path, "r") as f:
         root = f["data"]
@@ -104,8 +106,6 @@ def read_rendered_hdf5(path: str | os.PathLike) -> _Episodes:
 
 
 def _subset(ep, keep: np.ndarray, meta: dict):
-    from ..data.episode import Episode
-
     idx = np.nonzero(keep)[0]
     return Episode(rgb={c: v[idx] for c, v in ep.rgb.items()}, depth={c: v[idx] for c, v in ep.depth.items()},
                    proprio=ep.proprio[idx], actions=ep.actions[idx], instruction=ep.instruction, success=ep.success,
@@ -115,8 +115,6 @@ def _subset(ep, keep: np.ndarray, meta: dict):
 
 def _render_episode(env, ep, mode: str, keep: np.ndarray) -> tuple[Any, str | None]:
     """(rendered Episode, None) or (None, reason it failed)."""
-    from .collect import to_episode
-
     states = ep.states
     frames, actions = [], []
     if mode == "states":
@@ -155,16 +153,12 @@ def regenerate(source, out: str | os.PathLike, *, cameras: Sequence[str] | None 
     src = _open_source(source)
     n = len(src)
     if sink is None:
-        from ..data.lerobot import LeRobotWriter
-
         sink = LeRobotWriter(out, fps=int(fps or getattr(src, "fps", 20)), robot_type="panda", rgb_storage=rgb_storage)
     envs: dict[str, Any] = {}
     report: dict[str, Any] = {"source": str(getattr(src, "path", source)), "mode": mode, "episodes_in": 0,
                               "episodes_out": 0, "dropped": [], "noops_dropped": 0, "steps_in": 0, "steps_out": 0}
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=n, desc="regenerate", unit="ep")
     t0 = time.perf_counter()
     try:
@@ -190,8 +184,6 @@ def regenerate(source, out: str | os.PathLike, *, cameras: Sequence[str] | None 
                     reason = "no meta['task'] to build the environment from"
                 else:
                     if task not in envs:
-                        from .env import SimEnv
-
                         envs[task] = SimEnv(task, cameras=cameras or tuple(ep.cameras), image_size=image_size)
                     env = envs[task]
                     fp = ep.meta.get("model_fingerprint")

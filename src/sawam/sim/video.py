@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import av
 import numpy as np
 
 _LUT: np.ndarray | None = None
@@ -81,7 +82,6 @@ class RolloutVideo:
     def write(self) -> Path | None:
         if not self.frames:
             return None
-        import av
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         h, w = self.frames[0].shape[:2]

@@ -27,11 +27,12 @@ from pathlib import Path
 from typing import Any
 
 from ..config import SAWAMConfig
-from ..data.episode import EpisodeSource
 from ..data.latent_cache import LatentCache
 from ..data.samples import TrainingDataset, collate
-from ..data.stats import DatasetStats, load_or_compute_stats, open_dataset
+from ..data.stats import DatasetStats, load_or_compute_stats
 from ..depth_fit import depth_codec_for
+from ..formats.dataset import open_dataset
+from ..formats.episode import EpisodeSource
 from ..io import read_json, write_json
 from ..policy import SAWAMPolicy
 from . import checkpoint as ckpt

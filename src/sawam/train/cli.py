@@ -129,7 +129,7 @@ def cmd_train(args) -> int:
 
 def cmd_train_tokenizer(args) -> int:
     from ..config import VAEConfig
-    from ..data.stats import open_dataset
+    from ..formats.dataset import open_dataset
     from ..models.vae_training import FramePool, TokenizerTraining, train_tokenizer
 
     pool = FramePool.from_source(open_dataset(args.data), max_frames=args.max_frames, seed=args.seed)

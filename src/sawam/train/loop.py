@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
 
 from ..compiling import compile_module
 from ..config import SAWAMConfig
@@ -279,8 +281,6 @@ class Trainer:
         if not self.info.is_main:
             return
         if self._tb is None:
-            from torch.utils.tensorboard import SummaryWriter
-
             self._tb = SummaryWriter(str(self.run_dir / "tb"), purge_step=self._start + 1)  # hide replayed steps
         for k, v in metrics.items():
             if isinstance(v, (int, float)) and math.isfinite(v):
@@ -293,8 +293,6 @@ class Trainer:
         stop = min(stop or t.max_steps, t.max_steps)
         bar = None
         if self.progress and self.info.is_main:
-            from tqdm import tqdm
-
             bar = tqdm(total=stop, initial=self.step, desc="train", dynamic_ncols=True)
         if (t.compile == "auto" and self._step_model is self.model and not self.parallel.sharded
                 and t.max_steps >= AUTO_COMPILE_STEPS):  # the run's length, so a resumed run decides alike

@@ -8,9 +8,9 @@ import pytest
 import torch
 from sklearn.metrics import roc_auc_score
 
-from sawam.analysis.failure import FailureMonitor, backproject, object_error, pixel_rays, roc_report, view_intrinsics
-from sawam.analysis.records import iter_records, read_record, write_record
 from sawam.data.augment import center_crop
+from sawam.sim.failure import FailureMonitor, backproject, object_error, pixel_rays, roc_report, view_intrinsics
+from sawam.sim.records import iter_records, read_record, write_record
 
 K = np.array([[30.0, 0.0, 15.5], [0.0, 28.0, 11.5], [0.0, 0.0, 1.0]])
 

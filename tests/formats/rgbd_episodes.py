@@ -6,7 +6,7 @@ import json
 import h5py
 import numpy as np
 
-from sawam.data.episode import Episode
+from sawam.formats.episode import Episode
 
 CAMERAS = ("wrist", "agentview")
 OBS_PREFIX = {"wrist": "robot0_eye_in_hand", "agentview": "agentview"}

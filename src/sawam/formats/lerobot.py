@@ -134,7 +134,7 @@ class LeRobotDataset:
         return self._sizes[camera]
 
     def depth_spec(self, camera: str) -> DepthSpec:
-        """How ``camera``'s depth is stored (see ``sawam.data.lerobot_depth``)."""
+        """How ``camera``'s depth is stored (see ``sawam.formats.lerobot_depth``)."""
         return self._depth[camera]
 
     def verify_files(self) -> None:

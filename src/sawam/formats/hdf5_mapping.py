@@ -1,6 +1,6 @@
-"""How a robomimic-style HDF5 file maps onto :class:`~sawam.data.episode.Episode`: the key mapping, its presets
-and the conventions the reader (:mod:`sawam.data.hdf5`) and the writer (:mod:`sawam.data.hdf5_write`) share
-(image flips, demo order, attribute text). See :mod:`sawam.data.hdf5` for the file layout.
+"""How a robomimic-style HDF5 file maps onto :class:`~sawam.formats.episode.Episode`: the key mapping, its presets
+and the conventions the reader (:mod:`sawam.formats.hdf5`) and the writer (:mod:`sawam.formats.hdf5_write`) share
+(image flips, demo order, attribute text). See :mod:`sawam.formats.hdf5` for the file layout.
 """
 from __future__ import annotations
 

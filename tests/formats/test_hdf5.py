@@ -5,8 +5,8 @@ import h5py
 import numpy as np
 import pytest
 
-from sawam.data.hdf5 import PRESETS, HDF5Dataset, HDF5Mapping, instruction_from_filename, write_hdf5
-from sawam.data.lerobot import LeRobotDataset, LeRobotWriter
+from sawam.formats.hdf5 import PRESETS, HDF5Dataset, HDF5Mapping, instruction_from_filename, write_hdf5
+from sawam.formats.lerobot import LeRobotDataset, LeRobotWriter
 
 from .rgbd_episodes import make_episodes, write_robomimic
 from .test_lerobot import VIDEO_MAX_MEAN_ABS, VIDEO_MIN_PSNR_DB, psnr
@@ -179,9 +179,9 @@ def test_write_hdf5_is_atomic(tmp_path, eps):
 
 
 def test_the_mapping_module_is_what_reader_and_writer_share():
-    """HDF5Mapping and its conventions live in sawam.data.hdf5_mapping (reader and writer import them from there,
-    no cycle); sawam.data.hdf5 re-exports the public names."""
-    from sawam.data import hdf5, hdf5_mapping, hdf5_write
+    """HDF5Mapping and its conventions live in sawam.formats.hdf5_mapping (reader and writer import them from there,
+    no cycle); sawam.formats.hdf5 re-exports the public names."""
+    from sawam.formats import hdf5, hdf5_mapping, hdf5_write
 
     assert hdf5.HDF5Mapping is hdf5_mapping.HDF5Mapping is hdf5_write.HDF5Mapping
     assert hdf5.PRESETS is hdf5_mapping.PRESETS and hdf5.write_hdf5 is hdf5_write.write_hdf5

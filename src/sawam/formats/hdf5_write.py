@@ -1,4 +1,4 @@
-"""Write Episodes as a robomimic-style HDF5 file (the layout ``sawam.data.hdf5`` reads), atomically."""
+"""Write Episodes as a robomimic-style HDF5 file (the layout ``sawam.formats.hdf5`` reads), atomically."""
 from __future__ import annotations
 
 import json

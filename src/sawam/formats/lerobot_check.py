@@ -134,7 +134,7 @@ def validate_lerobot_v3(root, *, decode_videos: bool = True) -> None:
 
 def sawam_feature_problems(where: str, feats: dict[str, dict]) -> list[str]:
     """What sawam's reader refuses in the features: RGB cameras not ``[H, W, 3]`` and depth features it
-    cannot read (see ``sawam.data.lerobot_depth``); the reader raises the same messages."""
+    cannot read (see ``sawam.formats.lerobot_depth``); the reader raises the same messages."""
     problems, sizes = [], {}
     for key, ft in feats.items():
         if key.startswith(RGB_PREFIX) and ft.get("dtype") in ("video", "image") and not is_depth_feature(key, ft):

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sawam.data.lerobot import LeRobotDataset, LeRobotWriter
+from sawam.formats.lerobot import LeRobotDataset, LeRobotWriter
 
 from . import lerobot_fixture as fx
 

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from sawam.analysis.masks import attach_masks, mask_file, masks_root, read_episode_masks, write_episode_masks
+from sawam.formats.masks import attach_masks, mask_file, masks_root, read_episode_masks, write_episode_masks
 
 LABELS = {"background": 0, "arm": 1, "gripper": 2, "target": 3}
 

@@ -17,7 +17,7 @@ One file per closed-loop rollout, written by the evaluator, read by ``sawam fail
 ``N`` > 1 stacks several evaluated frames (e.g. several horizons); the rollout's error is the ``reduce``
 (``mean`` or ``max``) over its frames' finite errors.
 
-``<name>.json``: an error computed online (e.g. by :class:`~sawam.analysis.failure.FailureMonitor`):
+``<name>.json``: an error computed online (e.g. by :class:`~sawam.sim.failure.FailureMonitor`):
 ``{"format": "sawam-rollout-v1", "success": bool, "object_error": float | null, ...meta}``, or a list of
 such objects (or ``{"rollouts": [...]}``) in one file.
 """

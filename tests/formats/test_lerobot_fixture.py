@@ -12,9 +12,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from sawam.data.lerobot import LeRobotDataset, LeRobotWriter, check_lerobot_v3
-from sawam.data.lerobot_frames import column_numpy
 from sawam.data.stats import load_or_compute_stats, stats_path
+from sawam.formats.lerobot import LeRobotDataset, LeRobotWriter, check_lerobot_v3
+from sawam.formats.lerobot_frames import column_numpy
 
 from . import lerobot_fixture as fx
 
@@ -279,7 +279,7 @@ def test_unit_from_info_overrides_the_dtype(tmp_path):
 
 # ------------------------------------------------------------------------------- videos checked before statistics
 def test_stats_refuse_missing_or_short_videos_before_writing(tmp_path):
-    from sawam.data.lerobot_video import encode_video
+    from sawam.formats.lerobot_video import encode_video
 
     video = "videos/observation.images.agentview/chunk-000/file-000.mp4"
     root = copy_fixture(tmp_path, "missing")
@@ -305,7 +305,7 @@ def test_stats_refuse_missing_or_short_videos_before_writing(tmp_path):
 
 
 def test_bad_depth_maps_name_file_episode_and_feature(tmp_path):
-    from sawam.data.lerobot_video import encode_video
+    from sawam.formats.lerobot_video import encode_video
 
     key_v, key_i = "observation.images.agentview_depth", "observation.images.wrist_depth"
     root = to_lerobot06(tmp_path)

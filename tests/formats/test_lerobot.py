@@ -6,8 +6,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from sawam.data.lerobot import LeRobotDataset, LeRobotWriter, check_lerobot_v3
-from sawam.data.lerobot_schema import DEFAULT_FEATURES, INFO_KEYS, STAGING_DIR, read_info
+from sawam.formats.lerobot import LeRobotDataset, LeRobotWriter, check_lerobot_v3
+from sawam.formats.lerobot_schema import DEFAULT_FEATURES, INFO_KEYS, STAGING_DIR, read_info
 
 from .rgbd_episodes import make_episode, make_episodes
 

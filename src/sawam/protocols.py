@@ -1,0 +1,178 @@
+"""The policy protocol: what every policy in sawam answers, local or remote, learned or scripted.
+
+    from sawam.protocols import Policy, PolicyMetadata
+
+    def run(policy: Policy, env) -> None:
+        meta = policy.metadata                        # cameras, image size, dims, chunk length, action space
+        policy.reset(seed=0)                          # clear the action queue, restart the noise stream
+        chunk = policy.predict_chunk(obs)["actions"]  # B,H,D
+        action = policy.select_action(obs)            # B,D: the next action; a new chunk every n_exec calls
+
+Implemented by :class:`sawam.policy.SAWAMPolicy`, :class:`sawam.client.PolicyClient` (the same calls against a
+policy server), :class:`sawam.sim.experts.ExpertPolicy` and :class:`sawam.sim.experts.RandomPolicy`; the policy
+server (:mod:`sawam.serve.server`) calls nothing else on the policy it serves.
+
+Calls:
+
+- ``predict_chunk(obs, *, return_future=False, seed=None, generator=None, num_steps=None) -> dict``:
+  ``obs`` follows :mod:`sawam.batch` (``rgb {cam: B,3,H,W uint8}``, ``depth {cam: B,H,W metres}``,
+  ``proprio B,P``, ``instruction``); the result holds ``actions: B,H,D`` (``H = metadata.action_horizon``,
+  ``D = metadata.action_dim``) and, where the policy has them, ``value: B`` and with ``return_future``
+  ``future_rgb {cam: B,3,H,W}``, ``future_depth {cam: B,H,W}``, ``future_proprio: B,P``. A policy that
+  predicts no future frames raises ``ValueError`` for ``return_future=True``; ``num_steps`` (denoising
+  steps) applies to diffusion policies only, the others refuse anything but ``None`` the same way.
+- ``select_action(obs) -> B,D``: the next action of the policy's queue; a new chunk is predicted every
+  ``metadata.n_exec`` calls. The scripted experts act in one simulator and return ``D`` (no batch axis), as
+  their collection loop has always taken them.
+- ``reset(seed=None)``: empty the action queue and restart the noise stream (see below).
+- ``metadata`` (property): a :class:`PolicyMetadata`.
+- ``needs_observation`` (attribute): False for policies that never look at ``obs`` (the privileged experts
+  and the random policy), so a caller may skip rendering.
+
+Seeding contract: a policy owns one noise stream. ``reset(seed)`` restarts it from ``seed`` (``None``: the
+policy's default seed, for :class:`~sawam.policy.SAWAMPolicy` its config's ``seed``), so the same
+``reset(seed)`` followed by the same calls gives the same actions. One call can override the stream without
+advancing it: ``predict_chunk(seed=s)`` draws from a fresh stream seeded with ``s`` (the chunk a freshly
+``reset(s)`` policy predicts first); ``predict_chunk(generator=g)`` draws from ``g`` (a CPU
+``torch.Generator``, advanced by the call) or from ``g[i]`` for sample ``i`` (a sequence of one generator per
+sample: each sample draws what it would draw alone, so a batch of independent episodes reproduces each
+episode). ``seed`` and ``generator`` together are an error. The HTTP client cannot take a local generator
+(the server draws the noise) and raises ``ValueError`` for one; it seeds through ``seed`` and ``reset``.
+
+This module is a foundation: numpy-free and torch-free at import, so the client stays torch-free. With
+Python 3.11, ``isinstance(obj, Policy)`` evaluates ``obj.metadata`` (a :class:`~sawam.client.PolicyClient`
+then asks its server once; the answer is cached).
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+if TYPE_CHECKING:
+    import torch
+
+# what ``cfg.policy.action_space`` may say: relative end-effector moves (robosuite OSC_POSE, LIBERO),
+# absolute end-effector waypoints (the key-step UR5 mode, sawam.serve.keystep) or joint targets
+ACTION_SPACES = ("delta_eef", "abs_eef_waypoint", "joint")
+
+
+class MetadataError(ValueError):
+    """A :class:`PolicyMetadata` field (``field``) that is missing, unknown or out of range."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"policy metadata: {field}: {message}")
+        self.field = field
+
+
+def _int(name: str, v: Any, lo: int) -> None:
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise MetadataError(name, f"expected an int >= {lo}, got {v!r}")
+
+
+def _bool(name: str, v: Any) -> None:
+    if not isinstance(v, bool):
+        raise MetadataError(name, f"expected a bool, got {v!r}")
+
+
+@dataclass(frozen=True)
+class PolicyMetadata:
+    """What a caller needs to build observations for a policy and to execute its actions.
+
+    ``cameras``: the camera names ``obs["rgb"]`` (and ``obs["depth"]`` when ``with_depth``) must hold, in the
+    policy's order; empty for a policy that reads no image (the scripted experts, the random policy), whose
+    ``image_size`` is then ``None``. ``image_size``: ``(H, W)`` pixels of every camera. ``proprio_dim``: the
+    length ``P`` of ``obs["proprio"]`` (0: not read). ``action_horizon`` ``H`` and ``n_exec``: a chunk holds
+    ``H`` actions of ``action_dim`` values, of which ``select_action`` executes ``n_exec`` (1 <= n_exec <= H).
+    ``action_space``: one of :data:`ACTION_SPACES`. ``uses_instruction``: whether ``obs["instruction"]`` can
+    change the actions.
+    """
+
+    cameras: tuple[str, ...]
+    image_size: tuple[int, int] | None
+    action_dim: int
+    proprio_dim: int
+    action_horizon: int
+    n_exec: int
+    with_depth: bool
+    action_space: str
+    uses_instruction: bool
+
+    def __post_init__(self) -> None:
+        cams = self.cameras
+        if isinstance(cams, str) or not isinstance(cams, Sequence) \
+                or not all(isinstance(c, str) and c for c in cams) or len(set(cams)) != len(cams):
+            raise MetadataError("cameras", f"expected unique non-empty camera names, got {cams!r}")
+        object.__setattr__(self, "cameras", tuple(cams))
+        size = self.image_size
+        if size is None:
+            if cams:
+                raise MetadataError("image_size", f"cameras {list(cams)} need an image size (H, W), got None")
+        else:
+            if isinstance(size, str) or not isinstance(size, Sequence) or len(size) != 2 \
+                    or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in size):
+                raise MetadataError("image_size", f"expected (H, W) positive ints or None, got {size!r}")
+            if not cams:
+                raise MetadataError("image_size", f"a policy without cameras has no image size, got {size!r}")
+            object.__setattr__(self, "image_size", (size[0], size[1]))
+        _int("action_dim", self.action_dim, 1)
+        _int("proprio_dim", self.proprio_dim, 0)
+        _int("action_horizon", self.action_horizon, 1)
+        _int("n_exec", self.n_exec, 1)
+        if self.n_exec > self.action_horizon:
+            raise MetadataError("n_exec", f"expected 1 <= n_exec <= action_horizon ({self.action_horizon}), "
+                                          f"got {self.n_exec}")
+        _bool("with_depth", self.with_depth)
+        if self.with_depth and not cams:
+            raise MetadataError("with_depth", "depth needs at least one camera (cameras is empty)")
+        if self.action_space not in ACTION_SPACES:
+            raise MetadataError("action_space", f"expected one of {list(ACTION_SPACES)}, got {self.action_space!r}")
+        _bool("uses_instruction", self.uses_instruction)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: tuples as lists; ``PolicyMetadata.from_dict(m.to_dict()) == m``."""
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d["cameras"] = list(self.cameras)
+        d["image_size"] = None if self.image_size is None else list(self.image_size)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "PolicyMetadata":
+        """From :meth:`to_dict`'s form (lists or tuples); a missing or unknown key is a :class:`MetadataError`."""
+        if not isinstance(d, Mapping):
+            raise MetadataError("(all)", f"expected a mapping of fields, got {type(d).__name__}")
+        names = [f.name for f in fields(cls)]
+        missing = [n for n in names if n not in d]
+        if missing:
+            raise MetadataError(missing[0], f"missing (expected the fields {names})")
+        unknown = sorted(set(d) - set(names))
+        if unknown:
+            raise MetadataError(unknown[0], f"unknown field (expected the fields {names})")
+        return cls(**{n: d[n] for n in names})
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """The calls every sawam policy answers (the module docstring has the shapes and the seeding contract)."""
+
+    needs_observation: bool
+
+    @property
+    def metadata(self) -> PolicyMetadata: ...
+
+    def predict_chunk(self, obs: Mapping[str, Any], *, return_future: bool = False, seed: int | None = None,
+                      generator: "torch.Generator | Sequence[torch.Generator] | None" = None,
+                      num_steps: int | None = None) -> dict[str, Any]:
+        """``{"actions": B,H,D, ...}`` for the observation batch ``obs``."""
+        ...
+
+    def select_action(self, obs: Mapping[str, Any]) -> Any:
+        """``B,D``: the next action of the queue (a new chunk every ``metadata.n_exec`` calls)."""
+        ...
+
+    def reset(self, seed: int | None = None) -> None:
+        """Empty the action queue; restart the noise stream from ``seed`` (``None``: the policy's default)."""
+        ...
+
+
+__all__ = ["ACTION_SPACES", "MetadataError", "Policy", "PolicyMetadata"]

@@ -1,0 +1,227 @@
+"""One environment, one policy, one episode at a time: :class:`EpisodeRunner`, used by :mod:`sawam.sim.evaluate`
+(one runner per process) and :mod:`sawam.sim.lockstep` (several runners sharing one policy, stepped together).
+
+An episode is a generator (:meth:`EpisodeRunner.episode`) that yields a :class:`ChunkRequest` whenever the
+policy must predict a new chunk and receives the policy's output (a batch of one); it returns the episode's
+record. :meth:`EpisodeRunner.run` answers the requests with the runner's own policy, one call each; the
+lockstep player answers the requests of several episodes with one batched ``predict_chunk``. Both play the
+same code, so they produce the same episodes.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+import time
+from collections.abc import Generator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..batch import to_numpy
+from .env import SimEnv
+from .experts import ExpertPolicy, RandomPolicy
+from .perturb import Perturbation, PerturbationSpec
+from .video import RolloutVideo
+
+
+@dataclass(frozen=True)
+class ChunkRequest:
+    """What an episode asks of the policy: a chunk for ``obs`` (a batch of one, :mod:`sawam.batch`), with the
+    decoded future frames when ``return_future``. ``episode_seed``: the seed the policy's noise stream was
+    reset to for this episode (a batched caller draws this episode's noise from a generator with that seed)."""
+
+    obs: dict[str, Any]
+    return_future: bool
+    episode_seed: int
+
+
+def episode_seed(seed: int, index: int) -> int:
+    """The seed of episode ``index`` under run seed ``seed`` (a 32-bit hash of both)."""
+    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
+
+
+
+def load_policy(spec: Any, task: str):
+    """A policy object from a spec (see the module docstring)."""
+    if not isinstance(spec, (str, os.PathLike)):
+        is_policy = hasattr(spec, "select_action") or hasattr(spec, "predict_chunk")
+        return spec if is_policy and not isinstance(spec, type) else spec()
+    spec = str(spec)
+    if spec == "random":
+        return RandomPolicy()
+    if spec == "expert" or spec.startswith("expert:"):
+        return ExpertPolicy(task, noise=float(spec.partition(":")[2] or 0.05))
+    if spec.startswith(("http://", "https://")):
+        from ..client import PolicyClient
+
+        return PolicyClient(spec)
+    from ..policy import SAWAMPolicy
+
+    return SAWAMPolicy.from_pretrained(spec)
+
+
+def policy_info(policy) -> dict[str, Any]:
+    """cameras, image_size, n_exec from a policy's ``metadata`` (:class:`sawam.protocols.PolicyMetadata`; a
+    policy without cameras, such as the scripted experts, gives None for both); a bare object without
+    ``metadata`` gives None and its ``n_exec`` attribute, if any."""
+    meta = getattr(policy, "metadata", None)
+    if meta is None or callable(meta):
+        return {"cameras": None, "image_size": None, "n_exec": getattr(policy, "n_exec", None)}
+    return {"cameras": tuple(meta.cameras) or None, "image_size": meta.image_size, "n_exec": int(meta.n_exec)}
+
+
+def policy_env(task: str, info: dict[str, Any], cameras: Sequence[str] | None = None,
+               image_size: tuple[int, int] | None = None, horizon: int | None = None):
+    """The :class:`~sawam.sim.env.SimEnv` a policy acts in: ``cameras`` / ``image_size`` when given, else the
+    policy's (``policy_info``), else wrist + agentview at 128 px."""
+    return SimEnv(task, cameras=cameras or info["cameras"] or ("wrist", "agentview"),
+                  image_size=tuple(image_size or info["image_size"] or (128, 128)), horizon=horizon)
+
+
+def _hwc(img: np.ndarray) -> np.ndarray:
+    return np.transpose(img, (1, 2, 0)) if img.ndim == 3 and img.shape[0] == 3 and img.shape[-1] != 3 else img
+
+
+@contextmanager
+def torch_threads(n: int | None):
+    if n is None or "torch" not in sys.modules:
+        yield
+        return
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+class EpisodeRunner:
+    """One env + one policy; ``run(seed, index)`` plays one episode and returns its record."""
+
+    def __init__(self, cfg: "EvalConfig", policy_spec: Any, policy: Any = None) -> None:  # noqa: F821
+        """``cfg``: a :class:`~sawam.sim.evaluate.EvalConfig`; ``policy``: an already loaded policy to share
+        (``policy_spec`` then only names it in failure records)."""
+        self.cfg = cfg
+        self.policy = policy if policy is not None else load_policy(policy_spec, cfg.task)
+        info = policy_info(self.policy)
+        self.n_exec = cfg.n_exec or info["n_exec"]
+        self.needs_obs = getattr(self.policy, "needs_observation", True)
+        self.chunked = self.needs_obs and hasattr(self.policy, "predict_chunk")
+        self.env = policy_env(cfg.task, info, cfg.cameras, cfg.image_size, cfg.horizon)
+        self.probe = None
+        if cfg.failure_records or cfg.monitor is not None:
+            from .probe import FailureProbe
+
+            name = str(policy_spec) if isinstance(policy_spec, (str, os.PathLike)) else type(self.policy).__name__
+            self.probe = FailureProbe(cfg, self.env, self.policy, {"spec": name}, self.chunked)
+
+    def _observe(self, pert: Perturbation | None, step: int, masks: bool = False, for_policy: bool = True):
+        """``(clean frame, policy frame)``: the render, and (``for_policy``) the render with the pixel
+        perturbations of env step ``step`` applied (drawn per step, so the same for every policy)."""
+        hook = pert.scene_hook if pert is not None and pert.needs_scene_hook else None
+        frame = self.env.observe(scene_hook=hook, masks=masks)
+        if not for_policy:
+            return frame, None
+        return frame, (frame if pert is None else pert.apply(frame, step=step))
+
+    def run(self, seed: int, index: int, perturb: PerturbationSpec | None = None) -> dict[str, Any]:
+        """Play episode ``index`` of run seed ``seed`` under ``perturb`` (None: ``cfg.perturb``); returns its record."""
+        steps = self.episode(seed, index, perturb)
+        try:
+            request = next(steps)
+            while True:
+                request = steps.send(self.policy.predict_chunk(request.obs, return_future=request.return_future))
+        except StopIteration as done:
+            return done.value
+
+    def episode(self, seed: int, index: int, perturb: PerturbationSpec | None = None
+                ) -> Generator[ChunkRequest, dict[str, Any], dict[str, Any]]:
+        """Episode ``index`` of run seed ``seed`` as a generator: yields a :class:`ChunkRequest` whenever a new
+        chunk is due, is sent the policy's output for it, and returns the record."""
+        cfg, env, policy = self.cfg, self.env, self.policy
+        spec = cfg.perturb if perturb is None else perturb
+        s = episode_seed(seed, index)
+        t0 = time.perf_counter()
+        pert = Perturbation(spec, s, env=env) if spec.active else None
+        if pert is not None:
+            pert.reset_env(env)  # the seeded reset, plus the robot-initial-state / object-layout perturbations
+        else:
+            env.reset(seed=s)
+        instruction = pert.instruction(env.spec) if pert is not None else env.instruction
+        policy.reset(seed=s)
+        if hasattr(policy, "attach"):
+            policy.attach(env)
+        chunked, probe = self.chunked, self.probe
+        if probe is not None:
+            probe.reset(seed, index, s)
+        video = None
+        if cfg.video_dir and index < cfg.videos:
+            video = RolloutVideo(Path(cfg.video_dir) / f"{cfg.task}_seed{seed}_ep{index:03d}.mp4",
+                                 with_future=chunked)
+        queue: list[np.ndarray] = []
+        futures: dict[int, tuple[dict, dict]] = {}
+        shown: tuple[dict, dict] = ({}, {})
+        success, renders, length, final, t = False, 0, None, None, -1
+        limit = env.horizon + 256  # after the episode ends, a pending failure record may need a few more steps
+        while t + 1 < limit:
+            t += 1
+            if length is not None and not (probe is not None and probe.record_pending):
+                break
+            live = length is None
+            frame = None
+            probe_due = probe is not None and probe.due(t)
+            wants = (video is not None and live) or (self.needs_obs and not (chunked and queue))
+            if wants or probe_due:
+                clean, frame = self._observe(pert, t, masks=probe_due, for_policy=wants)
+                renders += int(wants and live)
+                if probe_due:
+                    probe.on_frame(t, clean)
+            obs = frame.policy_obs(instruction) if frame is not None else None
+            if chunked:
+                if not queue:
+                    out = yield ChunkRequest(obs, video is not None or (probe is not None and probe.wants_future), s)
+                    acts = to_numpy(out["actions"])[0]
+                    queue = list(acts[: self.n_exec or len(acts)])
+                    if video is not None and "future_rgb" in out:
+                        futures[t + len(acts)] = ({c: _hwc(to_numpy(v)[0]) for c, v in out["future_rgb"].items()},
+                                                  {c: to_numpy(v)[0] for c, v in out.get("future_depth", {}).items()})
+                    if probe is not None:
+                        probe.on_chunk(t, out)
+                action = queue.pop(0)
+            else:
+                action = to_numpy(policy.select_action(obs)).reshape(-1)
+            if probe is not None and probe.on_action(t, action):  # static predictor: the frame at the grasp
+                probe.on_frame(t, clean if probe_due else self._observe(pert, t, masks=True, for_policy=False)[0])
+            if video is not None and live:
+                due = [k for k in futures if k <= t]
+                if due:
+                    shown = futures.pop(max(due))
+                    for k in due:
+                        futures.pop(k, None)
+                video.add(frame.rgb, frame.depth, *shown)
+            _, _, ok = env.step(action)
+            if live and (ok or t + 1 >= env.horizon):
+                success, length = bool(ok), t + 1
+                final = hashlib.sha1(np.ascontiguousarray(env.get_state()).tobytes()).hexdigest()[:12]
+                if probe is not None:
+                    probe.ended = True
+        path = video.write() if video is not None else None
+        rec = {"seed": int(seed), "index": int(index), "episode_seed": s, "success": bool(success),
+               "length": length, "renders": renders, "final_state": final, "wall_s": time.perf_counter() - t0,
+               "video": str(path) if path else None}
+        if pert is not None and pert.initial:
+            rec["perturbation"] = dict(pert.initial)  # the episode's instruction / joint offset / object centres
+        if probe is not None:
+            rec.update(probe.finish(success, length))
+        return rec
+
+    def close(self) -> None:
+        self.env.close()
+        if hasattr(self.policy, "close"):
+            self.policy.close()

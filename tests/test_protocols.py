@@ -1,0 +1,157 @@
+"""The policy protocol: PolicyMetadata's validation and round trip, and the seeding contract on the policies."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from sawam.protocols import ACTION_SPACES, MetadataError, Policy, PolicyMetadata
+from sawam.sim.experts import ExpertPolicy, RandomPolicy
+
+GOOD = {"cameras": ("wrist", "agentview"), "image_size": (64, 48), "action_dim": 7, "proprio_dim": 9,
+        "action_horizon": 16, "n_exec": 8, "with_depth": True, "action_space": "delta_eef", "uses_instruction": True}
+
+
+def test_metadata_round_trips_through_json():
+    m = PolicyMetadata(**GOOD)
+    d = json.loads(json.dumps(m.to_dict()))
+    assert d["cameras"] == ["wrist", "agentview"] and d["image_size"] == [64, 48]
+    back = PolicyMetadata.from_dict(d)
+    assert back == m and back.cameras == ("wrist", "agentview") and back.image_size == (64, 48)
+    blind = PolicyMetadata(**{**GOOD, "cameras": (), "image_size": None, "with_depth": False})
+    assert PolicyMetadata.from_dict(json.loads(json.dumps(blind.to_dict()))) == blind
+    assert ACTION_SPACES == ("delta_eef", "abs_eef_waypoint", "joint")
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("action_space", "joint_pos", r"action_space: expected one of \['delta_eef', 'abs_eef_waypoint', 'joint'\]"),
+    ("n_exec", 17, r"n_exec: expected 1 <= n_exec <= action_horizon \(16\), got 17"),
+    ("n_exec", 0, r"n_exec: expected an int >= 1, got 0"),
+    ("action_dim", True, r"action_dim: expected an int >= 1, got True"),
+    ("proprio_dim", -1, r"proprio_dim: expected an int >= 0"),
+    ("cameras", ("wrist", "wrist"), r"cameras: expected unique non-empty camera names"),
+    ("cameras", "wrist", r"cameras: expected unique"),
+    ("image_size", None, r"image_size: cameras \['wrist', 'agentview'\] need an image size"),
+    ("image_size", (64, 0), r"image_size: expected \(H, W\) positive ints"),
+    ("with_depth", 1, r"with_depth: expected a bool, got 1"),
+    ("uses_instruction", "yes", r"uses_instruction: expected a bool"),
+])
+def test_each_bad_field_is_named(field, value, message):
+    with pytest.raises(MetadataError, match=message) as e:
+        PolicyMetadata(**{**GOOD, field: value})
+    assert e.value.field == field and str(e.value).startswith("policy metadata: ")
+
+
+def test_from_dict_names_missing_and_unknown_fields():
+    d = PolicyMetadata(**GOOD).to_dict()
+    with pytest.raises(MetadataError, match="n_exec: missing") as e:
+        PolicyMetadata.from_dict({k: v for k, v in d.items() if k != "n_exec"})
+    assert e.value.field == "n_exec"
+    with pytest.raises(MetadataError, match="crop: unknown field"):
+        PolicyMetadata.from_dict({**d, "crop": True})
+    with pytest.raises(MetadataError, match="depth needs at least one camera"):
+        PolicyMetadata(**{**GOOD, "cameras": (), "image_size": None})
+    with pytest.raises(MetadataError, match="a policy without cameras has no image size"):
+        PolicyMetadata(**{**GOOD, "cameras": (), "with_depth": False})
+
+
+@pytest.fixture(scope="module")
+def sawam_policy():
+    from sawam import SAWAMPolicy
+    from tests.helpers import codec_for, micro_config, synthetic_batch
+
+    cfg = micro_config()
+    return SAWAMPolicy.build(cfg, codec=codec_for(cfg, synthetic_batch(cfg, batch=4, future=False)))
+
+
+@pytest.fixture(scope="module")
+def sawam_obs(sawam_policy):
+    from tests.helpers import synthetic_batch
+
+    return synthetic_batch(sawam_policy.cfg, batch=2, future=False)
+
+
+def test_sawam_policy_metadata_is_its_config(sawam_policy):
+    pc, m = sawam_policy.cfg.policy, sawam_policy.metadata
+    assert isinstance(sawam_policy, Policy) and sawam_policy.needs_observation
+    assert (m.cameras, m.image_size, m.with_depth) == (tuple(pc.cameras), tuple(pc.image_size), pc.with_depth)
+    assert (m.action_dim, m.proprio_dim, m.action_horizon, m.n_exec) == (7, 9, 8, 4)
+    assert m.action_space == "delta_eef" and m.uses_instruction
+    c, h, w = sawam_policy.latent_frame_shape
+    assert c == sawam_policy.cfg.tokenizer.vae.z_dim and (h, w) == tuple(sawam_policy.cfg.latent_hw)
+
+
+def _actions(out):
+    a = out["actions"]
+    return a.numpy() if hasattr(a, "numpy") else np.asarray(a)
+
+
+def _seeding_contract(policy, obs, one, atol=0.0):
+    """``reset(s)`` restarts the stream; ``seed=s`` is that stream's first chunk and does not advance the
+    policy's own; one generator per sample gives each sample what it draws alone (``one(i)``: sample i alone;
+    ``atol``: what a batch of 2 vs 1 may change in float rounding of the model, not in the noise)."""
+    policy.reset(seed=5)
+    first, second = _actions(policy.predict_chunk(obs)), _actions(policy.predict_chunk(obs))
+    assert not np.array_equal(first, second)  # the stream advanced
+    policy.reset(seed=5)
+    assert np.array_equal(_actions(policy.predict_chunk(obs, seed=11)), _actions(policy.predict_chunk(obs, seed=11)))
+    assert np.array_equal(_actions(policy.predict_chunk(obs)), first)  # seed= left the stream where it was
+    assert np.array_equal(_actions(policy.predict_chunk(obs, seed=5)), first)
+    g, again = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    a, b = _actions(policy.predict_chunk(obs, generator=g)), _actions(policy.predict_chunk(obs, generator=g))
+    assert not np.array_equal(a, b)  # the call advanced g
+    assert np.array_equal(_actions(policy.predict_chunk(obs, generator=again)), a)
+    assert np.array_equal(_actions(policy.predict_chunk(obs, generator=again)), b)
+    if hasattr(policy, "noise_generator"):  # a SAWAMPolicy's own stream is such a generator
+        assert np.array_equal(a, first) and np.array_equal(b, second)
+        g = policy.noise_generator(5)
+        assert np.array_equal(_actions(policy.predict_chunk(obs, generator=g)), first)
+    gens = [torch.Generator().manual_seed(20 + i) for i in range(2)]
+    both = _actions(policy.predict_chunk(obs, generator=gens))
+    for i in range(2):
+        alone = _actions(policy.predict_chunk(one(i), generator=[torch.Generator().manual_seed(20 + i)]))
+        np.testing.assert_allclose(both[i:i + 1], alone, rtol=0, atol=atol)
+    with pytest.raises(ValueError, match="seed or generator, not both"):
+        policy.predict_chunk(obs, seed=1, generator=g)
+    with pytest.raises(ValueError, match="one torch.Generator or 2 of them"):
+        policy.predict_chunk(obs, generator=gens[:1])
+
+
+def test_seeding_contract_of_the_sawam_policy(sawam_policy, sawam_obs):
+    def one(i):
+        return {k: ({c: x[i:i + 1] for c, x in v.items()} if isinstance(v, dict) else
+                    v[i:i + 1] if hasattr(v, "shape") else [v[i]] if isinstance(v, list) else v)
+                for k, v in sawam_obs.items()}
+
+    _seeding_contract(sawam_policy, sawam_obs, one, atol=1e-5)
+
+
+def test_random_policy_implements_the_protocol():
+    pol = RandomPolicy(seed=3, action_dim=5)
+    assert isinstance(pol, Policy) and not pol.needs_observation
+    m = pol.metadata
+    assert (m.cameras, m.image_size, m.action_dim, m.proprio_dim, m.action_horizon, m.n_exec) == ((), None, 5, 0, 1, 1)
+    assert not m.with_depth and not m.uses_instruction and m.action_space == "delta_eef"
+    obs = {"proprio": np.zeros((2, 9), np.float32)}
+    out = pol.predict_chunk(obs)["actions"]
+    assert out.shape == (2, 1, 5) and np.all(np.abs(out) <= 1.0)
+    assert pol.predict_chunk(None)["actions"].shape == (1, 1, 5)
+    pol.reset(seed=3)
+    np.testing.assert_array_equal(pol.select_action(None), RandomPolicy(seed=3, action_dim=5).predict_chunk()
+                                  ["actions"][0, 0])  # predict_chunk draws what select_action draws
+    _seeding_contract(pol, obs, lambda i: {"proprio": obs["proprio"][i:i + 1]})
+    for kw, msg in (({"return_future": True}, "predicts no future frames"), ({"num_steps": 5}, "no denoising")):
+        with pytest.raises(ValueError, match=msg):
+            pol.predict_chunk(obs, **kw)
+
+
+def test_expert_metadata_and_refusals_without_a_simulator():
+    expert = ExpertPolicy("Lift", seed=0)
+    assert isinstance(expert, Policy) and not expert.needs_observation
+    assert expert.metadata == RandomPolicy(action_dim=7).metadata  # no images, 1-step delta_eef chunks
+    with pytest.raises(RuntimeError, match="attach"):
+        expert.predict_chunk(None)
+    with pytest.raises(ValueError, match="predicts no future frames"):
+        expert.predict_chunk(None, return_future=True)
+    with pytest.raises(ValueError, match="one torch.Generator or 1 of them"):
+        expert.predict_chunk(None, generator=[torch.Generator(), torch.Generator()])
