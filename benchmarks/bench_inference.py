@@ -89,7 +89,7 @@ def cases_for(policy, obs, mode: str, args) -> dict:
     c["fast + future decode"] = fast(return_future=True)
     c["fast"] = fast()
     if mode == "independent":
-        c["fast, contiguous VAE input"] = with_attr(fast(), "_vae_channels_last", False)
+        c["fast, contiguous VAE input"] = with_attr(fast(), "channels_last", False, obj=policy.encoder)
         c["fast, diffusers' DiT forward"] = with_attr(fast(), "reference_dit", True, policy.denoiser)
     if not args.no_bf16:
         c["fast, bf16 autocast (DiT)"] = with_attr(fast(), "_inference_dtype", torch.bfloat16)

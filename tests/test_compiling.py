@@ -26,7 +26,7 @@ def test_cache_dir_order(monkeypatch, tmp_path):
 
 def _latent_batch(policy, b=2, seed=0):
     g = torch.Generator().manual_seed(seed)
-    c, h, w = policy._frame_shape()
+    c, h, w = policy.latent_frame_shape
     pc = policy.cfg.policy
     return {"latents": torch.randn(b, c, len(policy.layout), h, w, generator=g),
             "proprio": torch.rand(b, pc.proprio_dim, generator=g) * 2 - 1,

@@ -61,13 +61,13 @@ def test_contiguous_vae_input_agrees_to_rounding(policy_and_batch):
     fast = pol.predict_chunk(batch, seed=1)["actions"]
     ref = _straightforward_predict_chunk(pol, batch, seed=1, return_future=False, channels_last=False)["actions"]
     assert (fast - ref).abs().max() < 1e-4
-    pol._vae_channels_last = False
+    pol.encoder.channels_last = False
     try:
         contiguous = pol.predict_chunk(batch, seed=1)["actions"]
         assert (contiguous - ref).abs().max() < 1e-5
         assert not torch.equal(contiguous, torch.zeros_like(contiguous))
     finally:
-        pol._vae_channels_last = None
+        pol.encoder.channels_last = None
 
 
 def test_inference_cache_is_rebuilt_on_moves_and_never_saved(policy_and_batch, tmp_path):

@@ -132,8 +132,10 @@ def test_rgb_only_baseline_is_the_same_code_with_one_switch(batch):
     obs = {k: v for k, v in batch.items() if k != "depth"}
     out = pol.predict_chunk(obs, return_future=True, seed=0)
     assert out["actions"].shape == (2, 8, 7) and "future_depth" not in out
-    loss, _ = pol.compute_loss({k: v for k, v in batch.items() if "depth" not in k})
-    assert torch.isfinite(loss)
+    loss, _ = pol.compute_loss({k: v for k, v in batch.items() if "depth" not in k},
+                               generator=torch.Generator().manual_seed(0))
+    with_depth_keys, _ = pol.compute_loss(batch, generator=torch.Generator().manual_seed(0))
+    assert loss.item() > 0 and torch.equal(loss, with_depth_keys)  # depth in the batch is ignored, not read
 
 
 def test_sequence_mode_encodes_only_the_causal_prefix(batch):
@@ -146,7 +148,10 @@ def test_sequence_mode_encodes_only_the_causal_prefix(batch):
     assert prefix.shape[2] == n and (prefix - full[:, :, :n]).abs().max() < 1e-5
     out = pol.predict_chunk(batch, return_future=True, seed=0)
     assert out["future_rgb"]["wrist"].shape == (2, 3, 32, 32)
-    assert torch.isfinite(pol.compute_loss(batch)[0])
+    from_pixels, _ = pol.compute_loss(batch, generator=torch.Generator().manual_seed(0))
+    cached = {**batch, "latents": pol.encode_latents(batch)}
+    from_latents, _ = pol.compute_loss(cached, generator=torch.Generator().manual_seed(0))
+    assert from_pixels.item() > 0 and torch.equal(from_pixels, from_latents)  # what a sequence-mode cache trains on
 
 
 def _dit_output_grad(policy, batch, monkeypatch) -> torch.Tensor:

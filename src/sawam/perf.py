@@ -42,9 +42,9 @@ from typing import Any
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from . import batch as K
 from .config import DiTConfig, SAWAMConfig
 from .diffusion import karras_sigmas, sample_2ab
+from .observation import Observation
 
 # ----------------------------------------------------------------------------------------- FLOP counting
 
@@ -265,33 +265,35 @@ def _straightforward_predict_chunk(policy, obs: Mapping[str, Any], *, seed: int 
     Same sampler, noise draws and DiT inputs on the conditioning slots as ``policy.predict_chunk``, so the
     actions agree exactly in fp32 (the denoised slots start from noise; in ``sequence`` mode the causal
     prefix of the full clip is the prefix encoded alone). ``channels_last``: the VAE input layout (None:
-    the policy's own choice, so only what is computed differs; False: contiguous, as Cosmos does).
+    the policy's own choice, so only what is computed differs; False: contiguous, as Cosmos does). Only the
+    policy's public surface is used: ``input_transform``, ``encoder``, ``text``, ``pack_sequence``,
+    ``noise_stream``, ``autocast``, ``chunk_outputs``.
     """
     policy.eval()
-    pc, lay, cfg, enc = policy.cfg.policy, policy.layout, policy.cfg.diffusion, policy.encoder
-    pix = policy._pixels(obs, future=False, crop=policy.cfg.train.augment if crop is None else crop)
-    b = next(iter(pix.values())).shape[0]
-    dev = policy.device
-    proprio = policy.normalization.proprio.normalize(policy._vector(obs, K.PROPRIO, pc.proprio_dim, b))
-    text = policy.text(policy._instructions(obs, b), dev)
+    pc, lay, cfg, enc, dev = policy.cfg.policy, policy.layout, policy.cfg.diffusion, policy.encoder, policy.device
+    obs = Observation.from_mapping(obs, meta=policy.metadata, resize=True)
+    inputs = policy.input_transform
+    pix = inputs.pixels(obs, crop=policy.cfg.train.augment if crop is None else crop, device=dev)
+    b = obs.batch_size
+    proprio = inputs.proprio(obs.proprio, device=dev)
+    text = policy.text(list(obs.instruction), dev)
     black = torch.full((b, 3, *pc.image_size), policy.cfg.tokenizer.blank_value, device=dev)
     # what Cosmos-Policy feeds the VAE for each slot at inference: every slot's frame given, none left out
     frames = {s.name: pix[f"{s.kind.value}/{s.camera}"] if s.is_image else black for s in lay.slots}
     raw = enc.encode_sequence(frames, channels_last=enc.vae_channels_last(dev) if channels_last is None
                               else channels_last)
-    cond = policy._pack(raw, {"proprio": proprio})
+    cond = policy.pack_sequence(raw, {"proprio": proprio})
     cond_frames = ~lay.target_frames(dev)
-    noise = torch.randn(cond.shape, generator=policy._rng(seed)).to(dev)
+    noise = torch.randn(cond.shape, generator=policy.noise_stream(seed)).to(dev)
     x = torch.where(cond_frames.view(1, 1, -1, 1, 1), cond, cfg.sigma_max * noise)
 
     def denoise(x_t: torch.Tensor, sigma: float) -> torch.Tensor:
         return policy.denoiser(x_t, torch.full((b,), sigma, device=dev), cond, cond_frames, text)
 
     sigmas = karras_sigmas(num_steps or cfg.num_steps, cfg.sigma_min, cfg.sigma_max, cfg.rho)
-    with policy._autocast():
+    with policy.autocast():
         x0 = sample_2ab(denoise, x, sigmas)
-    return policy._chunk_outputs(x0, raw, return_future)
-
+    return policy.chunk_outputs(x0, raw, return_future)
 
 __all__ = ["MODULATIONS", "DiTFlops", "ModuleTimer", "count_flops", "dit_forward_flops", "dit_tokens",
            "interleaved", "matmul_peak", "median", "policy_dit_flops", "sync"]

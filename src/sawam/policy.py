@@ -23,7 +23,6 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -32,15 +31,16 @@ from .compiling import enable_cache as enable_compile_cache
 from .config import SAWAMConfig
 from .depth import DepthCodec
 from .diffusion import karras_sigmas, sample_2ab, sample_training_sigma, weighted_x0_loss
-from .images import as_tensor, model_to_rgb, resize_depth, rgb_to_model
+from .images import as_tensor, model_to_rgb
 from .io import atomic_dir, read_json, read_safetensors, write_json, write_safetensors
 from .layout import SlotKind, tile
 from .models.slot_encoder import slot_encoder
 from .models.text import CACHE_ONLY_KINDS, CachedEmbeddingsOnly
 from .models.text_cache import InstructionEmbedder, TextEmbeddingCache
 from .normalize import Normalization
-from .observation import Observation, channels_first, validate_images
+from .observation import Observation
 from .protocols import PolicyMetadata
+from .transforms import PolicyInputs, PolicyOutputs
 
 FORMAT_VERSION = 1
 
@@ -55,8 +55,8 @@ class SAWAMPolicy(nn.Module):
         self.layout = cfg.layout()
         self.tokenizer = tokenizer
         self.denoiser = denoiser
-        self.normalization = normalization
         normalization.check_dims(cfg.policy.action_dim, cfg.policy.proprio_dim)
+        self._normalization = normalization
         if cfg.policy.with_depth:
             if codec is None:
                 raise ValueError("this policy uses depth: fit a DepthCodec on the training depth and pass it")
@@ -65,7 +65,8 @@ class SAWAMPolicy(nn.Module):
                 raise ValueError(f"the depth codec has no bounds for cameras {missing} (it has {list(codec.bounds)})")
             if codec.mode != cfg.policy.depth_mode:
                 raise ValueError(f"depth codec mode {codec.mode!r} differs from the config's {cfg.policy.depth_mode!r}")
-        self.codec = codec
+        self._codec = codec
+        self._build_transforms()
         self.text = text or instruction_embedder(cfg.text)  # T5: cached embeddings only
         self._queue: torch.Tensor | None = None
         self._generator_seed = cfg.seed
@@ -128,33 +129,47 @@ class SAWAMPolicy(nn.Module):
         """``C,h,w`` of one latent frame (VAE channels, latent height and width)."""
         return self._frame_shape()
 
+    # ------------------------------------------------------------------ transforms
+    @property
+    def normalization(self) -> Normalization:
+        return self._normalization
+
+    @normalization.setter
+    def normalization(self, value: Normalization) -> None:
+        value.check_dims(self.cfg.policy.action_dim, self.cfg.policy.proprio_dim)
+        self._normalization = value
+        self._build_transforms()
+
+    @property
+    def codec(self) -> DepthCodec | None:
+        return self._codec
+
+    @codec.setter
+    def codec(self, value: DepthCodec | None) -> None:
+        self._codec = value
+        self._build_transforms()
+
+    def _build_transforms(self) -> None:
+        """``input_transform`` / ``output_transform`` (:mod:`sawam.transforms`) of the current normalisation and
+        depth codec; rebuilt whenever either is assigned."""
+        from .data.augment import center_crop
+
+        self.input_transform = PolicyInputs.build(self.layout, self.metadata, self._normalization, self._codec,
+                                                  center_crop)
+        self.output_transform = PolicyOutputs.build(self._normalization)
+
     # ------------------------------------------------------------------ observation -> pixels
     def _pixels(self, obs: Mapping[str, Any], future: bool, crop: bool = False) -> dict[str, torch.Tensor]:
-        """Image slots' model inputs ``B,3,H,W`` in [-1,1], keyed by slot name.
+        """Image slots' model inputs ``B,3,H,W`` in [-1,1], keyed by slot name, on the policy's device
+        (``input_transform.pixels``: :class:`~sawam.transforms.ImageInputs`).
 
         ``obs``: an :class:`~sawam.observation.Observation` (checked: read as it is) or a training batch
-        (:mod:`sawam.batch` keys; its current or ``future`` images are checked here by
+        (:mod:`sawam.batch` keys; its current or ``future`` images are checked by
         :func:`~sawam.observation.validate_images`). ``crop``: the test-time view of a policy trained with
         augmentation (the centred 90%-area crop, resized to the model's size), so a raw camera image is seen as
         the training crops were.
         """
-        if crop:
-            from .data.augment import center_crop
-        if isinstance(obs, Observation) and not future:
-            obs_rgb, obs_depth = obs.rgb, obs.depth
-        else:
-            obs_rgb, obs_depth, _ = validate_images(obs, meta=self.metadata, resize=True, future=future)
-        size, dev, out = self.cfg.policy.image_size, self.device, {}
-        for slot in self.layout.image_slots(future):
-            cam = slot.camera
-            if slot.kind is SlotKind.RGB:
-                x = channels_first(obs_rgb[cam])  # B,3,H,W uint8 with the strides it was given in
-                x = (torch.from_numpy(x) if isinstance(x, np.ndarray) else x).to(dev)
-                out[slot.name] = rgb_to_model(center_crop(x, size) if crop else x, size)
-            else:
-                x = as_tensor(obs_depth[cam], f"depth/{cam}").to(dev).to(torch.float32)
-                out[slot.name] = self.codec.encode(center_crop(x, size) if crop else resize_depth(x, size), cam)
-        return out
+        return self.input_transform.pixels(obs, crop=crop, future=future, device=self.device)
 
     def _vector(self, obs: Mapping[str, Any], key: str, size: int, batch: int) -> torch.Tensor:
         """``B,size`` float32 on the device: an Observation's proprio (checked already), or a batch's vector."""
@@ -186,16 +201,6 @@ class SAWAMPolicy(nn.Module):
         """Raw latents ``B,C,upto,h,w`` of slots ``[0, upto)``; vector slots hold placeholders."""
         return self.encoder.encode_sequence(pixels, upto)
 
-    @property
-    def _vae_channels_last(self) -> bool | None:
-        """The VAE input layout at inference (``self.encoder.channels_last``): None, channels-last on CPU only
-        (measured there); True / False force it."""
-        return self.encoder.channels_last
-
-    @_vae_channels_last.setter
-    def _vae_channels_last(self, value: bool | None) -> None:
-        self.encoder.channels_last = value
-
     @torch.no_grad()
     def encode_latents(self, batch: Mapping[str, Any]) -> torch.Tensor:
         """``B,C,T,h,w`` tokenizer latents of every slot of a training batch (current and future images);
@@ -207,7 +212,7 @@ class SAWAMPolicy(nn.Module):
         h, w = self.cfg.latent_hw
         return (self.cfg.tokenizer.vae.z_dim, h, w)
 
-    def _pack(self, latents: torch.Tensor, vectors: Mapping[str, torch.Tensor]) -> torch.Tensor:
+    def pack_sequence(self, latents: torch.Tensor, vectors: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """Full ``B,C,T,h,w`` from raw latents (first slots) and normalised vectors; rest zero."""
         parts = {s.name: latents[:, :, s.index] for s in self.layout.slots[: latents.shape[2]] if not s.is_vector}
         parts.update(vectors)
@@ -227,7 +232,7 @@ class SAWAMPolicy(nn.Module):
         The metrics (``loss``, ``action_l1_norm``, ``sigma_mean``) are detached 0-d tensors on the device,
         so a training step never waits for the device; read them (``float``) only when logging.
         """
-        pc, norm, lay = self.cfg.policy, self.normalization, self.layout
+        pc, lay = self.cfg.policy, self.layout
         if K.LATENTS in batch:
             latents = as_tensor(batch[K.LATENTS], K.LATENTS).to(self.device, torch.float32)
             b = latents.shape[0]
@@ -240,15 +245,16 @@ class SAWAMPolicy(nn.Module):
         actions = as_tensor(batch[K.ACTIONS], K.ACTIONS).to(self.device, torch.float32)
         if actions.shape != (b, pc.action_horizon, pc.action_dim):
             raise ValueError(f"{K.ACTIONS}: expected ({b}, {pc.action_horizon}, {pc.action_dim}), got {tuple(actions.shape)}")
-        vectors = {"proprio": norm.proprio.normalize(self._vector(batch, K.PROPRIO, pc.proprio_dim, b)),
-                   "future_proprio": norm.proprio.normalize(self._vector(batch, K.FUTURE_PROPRIO, pc.proprio_dim, b)),
-                   "action": norm.action.normalize(actions)}
+        inputs = self.input_transform
+        vectors = {"proprio": inputs.proprio(self._vector(batch, K.PROPRIO, pc.proprio_dim, b)),
+                   "future_proprio": inputs.proprio(self._vector(batch, K.FUTURE_PROPRIO, pc.proprio_dim, b)),
+                   "action": inputs.actions(actions)}
         if pc.with_value:
             if K.VALUE not in batch:
                 raise KeyError(f"batch has no {K.VALUE!r} (expected B values in [-1,1])")
             value = as_tensor(batch[K.VALUE], K.VALUE).reshape(-1, 1)
             vectors["value"] = self._vector({K.VALUE: value}, K.VALUE, 1, b)
-        x0 = self._pack(latents, vectors)
+        x0 = self.pack_sequence(latents, vectors)
         weights = self._loss_weights(batch, b)
         cfg = self.cfg.diffusion
         sigma, noise = self._training_noise(x0.shape, generator, sample_seeds)
@@ -291,7 +297,9 @@ class SAWAMPolicy(nn.Module):
         return w
 
     # ------------------------------------------------------------------ inference
-    def _rng(self, seed: int | None) -> torch.Generator:
+    def noise_stream(self, seed: int | None = None) -> torch.Generator:
+        """The CPU generator ``predict_chunk(seed=seed)`` draws its noise from: a fresh one seeded ``seed``, else
+        the policy's own stream (advanced by every such draw, restarted by ``reset``)."""
         if seed is not None:
             return torch.Generator().manual_seed(int(seed))
         if self._generator is None:
@@ -309,7 +317,7 @@ class SAWAMPolicy(nn.Module):
         for the batch, or one per sample: sample ``i`` then draws exactly what it would draw alone from
         ``generator[i]``), else from the policy's own stream (restarted by ``reset``)."""
         if generator is None:
-            return torch.randn(out.shape, generator=self._rng(seed), out=out)
+            return torch.randn(out.shape, generator=self.noise_stream(seed), out=out)
         if seed is not None:
             raise ValueError("predict_chunk: pass seed or generator, not both")
         if isinstance(generator, torch.Generator):
@@ -350,7 +358,7 @@ class SAWAMPolicy(nn.Module):
         obs = Observation.from_mapping(obs, meta=self.metadata, resize=True)  # the one check (shapes only if built)
         pix = self._pixels(obs, future=False, crop=self.cfg.train.augment if crop is None else crop)
         b = next(iter(pix.values())).shape[0]
-        proprio = self.normalization.proprio.normalize(self._vector(obs, K.PROPRIO, pc.proprio_dim, b))
+        proprio = self.input_transform.proprio(self._vector(obs, K.PROPRIO, pc.proprio_dim, b))
         texts = self._instructions(obs, b)
         bufs = self._inference_buffers()
         text = bufs.text(self, texts)
@@ -364,14 +372,16 @@ class SAWAMPolicy(nn.Module):
         def denoise(x_t: torch.Tensor, sigma: float) -> torch.Tensor:
             return self.denoiser(x_t, sigma_batch[sigma], cond, cond_frames, text)
 
-        with self._autocast():
+        with self.autocast():
             x0 = sample_2ab(denoise, x, sigmas)
-        return self._chunk_outputs(x0, raw, return_future)
+        return self.chunk_outputs(x0, raw, return_future)
 
-    def _chunk_outputs(self, x0: torch.Tensor, raw: torch.Tensor, return_future: bool) -> dict[str, Any]:
-        """What ``predict_chunk`` returns, read from the denoised sequence ``x0: B,C,T,h,w``."""
+    def chunk_outputs(self, x0: torch.Tensor, raw: torch.Tensor, return_future: bool) -> dict[str, Any]:
+        """What ``predict_chunk`` returns, read from the denoised sequence ``x0: B,C,T,h,w`` (``raw``: the raw
+        prefix latents ``B,C,n,h,w``, used to decode the future frames with ``return_future``), through
+        ``output_transform``."""
         lay = self.layout
-        out: dict[str, Any] = {K.ACTIONS: self.normalization.action.unnormalize(lay.extract(x0, "action"))}
+        out: dict[str, Any] = {K.ACTIONS: self.output_transform.actions(lay.extract(x0, "action"))}
         if self.cfg.policy.with_value:
             out[K.VALUE] = lay.extract(x0, "value").clamp(-1.0, 1.0)
         if return_future:
@@ -381,7 +391,7 @@ class SAWAMPolicy(nn.Module):
     def _conditioning(self, pix: Mapping[str, torch.Tensor], proprio: torch.Tensor,
                       bufs: "_InferenceBuffers") -> tuple[torch.Tensor, torch.Tensor]:
         """The ``B,C,T,h,w`` conditioning sequence (the prefix written into a reused buffer, the denoised
-        slots zero): what ``_pack(_encode(pix, n), {"proprio": ...})`` computes, without encoding the blank
+        slots zero): what ``pack_sequence(_encode(pix, n), {"proprio": ...})`` computes, without encoding the blank
         frame again or building a new sequence every call (``self.encoder.encode_prefix``). Also returns the
         raw prefix latents ``B,C,n,h,w`` that ``_decode_future`` takes."""
         lay, n = self.layout, self.layout.num_conditioning
@@ -415,7 +425,8 @@ class SAWAMPolicy(nn.Module):
     def inference_dtype(self) -> torch.dtype:
         return self._inference_dtype
 
-    def _autocast(self):
+    def autocast(self):
+        """The context ``predict_chunk`` runs the DiT under (``set_inference_dtype``; none in float32)."""
         if self._inference_dtype == torch.float32:
             return contextlib.nullcontext()
         return torch.autocast(self.device.type, dtype=self._inference_dtype)
@@ -450,7 +461,7 @@ class SAWAMPolicy(nn.Module):
         images = self.encoder.decode_future(x0, raw)
         rgb = {s.camera: model_to_rgb(images[s.name]) for s in slots if s.kind is SlotKind.RGB}
         depth = {s.camera: self.codec.decode(images[s.name], s.camera) for s in slots if s.kind is SlotKind.DEPTH}
-        out = {K.FUTURE_RGB: rgb, K.FUTURE_PROPRIO: self.normalization.proprio.unnormalize(
+        out = {K.FUTURE_RGB: rgb, K.FUTURE_PROPRIO: self.output_transform.future_proprio(
             lay.extract(x0, "future_proprio"))}
         if depth:
             out[K.FUTURE_DEPTH] = depth

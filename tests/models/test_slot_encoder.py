@@ -186,8 +186,8 @@ def test_the_policy_forwards_its_vae_layout_setting_to_its_encoder():
 
     pol = SAWAMPolicy.build(micro_config(**{"policy.with_depth": False}))
     assert isinstance(pol.encoder, IndependentEncoder) and pol.encoder.tokenizer is pol.tokenizer
-    assert pol._vae_channels_last is None and pol.encoder.vae_channels_last(torch.device("cpu"))
-    pol._vae_channels_last = False
+    assert pol.encoder.channels_last is None and pol.encoder.vae_channels_last(torch.device("cpu"))
+    pol.encoder.channels_last = False
     assert pol.encoder.channels_last is False and not pol.encoder.vae_channels_last(torch.device("cpu"))
 
 

@@ -42,9 +42,9 @@ import numpy as np
 import torch
 
 from ..depth import DepthCodec
-from ..images import resize_depth, rgb_to_model
 from ..io import atomic_dir, read_json, write_json
 from ..models.slot_encoder import slot_encoder
+from ..transforms import ImageInputs
 from . import augment as A
 from .samples import build_vectors, future_index, transform_views
 from .stats import dataset_fingerprint
@@ -286,8 +286,10 @@ class LatentCache:
 
 def _episode_inputs(ep, cfg, codec, params, chunk: int) -> dict[str, torch.Tensor]:
     """Every frame of ``ep`` as model inputs ``T,3,h,w`` in [-1,1] per frame slot, through ``params``: the
-    dataset's transform (``transform_views``) then the policy's conversions (``rgb_to_model``, codec)."""
+    dataset's transform (``transform_views``) then the policy's image conversions (``ImageInputs``: the
+    ones ``SAWAMPolicy.input_transform`` applies at inference)."""
     pc, size, out = cfg.policy, tuple(cfg.policy.image_size), {}
+    images = ImageInputs(cfg.layout(), size, codec if pc.with_depth else None)
     parts: dict[str, list[torch.Tensor]] = {}
     for s0 in range(0, ep.length, chunk):
         rgb = {c: torch.from_numpy(np.ascontiguousarray(ep.rgb[c][s0:s0 + chunk].transpose(0, 3, 1, 2)))
@@ -296,9 +298,9 @@ def _episode_inputs(ep, cfg, codec, params, chunk: int) -> dict[str, torch.Tenso
             if pc.with_depth else {}
         rgb, dep = transform_views(rgb, dep, params, size)
         for c in pc.cameras:
-            parts.setdefault(f"rgb/{c}", []).append(rgb_to_model(rgb[c], size))
+            parts.setdefault(f"rgb/{c}", []).append(images.rgb(rgb[c]))
             if pc.with_depth:
-                parts.setdefault(f"depth/{c}", []).append(codec.encode(resize_depth(dep[c], size), c))
+                parts.setdefault(f"depth/{c}", []).append(images.depth(dep[c], c))
     for name, xs in parts.items():
         out[name] = torch.cat(xs)
     return out

@@ -58,6 +58,7 @@ from starlette.requests import ClientDisconnect
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from ..observation import Observation
+from ..transforms import Waypoints
 from .keystep import (
     ACTION_SPACE,
     WAYPOINT_NAMES,
@@ -83,6 +84,7 @@ from .protocol import (
 
 log = logging.getLogger("sawam.serve")
 DEFAULT_MAX_BODY_BYTES = ServerLimits.max_body_bytes
+WAYPOINTS = Waypoints(postprocess_waypoints)  # a waypoint policy's output transform (every chunk)
 CLOSE = {"Connection": "close"}  # on 408 / 413: the rest of the request is not read
 
 
@@ -245,7 +247,7 @@ class PolicyService:
             stream = sess.generator if sess is not None else self.policy.noise_generator(None)
             out = self.policy.predict_chunk(obs, generator=stream, **kw)
         if self.waypoint:
-            out = {**out, "actions": postprocess_waypoints(out["actions"])}
+            out = {**out, "actions": WAYPOINTS(out["actions"])}
         return out
 
     def _in_worker_step(self, obs: Observation, sess: _Session, sid: str) -> dict:

@@ -1,0 +1,152 @@
+"""sawam.transforms: each transform against the conversion it replaces, round trips, order, the policy's own."""
+import numpy as np
+import pytest
+import torch
+
+from sawam import SAWAMPolicy
+from sawam.data.augment import center_crop
+from sawam.images import resize_depth, rgb_to_model
+from sawam.normalize import Normalization
+from sawam.observation import Observation
+from sawam.serve.keystep import postprocess_waypoints
+from sawam.transforms import (
+    Compose,
+    ImageInputs,
+    NormalizeActions,
+    NormalizeProprio,
+    Transform,
+    UnnormalizeActions,
+    UnnormalizeProprio,
+    Waypoints,
+)
+from tests.helpers import codec_for, micro_config, synthetic_batch
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = micro_config()
+    batch = synthetic_batch(cfg, batch=2)
+    return cfg, batch, codec_for(cfg, batch)
+
+
+def _norm(cfg, seed=0) -> Normalization:
+    rng = np.random.default_rng(seed)
+    pc = cfg.policy
+    return Normalization.fit(rng.uniform(-3, 5, (50, pc.action_dim)).astype(np.float32),
+                             rng.uniform(-0.5, 2, (50, pc.proprio_dim)).astype(np.float32))
+
+
+def _raw_obs(cfg, hw=(40, 48), seed=1):
+    """An observation as a camera gives it: numpy B,H,W,3 uint8 at another size than the model's, depth in metres."""
+    rng = np.random.default_rng(seed)
+    pc = cfg.policy
+    rgb = {c: rng.integers(0, 256, (2, *hw, 3), dtype=np.uint8) for c in pc.cameras}
+    depth = {c: rng.uniform(0.1, 2.0, (2, *hw)).astype(np.float32) for c in pc.cameras}
+    return {"rgb": rgb, "depth": depth, "proprio": rng.uniform(-1, 1, (2, pc.proprio_dim)).astype(np.float32),
+            "instruction": ["lift", "stack"]}
+
+
+def test_image_inputs_compute_what_the_policy_computed_before(setup):
+    """Observation -> slots: rgb_to_model of the channels-first uint8, the codec of resize_depth, bit for bit."""
+    cfg, _, codec = setup
+    size = tuple(cfg.policy.image_size)
+    obs = Observation.from_mapping(_raw_obs(cfg), resize=True)
+    got = ImageInputs(cfg.layout(), size, codec)(obs)
+    assert sorted(got) == sorted(s.name for s in cfg.layout().image_slots(False))
+    for cam in cfg.policy.cameras:
+        rgb = torch.from_numpy(obs.rgb[cam].transpose(0, 3, 1, 2))
+        assert torch.equal(got[f"rgb/{cam}"], rgb_to_model(rgb, size))
+        depth = torch.from_numpy(obs.depth[cam]).to(torch.float32)
+        assert torch.equal(got[f"depth/{cam}"], codec.encode(resize_depth(depth, size), cam))
+        assert got[f"rgb/{cam}"].shape == (2, 3, *size) and got[f"rgb/{cam}"].abs().max() <= 1.0
+
+
+def test_a_crop_view_goes_before_the_conversions_and_the_codec(setup):
+    cfg, _, codec = setup
+    size = tuple(cfg.policy.image_size)
+    obs = Observation.from_mapping(_raw_obs(cfg), resize=True)
+    plain = ImageInputs(cfg.layout(), size, codec)
+    cropped = plain.with_view(crop=center_crop)
+    got, other = cropped(obs), plain(obs)
+    for cam in cfg.policy.cameras:
+        rgb = torch.from_numpy(obs.rgb[cam].transpose(0, 3, 1, 2))
+        assert torch.equal(got[f"rgb/{cam}"], rgb_to_model(center_crop(rgb, size), size))
+        depth = torch.from_numpy(obs.depth[cam])
+        assert torch.equal(got[f"depth/{cam}"], codec.encode(center_crop(depth, size), cam))
+        assert not torch.equal(got[f"rgb/{cam}"], other[f"rgb/{cam}"])
+        assert not torch.equal(got[f"depth/{cam}"], other[f"depth/{cam}"])
+
+
+def test_future_images_of_a_training_batch_and_the_missing_codec_error(setup):
+    cfg, batch, codec = setup
+    size = tuple(cfg.policy.image_size)
+    future = ImageInputs(cfg.layout(), size, codec, future=True)(batch)
+    assert sorted(future) == sorted(s.name for s in cfg.layout().image_slots(True))
+    cam = cfg.policy.cameras[0]
+    assert torch.equal(future[f"future_rgb/{cam}"], rgb_to_model(batch["future_rgb"][cam], size))
+    assert torch.equal(future[f"future_depth/{cam}"], codec.encode(batch["future_depth"][cam], cam))
+    with pytest.raises(ValueError, match="depth slots .*need a depth codec"):
+        ImageInputs(cfg.layout(), size, None)
+    rgb_only = micro_config(**{"policy.with_depth": False})
+    assert sorted(ImageInputs(rgb_only.layout(), size)(batch)) == [f"rgb/{c}" for c in sorted(rgb_only.policy.cameras)]
+
+
+def test_normalisation_transforms_match_the_normalizer_and_round_trip(setup):
+    cfg, batch, _ = setup
+    norm = _norm(cfg)
+    actions = torch.from_numpy(np.random.default_rng(2).uniform(-3, 5, (2, 8, cfg.policy.action_dim))
+                               .astype(np.float32))
+    target = UnnormalizeActions(norm).inverse
+    assert isinstance(target, NormalizeActions) and isinstance(target, Transform)
+    assert torch.equal(target(actions), norm.action.normalize(actions))
+    assert torch.equal(target(actions.numpy()), target(actions))  # numpy in, same float32 tensor out
+    assert torch.allclose(UnnormalizeActions(norm)(target(actions)), actions, atol=1e-5)
+    assert not torch.allclose(target(actions), actions, atol=0.1)  # not the identity
+    p = batch["proprio"]
+    assert torch.equal(NormalizeProprio(norm)(p), norm.proprio.normalize(p))
+    assert isinstance(NormalizeProprio(norm).inverse, UnnormalizeProprio)
+    assert torch.allclose(NormalizeProprio(norm).inverse(NormalizeProprio(norm)(p)), p, atol=1e-6)
+
+
+def test_compose_applies_in_order_and_inverts_in_reverse(setup):
+    cfg, batch, _ = setup
+    a, b = _norm(cfg, 0), _norm(cfg, 1)
+    p = batch["proprio"]
+    ab = Compose([NormalizeProprio(a), NormalizeProprio(b)])
+    assert torch.equal(ab(p), b.proprio.normalize(a.proprio.normalize(p)))
+    assert not torch.allclose(ab(p), Compose([NormalizeProprio(b), NormalizeProprio(a)])(p), atol=1e-3)
+    assert torch.allclose(ab.inverse(ab(p)), p, atol=1e-5)
+    with pytest.raises(TypeError, match="Waypoints"):
+        _ = Compose([NormalizeProprio(a), Waypoints(postprocess_waypoints)]).inverse
+
+
+def test_waypoints_after_unnormalising_is_the_servers_postprocessing():
+    """Key-step outputs: unnormalise, then renormalise and sign-canonicalise the quaternions."""
+    cfg = micro_config(**{"policy.action_dim": 8})
+    norm = _norm(cfg)
+    raw = torch.from_numpy(np.random.default_rng(3).uniform(-1, 1, (2, 3, 8)).astype(np.float32))
+    out = Compose([UnnormalizeActions(norm), Waypoints(postprocess_waypoints)])(raw)
+    want = postprocess_waypoints(norm.action.unnormalize(raw))
+    assert torch.equal(out, want)
+    q = out[..., 3:7]
+    assert torch.allclose(q.norm(dim=-1), torch.ones(2, 3), atol=1e-5) and (q[..., 3] >= 0).all()
+    assert not torch.allclose(out, norm.action.unnormalize(raw), atol=1e-3)  # it did change the quaternions
+
+
+def test_the_policy_builds_its_transforms_from_its_codec_and_normalisation(setup):
+    cfg, batch, codec = setup
+    pol = SAWAMPolicy.build(cfg, normalization=_norm(cfg), codec=codec)
+    obs = Observation.from_mapping(_raw_obs(cfg), meta=pol.metadata, resize=True)
+    pix = pol._pixels(obs, future=False, crop=True)
+    want = ImageInputs(pol.layout, cfg.policy.image_size, codec, crop=center_crop)(obs)
+    assert all(torch.equal(pix[k], want[k]) for k in want)
+    assert pol.input_transform.proprio.norm is pol.normalization
+    assert pol.output_transform.actions.norm is pol.normalization
+    other = codec_for(cfg, synthetic_batch(cfg, batch=2, seed=5))
+    pol.codec = other  # assigning the codec rebuilds the transforms
+    assert pol.input_transform.images.codec is other and pol.input_transform.cropped.codec is other
+    cam = cfg.policy.cameras[0]
+    assert torch.equal(pol._pixels(obs, future=False)[f"depth/{cam}"],
+                       other.encode(resize_depth(torch.from_numpy(obs.depth[cam]), cfg.policy.image_size), cam))
+    pol.normalization = _norm(cfg, 4)
+    assert pol.output_transform.future_proprio.norm is pol.normalization
