@@ -69,7 +69,7 @@ def policy_info(policy) -> dict[str, Any]:
     policy without cameras, such as the scripted experts, gives None for both); a bare object without
     ``metadata`` gives None and its ``n_exec`` attribute, if any."""
     meta = getattr(policy, "metadata", None)
-    if meta is None or callable(meta):
+    if meta is None:
         return {"cameras": None, "image_size": None, "n_exec": getattr(policy, "n_exec", None)}
     return {"cameras": tuple(meta.cameras) or None, "image_size": meta.image_size, "n_exec": int(meta.n_exec)}
 
