@@ -56,6 +56,16 @@ def test_short_demo_end_to_end(tmp_path):
     assert f"| linear | linear | {wins / 2:.0%} ({wins}/2) |" in table
     assert ablation_table(rows) in table
 
+    # a second training seed: its own run, the same latent cache, the evaluations pooled
+    rows = run_ablation(cfg, ["linear"], data=cfg.out / "data" / "lift_64px", train_seeds=(0, 1))
+    assert json.loads((cfg.out / "sawam_linear_seed1" / "config.json").read_text())["seed"] == 1
+    assert sorted(p.name for p in (cfg.out / "cache").iterdir() if "linear" in p.name) == ["sawam_linear_64px_d1"]
+    seed1 = rows["linear"]["seeds"][1]["eval"]
+    wins1 = _check_successes(seed1, episodes=2, horizon=20)
+    pooled = rows["linear"]["eval"]
+    assert pooled["episodes"] == 4 and pooled["success_rate"] == (wins + wins1) / 4
+    assert f"| 0: {wins / 2:.0%}, 1: {wins1 / 2:.0%} |" in write_ablation(cfg, rows).read_text()
+
 
 def test_demo_evaluates_the_shipped_checkpoints(tmp_path):
     """The default demo path: the shipped SA-WAM and RGB-only checkpoints are installed and evaluated, not trained."""

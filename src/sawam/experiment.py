@@ -2,7 +2,8 @@
 train, how they are evaluated; and the command-line options that set it. Imports nothing heavy (the CLI
 registration reads it); the steps that run it are in :mod:`sawam.pipeline`.
 
-A variant is RGB-only or RGB-D with one depth normalisation; its run directory is ``<out>/<variant_name>``.
+A variant is RGB-only or RGB-D with one depth normalisation; its run directory is ``<out>/<variant_name>``
+(``<out>/<variant_name>_seed<N>`` for training seed ``N`` other than 0).
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ class DemoConfig:
     eval_seed: int = 100  # evaluation episodes: episode_seed(100, i), disjoint from the collection seeds
     eval_seeds: tuple[int, ...] = ()  # several evaluation seeds (each ``eval_episodes`` episodes); () = (eval_seed,)
     collect_seed: int = 1000
+    train_seed: int = 0  # the run's ``seed``: train/validation split, initialisation, augmentation and noise draws
     workers: int = 2
     eval_batch: int = 1  # environments in lockstep per evaluation worker (sawam.sim.lockstep)
     videos: int = 2
@@ -45,13 +47,19 @@ class DemoConfig:
         """The evaluation seeds: ``eval_seeds`` when given, else ``(eval_seed,)``."""
         return tuple(self.eval_seeds) or (self.eval_seed,)
 
+    def run_name(self, with_depth: bool, depth_mode: str = "log") -> str:
+        """The run directory's name under ``out``: :func:`variant_name`, suffixed ``_seed<N>`` for a training seed
+        other than 0 (so seed 0 keeps the demo's names)."""
+        name = variant_name(with_depth, depth_mode)
+        return name if self.train_seed == 0 else f"{name}_seed{self.train_seed}"
+
     def policy_config(self, with_depth: bool, depth_mode: str = "log") -> SAWAMConfig:
         """The one config of a variant's run: the ``tiny`` preset with the shipped tokenizer and this protocol."""
         s = self.image_size
         return preset("tiny").replace(**{
             "tokenizer.weights": str(TOKENIZER_ASSET) if TOKENIZER_ASSET.is_dir() else None,
             "policy.cameras": list(self.cameras), "policy.image_size": [s, s], "policy.with_depth": with_depth,
-            "policy.depth_mode": depth_mode,
+            "policy.depth_mode": depth_mode, "seed": self.train_seed,
             "train.max_steps": self.steps, "train.batch_size": self.batch_size,
             "train.checkpoint_every": max(1, min(500, self.steps)), "train.val_every": max(1, min(500, self.steps)),
         })
@@ -82,7 +90,7 @@ def add_protocol_arguments(p, steps: int | None = None) -> None:
     p.add_argument("--draws", type=int, default=d.draws)
     p.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
     p.add_argument("--eval-seed", type=int, default=d.eval_seed)
-    p.add_argument("--eval-seeds", type=_seed_list, default=(),
+    p.add_argument("--eval-seeds", type=seed_list, default=(),
                    help="comma list of evaluation seeds, --eval-episodes each (overrides --eval-seed)")
     p.add_argument("--workers", type=int, default=d.workers)
     p.add_argument("--eval-batch", type=int, default=d.eval_batch,
@@ -90,7 +98,8 @@ def add_protocol_arguments(p, steps: int | None = None) -> None:
     p.add_argument("--quiet", action="store_true")
 
 
-def _seed_list(text: str) -> tuple[int, ...]:
+def seed_list(text: str) -> tuple[int, ...]:
+    """``"0,1,2"`` -> ``(0, 1, 2)``: distinct integers (an ``argparse`` type)."""
     try:
         seeds = tuple(int(x) for x in text.split(",") if x.strip())
     except ValueError:
@@ -107,4 +116,4 @@ def protocol_config(a, **kw) -> DemoConfig:
 
 
 __all__ = ["ABLATION_VARIANTS", "CHECKPOINT_ASSET", "PROTOCOL_FIELDS", "TOKENIZER_ASSET", "DemoConfig", "add_protocol_arguments",
-           "protocol_config", "variant_name"]
+           "protocol_config", "seed_list", "variant_name"]

@@ -58,17 +58,17 @@ def shipped_policy(cfg: DemoConfig, with_depth: bool) -> Path | None:
 
 
 def train_variant(cfg: DemoConfig, data: Path, with_depth: bool, depth_mode: str = "log") -> tuple[Path, dict]:
-    """Train (or finish training) one variant in ``<out>/<variant>``, from the latent cache
+    """Train (or finish training) one variant in ``<out>/<cfg.run_name(...)>``, from the latent cache
     ``<out>/cache/<variant>_<size>px_d<draws>`` (built when absent or stale); a run with a checkpoint
     resumes. Returns the run directory and the last metrics ({} when it had already finished)."""
     pcfg = cfg.policy_config(with_depth, depth_mode)
-    name = variant_name(with_depth, depth_mode)
+    name = cfg.run_name(with_depth, depth_mode)
     run = cfg.out / name
     point = resume_point(run)
     if point is not None and point.step >= pcfg.train.max_steps and (run / "policy").is_dir():
         log(cfg, f"{name}: finished at step {point.step} ({run})")
         return run, {}
-    cache = cfg.out / "cache" / f"{name}_{cfg.image_size}px_d{cfg.draws}"
+    cache = cfg.out / "cache" / f"{variant_name(with_depth, depth_mode)}_{cfg.image_size}px_d{cfg.draws}"
     spec = RunSpec(pcfg, data, run, resume=point, latent_cache=cache, cache_draws=cfg.draws, progress=cfg.progress)
     try:
         built = build_run(spec, log=lambda msg: log(cfg, msg))

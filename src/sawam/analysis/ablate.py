@@ -2,21 +2,28 @@
 
 Every variant is trained by the demo's pipeline (:func:`sawam.pipeline.train_variant`, which builds the run as
 ``sawam train`` does: the ``tiny`` preset, wrist + agentview, the shipped frozen tokenizer, latent cache) on the
-same demonstrations with the same seed, steps and batch, then evaluated in closed loop on the same evaluation
-seeds. The command is registered by :mod:`sawam.analysis.cli`. Runs and evaluations are resumable: an interrupted ablation picks up where it stopped, and variants can be trained by separate
-processes (``--variants``) and tabulated together afterwards.
+same demonstrations with the same seeds, steps and batch, then evaluated in closed loop on the same evaluation
+seeds. ``--train-seeds`` trains each variant once per training seed (train/validation split, initialisation,
+augmentation and noise draws all follow it) and pools their evaluations, since one training run per variant cannot
+tell a layout effect from run-to-run variance. The command is registered by :mod:`sawam.analysis.cli`. Runs and
+evaluations are resumable: an interrupted ablation picks up where it stopped, and variants or seeds can be
+trained by separate processes (``--variants``, ``--train-seeds``) and tabulated together afterwards.
 
     sawam ablate --out runs/ablate --steps 1000 --eval-episodes 20 [--data DATASET] [--variants rgb_only,log]
+                 [--train-seeds 0,1,2]
 
 Writes ``<out>/ablation.md`` (success with Wilson 95% intervals, final losses) and ``<out>/ablation.json``.
 """
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 from ..experiment import ABLATION_VARIANTS as VARIANTS
 from ..experiment import DemoConfig
+from ..intervals import wilson_interval
+from ..io import atomic_path, write_json
 from ..pipeline import ensure_data, evaluate_policy, train_variant
 
 
@@ -37,27 +44,60 @@ def _last_metrics(run: Path) -> dict:
 
 
 def run_ablation(cfg: DemoConfig, variants: list[str], data: Path | None = None,
-                 evaluate: bool = True) -> dict[str, dict]:
-    """Train (and evaluate) each variant; returns ``{variant: {"run", "eval", "metrics"}}``.
+                 evaluate: bool = True, train_seeds: tuple[int, ...] = (0,)) -> dict[str, dict]:
+    """Train (and evaluate) each variant once per training seed; returns ``{variant: row}``.
 
-    ``cfg``'s ``out`` is the ablation folder.
+    ``row["seeds"]``: ``{seed: {"run", "eval", "metrics"}}``, one run per training seed (``cfg.out`` is the
+    ablation folder; the run of seed ``N`` is ``cfg.run_name(...)``, its latent cache shared by the seeds);
+    ``row["eval"]``: the evaluations pooled over the training seeds (:func:`pooled_eval`; one seed: its
+    evaluation itself); ``row["run"]``, ``row["metrics"]``: the first seed's.
     """
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise ValueError(f"ablate: unknown variant(s) {unknown}; expected some of {list(VARIANTS)}")
+    if not train_seeds or len(set(train_seeds)) != len(train_seeds):
+        raise ValueError(f"ablate: expected distinct training seeds, got {list(train_seeds)}")
     data = Path(data) if data else ensure_data(cfg)
     rows = {}
     for v in variants:
         mode = VARIANTS[v]
-        run, _ = train_variant(cfg, data, mode is not None, mode or "log")
-        rows[v] = {"run": str(run), "metrics": _last_metrics(run),
-                   "eval": evaluate_policy(cfg, run) if evaluate else None}
+        per_seed = {}
+        for seed in train_seeds:
+            scfg = replace(cfg, train_seed=seed)
+            run, _ = train_variant(scfg, data, mode is not None, mode or "log")
+            per_seed[seed] = {"run": str(run), "metrics": _last_metrics(run),
+                              "eval": evaluate_policy(scfg, run) if evaluate else None}
+        first = per_seed[train_seeds[0]]
+        evals = [r["eval"] for r in per_seed.values()]
+        rows[v] = {"run": first["run"], "metrics": first["metrics"], "seeds": per_seed,
+                   "eval": None if not evaluate else evals[0] if len(evals) == 1 else pooled_eval(per_seed)}
     return rows
 
 
+def pooled_eval(per_seed: dict[int, dict]) -> dict:
+    """The evaluations of several training seeds as one: successes and episodes summed, a Wilson 95% interval
+    over all episodes (it covers evaluation episodes, not training-run variance: ``per_train_seed`` shows that),
+    the episode-weighted mean length, and ``per_seed`` (every evaluation seed of every run, tagged ``train_seed``)."""
+    wins = n = 0
+    length = 0.0
+    per_eval, per_train = [], []
+    for seed, row in per_seed.items():
+        ev = row["eval"]
+        k = sum(p["successes"] for p in ev["per_seed"])
+        wins, n, length = wins + k, n + ev["episodes"], length + ev["mean_length"] * ev["episodes"]
+        per_eval += [{**p, "train_seed": seed} for p in ev["per_seed"]]
+        per_train.append({"train_seed": seed, "successes": k, "episodes": ev["episodes"],
+                          "success_rate": ev["success_rate"], "ci95": list(ev["ci95"])})
+    return {"success_rate": wins / n, "ci95": list(wilson_interval(wins, n)), "episodes": n,
+            "mean_length": length / n, "per_seed": per_eval, "per_train_seed": per_train}
+
+
 def ablation_table(rows: dict[str, dict]) -> str:
+    """Markdown: one line per variant (pooled over its training seeds when it has several)."""
+    several = any(len(r.get("seeds", {})) > 1 for r in rows.values())
     lines = ["| variant | depth codec | success | 95% interval | mean episode length | final train loss | "
-             "val action L1 |", "|---|---|---|---|---|---|---|"]
+             "val action L1 |" + (" per training seed |" if several else ""),
+             "|---|---|---|---|---|---|---|" + ("---|" if several else "")]
     for v, row in rows.items():
         ev, m = row.get("eval"), row["metrics"]
         if ev:
@@ -68,25 +108,39 @@ def ablation_table(rows: dict[str, dict]) -> str:
         else:
             succ, ci, length = "not evaluated", "-", "-"
         l1 = m.get("val_action_l1")
-        lines.append(f"| {v} | {VARIANTS[v] or 'none (RGB only)'} | {succ} | {ci} | {length} | "
-                     f"{m.get('loss', float('nan')):.4f} | {'-' if l1 is None else f'{l1:.4f}'} |")
+        line = (f"| {v} | {VARIANTS[v] or 'none (RGB only)'} | {succ} | {ci} | {length} | "
+                f"{m.get('loss', float('nan')):.4f} | {'-' if l1 is None else f'{l1:.4f}'} |")
+        if several:
+            parts = [f"{s}: {r['eval']['success_rate']:.0%}" if r.get("eval") else f"{s}: -"
+                     for s, r in row.get("seeds", {}).items()]
+            line += f" {', '.join(parts)} |"
+        lines.append(line)
     return "\n".join(lines)
+
+
+def _eval_summary(ev: dict | None) -> dict | None:
+    keys = ("success_rate", "ci95", "episodes", "mean_length", "per_seed", "per_train_seed")
+    return None if ev is None else {k: ev[k] for k in keys if k in ev}
 
 
 def write_ablation(cfg: DemoConfig, rows: dict[str, dict]) -> Path:
     out = Path(cfg.out)
     table = ablation_table(rows)
+    seeds = sorted({s for r in rows.values() for s in r.get("seeds", {})}) or [cfg.train_seed]
     head = (f"# Ablation: depth normalisation ({cfg.task})\n\n"
             f"tiny preset, cameras {', '.join(cfg.cameras)} at {cfg.image_size} px, {cfg.steps} steps at batch "
-            f"{cfg.batch_size}, {cfg.draws} augmented draws per frame; closed loop on {cfg.eval_episodes} episodes "
-            f"of each evaluation seed {', '.join(map(str, cfg.evaluation_seeds))}.\n\n")
-    (out / "ablation.md").write_text(head + table + "\n")
-    (out / "ablation.json").write_text(json.dumps(
-        {v: {"run": r["run"], "metrics": r["metrics"],
-             "eval": None if r["eval"] is None else {k: r["eval"][k] for k in
-                                                     ("success_rate", "ci95", "episodes", "mean_length", "per_seed")}}
-         for v, r in rows.items()}, indent=2))
+            f"{cfg.batch_size}, {cfg.draws} augmented draws per frame, training seed(s) "
+            f"{', '.join(map(str, seeds))}; closed loop on {cfg.eval_episodes} episodes "
+            f"of each evaluation seed {', '.join(map(str, cfg.evaluation_seeds))}"
+            + (" per training seed (pooled; the interval covers episodes, not training runs)" if len(seeds) > 1
+               else "") + ".\n\n")
+    with atomic_path(out / "ablation.md") as tmp:
+        tmp.write_text(head + table + "\n")
+    write_json(out / "ablation.json", {v: {
+        "run": r["run"], "metrics": r["metrics"], "eval": _eval_summary(r["eval"]),
+        "seeds": {str(s): {"run": x["run"], "metrics": x["metrics"], "eval": _eval_summary(x["eval"])}
+                  for s, x in r.get("seeds", {}).items()}} for v, r in rows.items()})
     return out / "ablation.md"
 
 
-__all__ = ["VARIANTS", "ablation_table", "run_ablation", "write_ablation"]
+__all__ = ["VARIANTS", "ablation_table", "pooled_eval", "run_ablation", "write_ablation"]

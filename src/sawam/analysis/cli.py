@@ -7,6 +7,7 @@
     sawam failure --rollouts DIR_OR_FILE [...] --out DIR [--fpr 0.13] [--method pixel|chamfer|centroid]
     sawam attribution --policy DIR --task Lift --out DIR [--episodes 8] [--seed 100] [--steps 0,8,16]
     sawam ablate --out runs/ablate --steps 1000 --eval-episodes 20 [--data DATASET] [--variants rgb_only,log]
+                 [--train-seeds 0,1,2]
 
 Each writes a report folder: ``summary.md``, PNG figures, ``results.json``. HDF5 datasets take the
 reading options of ``sawam stats`` (--mapping, --camera, ...). Heavy imports happen inside the commands.
@@ -18,7 +19,7 @@ import math
 import sys
 
 from ..data.cli import add_read_options, open_from_args
-from ..experiment import ABLATION_VARIANTS, add_protocol_arguments, protocol_config
+from ..experiment import ABLATION_VARIANTS, add_protocol_arguments, protocol_config, seed_list
 
 
 def _size(text: str | None) -> tuple[int, int] | None:
@@ -226,7 +227,8 @@ def cmd_ablate(args) -> int:
 
     cfg = protocol_config(args, videos=0)
     cfg.out.mkdir(parents=True, exist_ok=True)
-    rows = run_ablation(cfg, [v for v in args.variants.split(",") if v], args.data, evaluate=not args.no_eval)
+    rows = run_ablation(cfg, [v for v in args.variants.split(",") if v], args.data, evaluate=not args.no_eval,
+                        train_seeds=args.train_seeds)
     print(write_ablation(cfg, rows).read_text())
     return 0
 
@@ -296,5 +298,8 @@ def register(subparsers) -> None:
     p.add_argument("--variants", default=",".join(ABLATION_VARIANTS),
                    help=f"comma list of {', '.join(ABLATION_VARIANTS)}")
     add_protocol_arguments(p, steps=1000)
+    p.add_argument("--train-seeds", type=seed_list, default=(0,),
+                   help="comma list of training seeds: one run per variant and seed (seed N in <variant>_seed<N>), "
+                        "pooled in the table")
     p.add_argument("--no-eval", action="store_true", help="train only (tabulate later)")
     p.set_defaults(fn=cmd_ablate)
