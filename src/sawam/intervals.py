@@ -15,4 +15,14 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-__all__ = ["wilson_interval"]
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value of paired binary outcomes: ``only_a`` pairs where only A succeeded,
+    ``only_b`` where only B did; under equal success the discordant pairs split as Binomial(n, 1/2)."""
+    n, k = only_a + only_b, min(only_a, only_b)
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n
+    return min(1.0, 2 * tail)
+
+
+__all__ = ["mcnemar_exact", "wilson_interval"]

@@ -11,7 +11,8 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")  # before robosuite imports mujoco
 pytest.importorskip("robosuite")
 
-from sawam.analysis.robustness import RobustnessConfig, build_table, markdown_table  # noqa: E402
+from sawam.analysis.robustness import RobustnessConfig, build_table, markdown_table, paired_comparisons  # noqa: E402
+from sawam.intervals import mcnemar_exact  # noqa: E402
 from sawam.sim.evaluate import wilson_interval  # noqa: E402
 from sawam.sim.perturb import AXES  # noqa: E402
 from sawam.sim.tasks import TASKS  # noqa: E402
@@ -229,3 +230,25 @@ def test_failure_records_resume_and_sawam_failure(tmp_path, capsys):
     assert rep["n_finite"] == sum(math.isfinite(x) for x in errors)
     expect = roc_report(errors, [e["success"] for e in rows])  # the expert fails layout_mild's first episode
     assert rep["auc"] == pytest.approx(expect["auc"]) and rep["roc"]["n_failure"] == expect["n_failure"] >= 1
+
+
+def test_paired_comparison_counts_discordant_episodes_and_mcnemar():
+    """Only episodes both policies played (same seed and perturbation) are paired; p is the exact binomial tail."""
+    def eps(wins):
+        return [{"index": i, "episode_seed": s, "success": w, "length": 5, "perturbation": None}
+                for i, (s, w) in enumerate(wins)]
+    a = eps([(1, True), (2, True), (3, True), (4, False), (5, True), (9, True)])
+    b = eps([(1, True), (2, False), (3, False), (4, True), (5, False), (7, False)])
+    cells = [{"axis": "nominal", "policy": "a", "episodes_detail": a},
+             {"axis": "nominal", "policy": "b", "episodes_detail": b}]
+    (row,) = paired_comparisons(["nominal"], ["a", "b"], cells)
+    assert (row["episodes"], row["only_a"], row["only_b"], row["both"]) == (5, 3, 1, 1)
+    assert row["mcnemar_p"] == pytest.approx(2 * (1 + 4) / 16)  # 2 * P(Binomial(4, 1/2) <= 1)
+    assert mcnemar_exact(0, 0) == 1.0 and mcnemar_exact(2, 2) == 1.0
+    assert mcnemar_exact(17, 4) == pytest.approx(2 * sum(math.comb(21, i) for i in range(5)) / 2 ** 21)
+    cfg = RobustnessConfig("Lift", {"a": "expert", "b": "random"}, out="unused", axes=[], episodes=6)
+    policies = {"a": {"spec": "expert", "conditions_on_text": False}, "b": {"spec": "random", "conditions_on_text": False}}
+    md = markdown_table(build_table(cfg, cfg.axis_table(), policies,
+                                    [dict(c, successes=sum(e["success"] for e in c["episodes_detail"]), episodes=6)
+                                     for c in cells]))
+    assert "| nominal | a | b | 5 | 3 | 1 | 1 | 0.625 |" in md

@@ -34,11 +34,12 @@ import dataclasses
 import json
 import os
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..intervals import mcnemar_exact
 from ..io import atomic_path
 from ..sim.evaluate import EvalConfig, evaluate, evaluate_perturbations, load_policy, wilson_interval
 from ..sim.perturb import AXES, parse_perturbations
@@ -313,7 +314,35 @@ def build_table(cfg: RobustnessConfig, axes: Mapping[str, Mapping[str, float]], 
         same[axis] = all(p == plays[0] for p in plays)
     return {"format": FORMAT, "task": cfg.task, "episodes": cfg.episodes, "seed": cfg.seed, "horizon": cfg.horizon,
             "threads": cfg.threads, "policies": dict(policies), "axes": {a: dict(p) for a, p in axes.items()},
-            "identical_episodes": same, "cells": rows}
+            "identical_episodes": same, "cells": rows, "paired": paired_comparisons(axes, list(policies), rows)}
+
+
+def _outcomes(cell: Mapping[str, Any]) -> dict[tuple[int, str], bool]:
+    """``(episode seed, perturbation) -> success`` of a cell's episodes."""
+    return {(int(e["episode_seed"]), json.dumps(e.get("perturbation"), sort_keys=True)): bool(e["success"])
+            for e in cell["episodes_detail"]}
+
+
+def paired_comparisons(axes: Iterable[str], names: Sequence[str], cells: Sequence[Mapping[str, Any]]
+                       ) -> list[dict[str, Any]]:
+    """Per axis, the first policy against each other one on the episodes both played (the same seeds and
+    perturbations): how many only one of them solved, and the two-sided exact McNemar p of that split."""
+    by = {(c["axis"], c["policy"]): c for c in cells if "episodes_detail" in c}
+    out = []
+    for axis in axes:
+        a = by.get((axis, names[0])) if names else None
+        for other in names[1:]:
+            b = by.get((axis, other))
+            if a is None or b is None:
+                continue
+            oa, ob = _outcomes(a), _outcomes(b)
+            shared = [k for k in oa if k in ob]
+            only_a = sum(oa[k] and not ob[k] for k in shared)
+            only_b = sum(ob[k] and not oa[k] for k in shared)
+            out.append({"axis": axis, "a": names[0], "b": other, "episodes": len(shared), "only_a": only_a,
+                        "only_b": only_b, "both": sum(oa[k] and ob[k] for k in shared),
+                        "mcnemar_p": mcnemar_exact(only_a, only_b)})
+    return out
 
 
 def _pct(x: float) -> str:
@@ -360,6 +389,13 @@ def markdown_table(table: Mapping[str, Any]) -> str:
             drop = c.get("drop_pp")
             parts += [_cell_text(c), "-" if axis == "nominal" or drop is None else f"{drop:+.0f} pp"]
         lines.append(f"| {axis} | {_axis_text(perturb)} | " + " | ".join(parts) + " |")
+    paired = table.get("paired") or []
+    if paired:
+        lines += ["", "Paired, on the same episodes: how many only one policy solved, and the two-sided exact McNemar "
+                  "p of that split (one test per row: compare p with 0.05 divided by the number of rows).", "",
+                  "| axis | A | B | episodes | only A | only B | both | McNemar p |", "|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['axis']} | {r['a']} | {r['b']} | {r['episodes']} | {r['only_a']} | {r['only_b']} | "
+                  f"{r['both']} | {r['mcnemar_p']:.3g} |" for r in paired]
     lines.append("")
     for n, p in table["policies"].items():
         lines.append(f"- `{n}`: `{p['spec']}`" + ("" if p["conditions_on_text"] else
