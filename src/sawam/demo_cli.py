@@ -14,7 +14,6 @@ def register(sub) -> None:
     p.add_argument("--out", default=str(d.out))
     add_protocol_arguments(p)
     p.add_argument("--videos", type=int, default=d.videos)
-    p.add_argument("--collect-seed", type=int, default=d.collect_seed)
     p.add_argument("--baseline", action="store_true", help="also evaluate (or train) the RGB-only model")
     p.add_argument("--from-scratch", action="store_true",
                    help="train the policies on the collected demonstrations instead of using the shipped checkpoints")
@@ -24,6 +23,6 @@ def register(sub) -> None:
 def cmd_demo(a) -> int:
     from .demo import run_demo
 
-    run_demo(protocol_config(a, videos=a.videos, collect_seed=a.collect_seed, baseline=a.baseline,
+    run_demo(protocol_config(a, videos=a.videos, baseline=a.baseline,
                              from_scratch=a.from_scratch))
     return 0

@@ -76,8 +76,8 @@ def variant_name(with_depth: bool, depth_mode: str = "log") -> str:
     return "sawam" if depth_mode == "log" else f"sawam_{depth_mode}"
 
 
-PROTOCOL_FIELDS = ("task", "episodes", "steps", "batch_size", "draws", "eval_episodes", "eval_seed", "workers",
-                   "eval_batch")
+PROTOCOL_FIELDS = ("task", "episodes", "collect_seed", "steps", "batch_size", "draws", "eval_episodes", "eval_seed",
+                   "workers", "eval_batch")
 
 
 def add_protocol_arguments(p, steps: int | None = None) -> None:
@@ -85,6 +85,7 @@ def add_protocol_arguments(p, steps: int | None = None) -> None:
     d = DemoConfig()
     p.add_argument("--task", default=d.task)
     p.add_argument("--episodes", type=int, default=d.episodes, help="scripted demonstrations to collect")
+    p.add_argument("--collect-seed", type=int, default=d.collect_seed, help="run seed of the collected demonstrations")
     p.add_argument("--steps", type=int, default=d.steps if steps is None else steps)
     p.add_argument("--batch-size", type=int, default=d.batch_size)
     p.add_argument("--draws", type=int, default=d.draws)
