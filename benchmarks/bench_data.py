@@ -33,7 +33,7 @@ from sawam import SAWAMPolicy, preset
 from sawam.data.latent_cache import LatentCache
 from sawam.data.samples import TrainingDataset, collate
 from sawam.depth_fit import depth_codec_for
-from sawam.formats.episode import Episode
+from sawam.formats.episode import Episode, EpisodeList
 
 
 def synthetic_source(cfg, n_episodes: int, steps: int, hw=(80, 80)):
@@ -56,20 +56,7 @@ def synthetic_source(cfg, n_episodes: int, steps: int, hw=(80, 80)):
                            proprio=rng.uniform(-1, 1, (steps, cfg.policy.proprio_dim)).astype(np.float32),
                            actions=rng.uniform(-1, 1, (steps, cfg.policy.action_dim)).astype(np.float32)))
 
-    class Source:
-        path = "memory://bench"
-        cameras, has_depth = tuple(cfg.policy.cameras), True
-
-        def __len__(self):
-            return len(eps)
-
-        def episode(self, i):
-            return eps[i]
-
-        def lengths(self):
-            return [x.length for x in eps]
-
-    return Source()
+    return EpisodeList(eps, path="memory://bench")
 
 
 def run(loader, policy, opt, iters: int, train: bool) -> float:

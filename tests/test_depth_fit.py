@@ -7,21 +7,9 @@ import torch
 from sawam.data.stats import compute_stats
 from sawam.depth import DepthCodec
 from sawam.depth_fit import depth_codec_for, fit_codec
+from sawam.formats.episode import EpisodeList
 from tests.formats.rgbd_episodes import make_episodes
 from tests.helpers import micro_config
-
-
-class Episodes:
-    """An in-memory EpisodeSource."""
-
-    def __init__(self, eps):
-        self.eps, self.path = eps, "memory"
-
-    def __len__(self):
-        return len(self.eps)
-
-    def episode(self, i):
-        return self.eps[i]
 
 
 def _depths(eps):
@@ -30,7 +18,7 @@ def _depths(eps):
 
 def test_the_config_sets_mode_and_fill_whatever_the_data():
     eps = make_episodes(3, steps=6, size=16)
-    stats = compute_stats(Episodes(eps))
+    stats = compute_stats(EpisodeList(eps))
     cfg = micro_config(**{"policy.depth_mode": "inverse", "policy.depth_fill": "near"})
     streamed = {c: (e.depth[c] for e in eps) for c in eps[0].depth}
     for data in (stats, _depths(eps), streamed, stats.depth_codec("log", "far")):
@@ -44,7 +32,7 @@ def test_the_config_sets_mode_and_fill_whatever_the_data():
 
 def test_bounds_come_from_the_data():
     eps = make_episodes(3, steps=6, size=16)
-    stats = compute_stats(Episodes(eps))
+    stats = compute_stats(EpisodeList(eps))
     exact = fit_codec(_depths(eps))
     assert exact.bounds == DepthCodec.fit(_depths(eps)).bounds  # exact percentiles of the arrays
     from_stats = fit_codec(stats, "linear")

@@ -1,9 +1,21 @@
-"""sawam.images: uint8 RGB <-> the tokenizer's [-1, 1] floats, and depth resizing that never blends holes."""
+"""sawam.images: uint8 RGB <-> the tokenizer's [-1, 1] floats, depth resizing that never blends holes, and the
+crop warp (centre crop, rotation) of RGB and depth."""
 import numpy as np
 import pytest
 import torch
 
-from sawam.images import as_tensor, model_to_rgb, resize_depth, rgb_channels_first, rgb_to_model
+from sawam.images import (
+    Warp,
+    apply_depth,
+    apply_rgb,
+    as_tensor,
+    center_crop,
+    model_to_rgb,
+    resize_depth,
+    rgb_channels_first,
+    rgb_to_model,
+    warp_grid,
+)
 
 
 def _rgb(b=2, h=8, w=6, seed=0):
@@ -60,3 +72,86 @@ def test_depth_is_resized_by_nearest_neighbour_so_holes_never_blend():
     assert set(out.unique().tolist()) <= {0.0, 0.5, 2.0}  # only input values: no mixed depths
     assert out[0, 0, 0] == 0.0 and out[0, 0, 1] == 0.5 and out[0, 3, 3] == 2.0
     assert resize_depth(d, (8, 8)) is d
+
+
+# ---------------------------------------------------------------------------------------------- crop warp
+def _depth(n=2, h=10, w=10, seed=0):
+    return torch.from_numpy(np.random.default_rng(seed).uniform(0.2, 2.0, (n, h, w)).astype(np.float32))
+
+
+def test_center_crop_of_a_whole_pixel_crop_is_those_pixels():
+    """area 0.64 of a 10x10 image is its central 8x8 (side 0.8): resized to 8x8 every output pixel centre lands on
+    an input pixel centre, so RGB (bilinear) and depth (nearest) are exactly ``x[..., 1:9, 1:9]``."""
+    rgb, depth = _rgb(2, 10, 10), _depth()
+    assert torch.equal(center_crop(rgb, (8, 8), area=0.64), rgb[..., 1:9, 1:9])
+    assert torch.equal(center_crop(depth, (8, 8), area=0.64), depth[..., 1:9, 1:9])
+    assert torch.equal(center_crop(depth[0], (8, 8), area=0.64), depth[0, 1:9, 1:9])  # unbatched H,W
+    assert center_crop(rgb).shape == rgb.shape and center_crop(rgb, (4, 6)).shape == (2, 3, 4, 6)
+    assert center_crop(depth, (5, 7)).dtype == torch.float32 and center_crop(depth.double()).dtype == torch.float64
+
+
+def test_center_crop_drops_the_border_and_area_one_is_the_identity():
+    img = torch.full((1, 3, 40, 40), 255, dtype=torch.uint8)
+    img[:, :, 1:-1, 1:-1] = 0  # a one-pixel white border, outside the central 90% (37.9 px)
+    assert center_crop(img).max() < 30
+    assert torch.equal(center_crop(img, area=1.0), img)
+    d = _depth(2, 24, 24)
+    assert torch.equal(center_crop(d, area=1.0), d)
+
+
+def test_a_quarter_turn_is_rot90_and_out_of_image_pixels_are_black_or_holes():
+    rgb, depth = _rgb(2, 12, 12), _depth(2, 12, 12)
+    quarter = Warp(scale=1.0, angle=90.0)
+    assert torch.equal(apply_depth(depth, quarter, (12, 12)), torch.rot90(depth, 1, dims=(-2, -1)))
+    assert torch.equal(apply_rgb(rgb, quarter, (12, 12)), torch.rot90(rgb, 1, dims=(-2, -1)))
+    tilted = Warp(scale=1.0, angle=45.0)  # the corners of the output come from outside the image
+    d, r = apply_depth(depth, tilted, (12, 12)), apply_rgb(torch.full_like(rgb, 200), tilted, (12, 12))
+    assert (d[:, 0, 0] == 0).all() and (d[:, 6, 6] > 0).all()
+    assert (r[:, :, 0, 0] == 0).all() and (r[:, :, 6, 6] == 200).all()
+
+
+def test_warped_depth_is_nearest_so_holes_never_blend():
+    g = torch.Generator().manual_seed(0)
+    levels = torch.tensor([0.5, 1.0, 1.5, 2.0])
+    depth = levels[torch.randint(4, (2, 30, 30), generator=g)]
+    depth[torch.rand(depth.shape, generator=g) < 0.1] = 0.0
+    depth[0, 15, 15] = float("nan")
+    for warp in (Warp(), Warp(offset_y=0.1, offset_x=0.9, angle=-4.0), Warp(scale=0.7, angle=3.0)):
+        out = apply_depth(depth, warp, (17, 23))
+        assert out.shape == (2, 17, 23)
+        assert torch.isin(out[~torch.isnan(out)], torch.cat([levels, torch.zeros(1)])).all()  # only input values
+    assert torch.isnan(apply_depth(depth, Warp(), (30, 30))[0]).sum() == 1  # the NaN hole stays one NaN pixel
+
+
+def test_the_crop_position_moves_with_the_offsets():
+    """offset 0 / 1 put the crop at the top-left / bottom-right corner of the image."""
+    depth = torch.arange(100, dtype=torch.float32).view(1, 10, 10)
+    assert torch.equal(apply_depth(depth, Warp(scale=0.8, offset_y=0.0, offset_x=0.0), (8, 8)), depth[:, :8, :8])
+    assert torch.equal(apply_depth(depth, Warp(scale=0.8, offset_y=1.0, offset_x=1.0), (8, 8)), depth[:, 2:, 2:])
+    grid = warp_grid(Warp(scale=0.8, offset_y=0.0, offset_x=1.0), (10, 10), (8, 8))
+    assert grid.shape == (1, 8, 8, 2) and grid.dtype == torch.float64
+    assert grid[0, 0, -1].tolist() == pytest.approx([0.9, -0.9])  # (x, y) of the top-right output pixel's centre
+
+
+def test_one_warp_for_a_batch_is_the_warp_of_each_image_and_colour_runs_before_rounding():
+    rgb = _rgb(3, 20, 24)
+    warp = Warp(offset_y=0.3, offset_x=0.8, angle=2.5)
+    together = apply_rgb(rgb, warp, (16, 16))
+    assert together.shape == (3, 3, 16, 16) and together.dtype == torch.uint8
+    assert all(torch.equal(together[i], apply_rgb(rgb[i], warp, (16, 16))) for i in range(3))
+
+    class Inverted(Warp):
+        def colour(self, x: torch.Tensor) -> torch.Tensor:
+            return 1.0 - x
+
+    inverted = apply_rgb(rgb, Inverted(offset_y=0.3, offset_x=0.8, angle=2.5), (16, 16))
+    assert (inverted.int() + together.int() - 255).abs().max() <= 1  # 1 - x, then rounded
+
+
+def test_warp_inputs_are_checked():
+    with pytest.raises(TypeError, match=r"rgb: expected N,3,H,W uint8, got \(2, 3, 8, 6\) torch.float32"):
+        apply_rgb(_rgb().float(), Warp(), (4, 4))
+    with pytest.raises(ValueError, match=r"rgb: expected 4-D \(or 3-D\) input, got shape \(8, 6\)"):
+        apply_rgb(_rgb()[0, 0], Warp(), (4, 4))
+    with pytest.raises(TypeError, match="depth: expected float metres, got torch.int64"):
+        apply_depth(torch.zeros(2, 8, 8, dtype=torch.int64), Warp(), (4, 4))

@@ -44,11 +44,11 @@ ALLOWED_LAZY: dict[str, dict[str, str]] = {
     "sawam.sim.evaluate": {"sawam.sim.probe": "torch, only with failure records or the monitor"},
     "sawam.sim.libero_eval": {"sawam.client": "the serve extra (httpx, msgpack); --policy-url zero runs without it"},
     "sawam.train.builder": {"sawam.models.denoiser": "diffusers, as SAWAMPolicy.build imports it"},
+    "sawam.parts": {"sawam.models.backbone": "diffusers, only to build the initial DiT"},
     # files another change owned while these were moved: to move to the top (or document) there
     "sawam.policy": {
         "sawam.models.denoiser": "diffusers", "sawam.models.tokenizer": "diffusers",
-        "sawam.models.backbone": "diffusers", "sawam.config": "pending",
-        "sawam.data.augment": "pending (policy sits below data: center_crop belongs in sawam.images)",
+        "sawam.models.backbone": "diffusers",
     },
     "sawam.analysis.robustness": {"sawam.analysis.plots": "pending"},
 }

@@ -2,6 +2,8 @@
 and what a killed writer leaves is cleaned up (or put back)."""
 import os
 import stat
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -120,3 +122,18 @@ def test_safetensors_takes_views_and_tensors_with_gradients(tmp_path):
     back = read_safetensors(tmp_path / "w.safetensors")
     assert torch.equal(back["t"], w.detach().t()) and torch.equal(back["g"], w.detach() * 2)
     assert not back["g"].requires_grad
+
+
+def test_json_half_and_the_evaluator_load_without_torch(tmp_path):
+    """The evaluator writes its reports with sawam.io and runs scripted experts without torch; tensors load it."""
+    probe = f"""
+import sys
+sys.modules['torch'] = None
+import sawam.sim.evaluate
+from sawam.io import read_json, write_json
+write_json({str(tmp_path / 'r.json')!r}, {{'p': __import__('pathlib').Path('x')}}, default=str)
+assert read_json({str(tmp_path / 'r.json')!r}) == {{'p': 'x'}}
+print('ok')
+"""
+    r = subprocess.run([sys.executable, "-c", probe], check=False, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stdout + r.stderr

@@ -74,12 +74,12 @@ def test_inference_cache_is_rebuilt_on_moves_and_never_saved(policy_and_batch, t
     pol, batch = policy_and_batch
     keys = set(pol.state_dict())
     a = pol.predict_chunk(batch, seed=0)["actions"]
-    assert pol._inference is not None and set(pol.state_dict()) == keys
+    assert pol.sampler.has_buffers and set(pol.state_dict()) == keys
     pol.to("cpu")
-    assert pol._inference is None
+    assert not pol.sampler.has_buffers
     assert torch.equal(pol.predict_chunk(batch, seed=0)["actions"], a)
     pol.load_state_dict(pol.state_dict())
-    assert pol._inference is None
+    assert not pol.sampler.has_buffers
     # batch sizes and instructions each get their own entries; results never leak between them
     one = pol.predict_chunk(_subset(batch, 1), seed=0)["actions"]
     assert torch.equal(pol.predict_chunk(batch, seed=0)["actions"], a)

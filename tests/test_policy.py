@@ -141,10 +141,11 @@ def test_rgb_only_baseline_is_the_same_code_with_one_switch(batch):
 def test_sequence_mode_encodes_only_the_causal_prefix(batch):
     cfg = micro_config(**{"tokenizer.mode": "sequence"})
     pol = SAWAMPolicy.build(cfg, codec=codec_for(cfg, batch))
-    pix = {**pol._pixels(batch, future=False), **pol._pixels(batch, future=True)}
+    current = pol.input_transform.pixels(batch, future=False, device=pol.device)
+    pix = {**current, **pol.input_transform.pixels(batch, future=True, device=pol.device)}
     n = pol.layout.num_conditioning
-    full = pol._encode(pix, len(pol.layout))
-    prefix = pol._encode(pol._pixels(batch, future=False), n)
+    full = pol.encoder.encode_sequence(pix, len(pol.layout))
+    prefix = pol.encoder.encode_sequence(current, n)
     assert prefix.shape[2] == n and (prefix - full[:, :, :n]).abs().max() < 1e-5
     out = pol.predict_chunk(batch, return_future=True, seed=0)
     assert out["future_rgb"]["wrist"].shape == (2, 3, 32, 32)

@@ -5,8 +5,20 @@ import numpy as np
 import pytest
 import torch
 
-from sawam.protocols import ACTION_SPACES, MetadataError, Policy, PolicyMetadata
+from sawam.policy import SAWAMPolicy
+from sawam.protocols import (
+    ACTION_SPACES,
+    POLICY_MEMBERS,
+    Closable,
+    MetadataError,
+    Policy,
+    PolicyMetadata,
+    Seedable,
+    SimulatorAware,
+    check_policy,
+)
 from sawam.sim.experts import ExpertPolicy, RandomPolicy
+from tests.helpers import codec_for, micro_config, synthetic_batch
 
 GOOD = {"cameras": ("wrist", "agentview"), "image_size": (64, 48), "action_dim": 7, "proprio_dim": 9,
         "action_horizon": 16, "n_exec": 8, "with_depth": True, "action_space": "delta_eef", "uses_instruction": True}
@@ -57,9 +69,6 @@ def test_from_dict_names_missing_and_unknown_fields():
 
 @pytest.fixture(scope="module")
 def sawam_policy():
-    from sawam import SAWAMPolicy
-    from tests.helpers import codec_for, micro_config, synthetic_batch
-
     cfg = micro_config()
     return SAWAMPolicy.build(cfg, codec=codec_for(cfg, synthetic_batch(cfg, batch=4, future=False)))
 
@@ -77,6 +86,9 @@ def test_sawam_policy_metadata_is_its_config(sawam_policy):
     assert (m.cameras, m.image_size, m.with_depth) == (tuple(pc.cameras), tuple(pc.image_size), pc.with_depth)
     assert (m.action_dim, m.proprio_dim, m.action_horizon, m.n_exec) == (7, 9, 8, 4)
     assert m.action_space == "delta_eef" and m.uses_instruction
+    assert m.test_time_crop is sawam_policy.cfg.train.augment is True  # it crops at test time as it was trained
+    no_aug = SAWAMPolicy.build(sawam_policy.cfg.replace(**{"train.augment": False}), codec=sawam_policy.codec)
+    assert no_aug.metadata.test_time_crop is False
     c, h, w = sawam_policy.latent_frame_shape
     assert c == sawam_policy.cfg.tokenizer.vae.z_dim and (h, w) == tuple(sawam_policy.cfg.latent_hw)
 
@@ -102,7 +114,7 @@ def _seeding_contract(policy, obs, one, atol=0.0):
     assert not np.array_equal(a, b)  # the call advanced g
     assert np.array_equal(_actions(policy.predict_chunk(obs, generator=again)), a)
     assert np.array_equal(_actions(policy.predict_chunk(obs, generator=again)), b)
-    if hasattr(policy, "noise_generator"):  # a SAWAMPolicy's own stream is such a generator
+    if isinstance(policy, Seedable):  # a SAWAMPolicy's own stream is such a generator
         assert np.array_equal(a, first) and np.array_equal(b, second)
         g = policy.noise_generator(5)
         assert np.array_equal(_actions(policy.predict_chunk(obs, generator=g)), first)
@@ -155,3 +167,84 @@ def test_expert_metadata_and_refusals_without_a_simulator():
         expert.predict_chunk(None, return_future=True)
     with pytest.raises(ValueError, match="one torch.Generator or 1 of them"):
         expert.predict_chunk(None, generator=[torch.Generator(), torch.Generator()])
+
+
+def test_test_time_crop_is_optional_validated_and_round_trips():
+    assert PolicyMetadata(**GOOD).test_time_crop is None  # not declared (an older server's metadata)
+    for crop in (True, False):
+        m = PolicyMetadata(**GOOD, test_time_crop=crop)
+        assert PolicyMetadata.from_dict(json.loads(json.dumps(m.to_dict()))) == m and m.test_time_crop is crop
+    older = {k: v for k, v in PolicyMetadata(**GOOD).to_dict().items() if k != "test_time_crop"}
+    assert PolicyMetadata.from_dict(older) == PolicyMetadata(**GOOD)
+    with pytest.raises(MetadataError, match="test_time_crop: expected a bool, got 'yes'") as e:
+        PolicyMetadata(**GOOD, test_time_crop="yes")
+    assert e.value.field == "test_time_crop"
+    blind = {**GOOD, "cameras": (), "image_size": None, "with_depth": False}
+    assert PolicyMetadata(**blind, test_time_crop=False).test_time_crop is False
+    with pytest.raises(MetadataError, match="test_time_crop: a policy without cameras crops no image"):
+        PolicyMetadata(**blind, test_time_crop=True)
+
+
+def _zero_policy():
+    from sawam.sim.libero_eval import ZeroPolicy
+
+    return ZeroPolicy()
+
+
+def test_each_implementer_is_a_policy_with_its_optional_hooks(sawam_policy):
+    """Policy for all; SimulatorAware (attach) for the expert only, Closable (close) for the HTTP client only,
+    Seedable (noise_generator) for the sawam policy only."""
+    from fastapi.testclient import TestClient
+
+    from sawam.client import PolicyClient
+    from sawam.serve.server import create_app
+
+    with TestClient(create_app(sawam_policy)) as tc:
+        client = PolicyClient(http_client=tc)
+        hooks = {"SAWAMPolicy": (sawam_policy, {Seedable}), "PolicyClient": (client, {Closable}),
+                 "ExpertPolicy": (ExpertPolicy("Lift"), {SimulatorAware}), "RandomPolicy": (RandomPolicy(), set()),
+                 "ZeroPolicy": (_zero_policy(), set())}
+        for name, (policy, expected) in hooks.items():
+            assert type(policy).__name__ == name and isinstance(policy, Policy) and check_policy(policy) is policy
+            assert {h for h in (SimulatorAware, Closable, Seedable) if isinstance(policy, h)} == expected, name
+        assert client.metadata == sawam_policy.metadata and client.needs_observation  # test_time_crop travels too
+        client.close()
+
+
+def _full_policy_members() -> dict:
+    return {"metadata": RandomPolicy().metadata, "needs_observation": True,
+            "predict_chunk": lambda self, obs, **kw: {"actions": np.zeros((1, 1, 7))},
+            "select_action": lambda self, obs: np.zeros(7), "reset": lambda self, seed=None: None}
+
+
+def test_policy_members_are_the_protocol():
+    members = _full_policy_members()
+    assert set(members) == set(POLICY_MEMBERS)
+    assert isinstance(type("Full", (), members)(), Policy)  # nothing else is required
+
+
+@pytest.mark.parametrize("member", POLICY_MEMBERS)
+def test_the_episode_runner_names_a_missing_member(member):
+    from sawam.sim.episode import EpisodeRunner
+    from sawam.sim.evaluate import EvalConfig
+
+    lacking = type("Lacking", (), {k: v for k, v in _full_policy_members().items() if k != member})()
+    assert not isinstance(lacking, Policy)
+    with pytest.raises(TypeError, match=rf"policy: Lacking is not a sawam\.protocols\.Policy: it has no {member} "
+                                        rf"\(a policy has metadata, needs_observation, predict_chunk, "):
+        EpisodeRunner(EvalConfig("Lift"), lacking)
+
+
+def test_the_episode_runner_refuses_bad_metadata_and_factories_of_non_policies():
+    from sawam.sim.episode import EpisodeRunner, load_policy
+    from sawam.sim.evaluate import EvalConfig
+
+    bad = type("DictMeta", (), {**_full_policy_members(), "metadata": {"cameras": ()}})()
+    with pytest.raises(TypeError, match="DictMeta.metadata is a dict, expected a sawam.protocols.PolicyMetadata"):
+        EpisodeRunner(EvalConfig("Lift"), bad)
+    def make_nothing():
+        return None
+
+    with pytest.raises(TypeError, match="the policy made by .*make_nothing.*: NoneType is not a sawam.protocols.Policy"):
+        load_policy(make_nothing, "Lift")
+    assert isinstance(load_policy(RandomPolicy, "Lift"), RandomPolicy)  # a class is a factory

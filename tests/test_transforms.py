@@ -4,19 +4,15 @@ import pytest
 import torch
 
 from sawam import SAWAMPolicy
-from sawam.data.augment import center_crop
-from sawam.images import resize_depth, rgb_to_model
+from sawam.images import center_crop, resize_depth, rgb_to_model
 from sawam.normalize import Normalization
 from sawam.observation import Observation
 from sawam.serve.keystep import postprocess_waypoints
 from sawam.transforms import (
     Compose,
     ImageInputs,
-    NormalizeActions,
-    NormalizeProprio,
+    Normalize,
     Transform,
-    UnnormalizeActions,
-    UnnormalizeProprio,
     Waypoints,
 )
 from tests.helpers import codec_for, micro_config, synthetic_batch
@@ -66,7 +62,7 @@ def test_a_crop_view_goes_before_the_conversions_and_the_codec(setup):
     size = tuple(cfg.policy.image_size)
     obs = Observation.from_mapping(_raw_obs(cfg), resize=True)
     plain = ImageInputs(cfg.layout(), size, codec)
-    cropped = plain.with_view(crop=center_crop)
+    cropped = plain.with_view(crop=True)
     got, other = cropped(obs), plain(obs)
     for cam in cfg.policy.cameras:
         rgb = torch.from_numpy(obs.rgb[cam].transpose(0, 3, 1, 2))
@@ -75,6 +71,7 @@ def test_a_crop_view_goes_before_the_conversions_and_the_codec(setup):
         assert torch.equal(got[f"depth/{cam}"], codec.encode(center_crop(depth, size), cam))
         assert not torch.equal(got[f"rgb/{cam}"], other[f"rgb/{cam}"])
         assert not torch.equal(got[f"depth/{cam}"], other[f"depth/{cam}"])
+    assert cropped.with_view(future=True).crop and not cropped.with_view(crop=False).crop  # None keeps the crop
 
 
 def test_future_images_of_a_training_batch_and_the_missing_codec_error(setup):
@@ -96,28 +93,43 @@ def test_normalisation_transforms_match_the_normalizer_and_round_trip(setup):
     norm = _norm(cfg)
     actions = torch.from_numpy(np.random.default_rng(2).uniform(-3, 5, (2, 8, cfg.policy.action_dim))
                                .astype(np.float32))
-    target = UnnormalizeActions(norm).inverse
-    assert isinstance(target, NormalizeActions) and isinstance(target, Transform)
+    target = Normalize(norm, "action", unnormalize=True).inverse
+    assert target == Normalize(norm, "action") and isinstance(target, Transform)
     assert torch.equal(target(actions), norm.action.normalize(actions))
     assert torch.equal(target(actions.numpy()), target(actions))  # numpy in, same float32 tensor out
-    assert torch.allclose(UnnormalizeActions(norm)(target(actions)), actions, atol=1e-5)
+    assert torch.equal(target.inverse(target(actions)), norm.action.unnormalize(norm.action.normalize(actions)))
+    assert torch.allclose(target.inverse(target(actions)), actions, atol=1e-5)
     assert not torch.allclose(target(actions), actions, atol=0.1)  # not the identity
     p = batch["proprio"]
-    assert torch.equal(NormalizeProprio(norm)(p), norm.proprio.normalize(p))
-    assert isinstance(NormalizeProprio(norm).inverse, UnnormalizeProprio)
-    assert torch.allclose(NormalizeProprio(norm).inverse(NormalizeProprio(norm)(p)), p, atol=1e-6)
+    proprio = Normalize(norm, "proprio")
+    assert torch.equal(proprio(p), norm.proprio.normalize(p))
+    assert proprio.inverse == Normalize(norm, "proprio", unnormalize=True) and proprio.inverse.inverse == proprio
+    assert torch.equal(proprio.inverse(p), norm.proprio.unnormalize(p))
+    assert torch.allclose(proprio.inverse(proprio(p)), p, atol=1e-6)
+
+
+def test_normalize_reads_the_normaliser_it_names_and_refuses_others(setup):
+    cfg, _, _ = setup
+    norm = _norm(cfg)
+    assert Normalize(norm, "action").normalizer is norm.action and Normalize(norm, "proprio").normalizer is norm.proprio
+    with pytest.raises(ValueError, match="which must be 'action' or 'proprio', got 'actions'"):
+        Normalize(norm, "actions")
+    with pytest.raises(ValueError, match=f"proprio: expected last dimension {cfg.policy.proprio_dim}"):
+        Normalize(norm, "proprio")(torch.zeros(2, cfg.policy.proprio_dim + 1))
+    with pytest.raises(TypeError, match="action: expected a numpy array or torch tensor, got list"):
+        Normalize(norm, "action")([[0.0]])
 
 
 def test_compose_applies_in_order_and_inverts_in_reverse(setup):
     cfg, batch, _ = setup
     a, b = _norm(cfg, 0), _norm(cfg, 1)
     p = batch["proprio"]
-    ab = Compose([NormalizeProprio(a), NormalizeProprio(b)])
+    ab = Compose([Normalize(a, "proprio"), Normalize(b, "proprio")])
     assert torch.equal(ab(p), b.proprio.normalize(a.proprio.normalize(p)))
-    assert not torch.allclose(ab(p), Compose([NormalizeProprio(b), NormalizeProprio(a)])(p), atol=1e-3)
+    assert not torch.allclose(ab(p), Compose([Normalize(b, "proprio"), Normalize(a, "proprio")])(p), atol=1e-3)
     assert torch.allclose(ab.inverse(ab(p)), p, atol=1e-5)
     with pytest.raises(TypeError, match="Waypoints"):
-        _ = Compose([NormalizeProprio(a), Waypoints(postprocess_waypoints)]).inverse
+        _ = Compose([Normalize(a, "proprio"), Waypoints(postprocess_waypoints)]).inverse
 
 
 def test_waypoints_after_unnormalising_is_the_servers_postprocessing():
@@ -125,7 +137,7 @@ def test_waypoints_after_unnormalising_is_the_servers_postprocessing():
     cfg = micro_config(**{"policy.action_dim": 8})
     norm = _norm(cfg)
     raw = torch.from_numpy(np.random.default_rng(3).uniform(-1, 1, (2, 3, 8)).astype(np.float32))
-    out = Compose([UnnormalizeActions(norm), Waypoints(postprocess_waypoints)])(raw)
+    out = Compose([Normalize(norm, "action", unnormalize=True), Waypoints(postprocess_waypoints)])(raw)
     want = postprocess_waypoints(norm.action.unnormalize(raw))
     assert torch.equal(out, want)
     q = out[..., 3:7]
@@ -137,16 +149,22 @@ def test_the_policy_builds_its_transforms_from_its_codec_and_normalisation(setup
     cfg, batch, codec = setup
     pol = SAWAMPolicy.build(cfg, normalization=_norm(cfg), codec=codec)
     obs = Observation.from_mapping(_raw_obs(cfg), meta=pol.metadata, resize=True)
-    pix = pol._pixels(obs, future=False, crop=True)
-    want = ImageInputs(pol.layout, cfg.policy.image_size, codec, crop=center_crop)(obs)
+    pix = pol.input_transform.pixels(obs, future=False, crop=True, device=pol.device)
+    want = ImageInputs(pol.layout, cfg.policy.image_size, codec, crop=True)(obs)
     assert all(torch.equal(pix[k], want[k]) for k in want)
+    future = pol.input_transform.pixels(batch, crop=True, future=True)
+    cam = cfg.policy.cameras[0]
+    assert torch.equal(future[f"future_rgb/{cam}"],
+                       rgb_to_model(center_crop(batch["future_rgb"][cam], cfg.policy.image_size), cfg.policy.image_size))
+    assert pol.input_transform.proprio == Normalize(pol.normalization, "proprio")
+    assert pol.output_transform.actions == Normalize(pol.normalization, "action", unnormalize=True)
     assert pol.input_transform.proprio.norm is pol.normalization
     assert pol.output_transform.actions.norm is pol.normalization
     other = codec_for(cfg, synthetic_batch(cfg, batch=2, seed=5))
     pol.codec = other  # assigning the codec rebuilds the transforms
     assert pol.input_transform.images.codec is other and pol.input_transform.cropped.codec is other
-    cam = cfg.policy.cameras[0]
-    assert torch.equal(pol._pixels(obs, future=False)[f"depth/{cam}"],
+    assert torch.equal(pol.input_transform.pixels(obs, future=False, device=pol.device)[f"depth/{cam}"],
                        other.encode(resize_depth(torch.from_numpy(obs.depth[cam]), cfg.policy.image_size), cam))
     pol.normalization = _norm(cfg, 4)
     assert pol.output_transform.future_proprio.norm is pol.normalization
+    assert pol.output_transform.future_proprio.unnormalize and pol.output_transform.future_proprio.which == "proprio"

@@ -1,6 +1,7 @@
 """Atomic, pickle-free persistence: JSON and safetensors written to a temp file, fsynced, then renamed.
 
-A reader never sees a half-written file: either the old file or the complete new one is at the path.
+The JSON and folder helpers are torch-free (the simulator's evaluator writes its reports with them); torch and
+safetensors load when a tensor file is read or written. A reader never sees a half-written file: either the old file or the complete new one is at the path.
 The rename is made durable by fsyncing the parent folder too. Temporary files and folders are created
 with the usual permissions (0666 / 0777 less the umask: 0644 / 0755 under the common umask 022), so
 what one user writes another can read. Temporaries are named ``.<name>.<random>.tmp``;
@@ -15,10 +16,10 @@ import shutil
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
-from safetensors.torch import load_file, save_file
+if TYPE_CHECKING:
+    import torch
 
 
 def fsync_dir(path: str | os.PathLike) -> None:
@@ -72,9 +73,10 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             tmp.unlink()
 
 
-def write_json(path: str | os.PathLike, data: Any) -> None:
+def write_json(path: str | os.PathLike, data: Any, *, default: Any = None) -> None:
+    """``data`` as indented JSON, atomically; ``default``: as :func:`json.dumps` (e.g. ``str`` for paths)."""
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n")
+        tmp.write_text(json.dumps(data, indent=2, sort_keys=False, default=default) + "\n")
 
 
 def read_json(path: str | os.PathLike) -> Any:
@@ -90,12 +92,16 @@ def read_json(path: str | os.PathLike) -> Any:
 def write_safetensors(path: str | os.PathLike, tensors: Mapping[str, torch.Tensor],
                       metadata: Mapping[str, str] | None = None) -> None:
     """Save contiguous CPU copies of ``tensors`` atomically (safetensors, never pickle)."""
+    from safetensors.torch import save_file  # torch, lazily: the JSON half of this module is torch-free
+
     flat = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
     with atomic_path(path) as tmp:
         save_file(flat, str(tmp), metadata=dict(metadata) if metadata else None)
 
 
 def read_safetensors(path: str | os.PathLike) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file  # torch, lazily (see write_safetensors)
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")

@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from .batch import DEPTH, FUTURE_DEPTH, FUTURE_RGB, INSTRUCTION, PROPRIO, RGB, concat_observations
+from .batch import DEPTH, FUTURE_DEPTH, FUTURE_RGB, INSTRUCTION, PROPRIO, RGB
 from .protocols import PolicyMetadata
 
 FLOAT_DTYPES = ("float16", "bfloat16", "float32", "float64")
@@ -349,30 +349,43 @@ class Observation(Mapping):
 
     @classmethod
     def concat(cls, observations: Sequence[Mapping[str, Any]]) -> "Observation":
-        """One batch from several (Observations or mappings with the same cameras), in order."""
+        """One batch from several, in order: ``B`` the sum of theirs, one string per sample. A mapping is
+        checked here (once); an Observation is checked already, and the batch is built from the checked parts
+        without a second check. The parts must have the same cameras, depth cameras and per-camera image
+        size (an :class:`ObservationError` names the first that differs). Numpy parts give numpy arrays;
+        torch ones (imported only then, already loaded) a ``torch.cat``."""
         if not observations:
             raise ValueError("Observation.concat: no observations")
         parts = [cls.from_mapping(o, where=f"observation {i}") for i, o in enumerate(observations)]
-        if any(not isinstance(p.proprio, np.ndarray) for p in parts):
-            return cls._concat_tensors(parts)
-        return cls.from_mapping(concat_observations(parts))
+        cls._same_layout(parts)
+        first, cat = parts[0], cls._cat
+        return cls._make({c: cat([p.rgb[c] for p in parts]) for c in first.rgb},
+                         {c: cat([p.depth[c] for p in parts]) for c in first.depth},
+                         cat([p.proprio for p in parts]), tuple(t for p in parts for t in p.instruction))
 
-    @classmethod
-    def _concat_tensors(cls, parts: list["Observation"]) -> "Observation":
-        import torch  # loaded already: the parts hold tensors
+    @staticmethod
+    def _same_layout(parts: Sequence["Observation"]) -> None:
+        """Every part has the first's rgb / depth cameras, in its order, each of the first's ``H,W``."""
+        first = parts[0]
+        for i, p in enumerate(parts[1:], start=1):
+            for key, mine, ref in ((RGB, p.rgb, first.rgb), (DEPTH, p.depth, first.depth)):
+                if tuple(mine) != tuple(ref):
+                    raise ObservationError(f"observation {i}.{key}", f"cameras {list(mine)} differ from the first "
+                                                                     f"observation's {list(ref)}")
+                for c in ref:
+                    if _shape(mine[c])[1:3] != _shape(ref[c])[1:3]:
+                        raise ObservationError(f"observation {i}.{key}/{c}", f"images of {_shape(mine[c])[1:3]} "
+                                                                             f"pixels, the first observation's are "
+                                                                             f"{_shape(ref[c])[1:3]}")
 
-        def cat(xs: list) -> Any:
-            return torch.cat([torch.as_tensor(x) for x in xs])
+    @staticmethod
+    def _cat(xs: list) -> Any:
+        """``xs`` (checked ``B_i,...`` arrays) concatenated along the batch axis: numpy, or torch when any is."""
+        if all(isinstance(x, np.ndarray) for x in xs):
+            return np.concatenate(xs)
+        import torch  # loaded already: a part holds tensors
 
-        cams = parts[0].cameras, tuple(parts[0].depth)
-        for i, p in enumerate(parts):
-            if (p.cameras, tuple(p.depth)) != cams:
-                raise ValueError(f"observation {i}: cameras {p.cameras} / depth {tuple(p.depth)} differ from the "
-                                 f"first's {cams[0]} / {cams[1]}")
-        return cls.from_mapping({RGB: {c: cat([p.rgb[c] for p in parts]) for c in cams[0]},
-                                 DEPTH: {c: cat([p.depth[c] for p in parts]) for c in cams[1]},
-                                 PROPRIO: cat([p.proprio for p in parts]),
-                                 INSTRUCTION: [t for p in parts for t in p.instruction]})
+        return torch.cat([torch.as_tensor(x) for x in xs])
 
     # ------------------------------------------------------------------ the Mapping view
     def __getitem__(self, key: str) -> Any:

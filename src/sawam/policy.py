@@ -4,21 +4,15 @@ One object for training (``compute_loss``) and inference (``predict_chunk``, ``s
 so normalisation, depth codec, latent layout and tokenizer are applied identically in both.
 Shape contracts of observations and batches are in :mod:`sawam.batch`.
 
-Saved as a folder (``save_pretrained``), safetensors + JSON only::
+The policy builds, wires and saves its parts; the math lives beside it: :mod:`sawam.models.slot_encoder`
+(pixels <-> slot latents), :mod:`sawam.loss` (``policy.chunk_loss``) and :mod:`sawam.inference` (``policy.sampler``:
+noise stream, autocast dtype, buffers dropped whenever the policy moves, changes dtype or loads weights, the
+denoising loop). Saved as a folder (``save_pretrained``), safetensors + JSON only::
 
     config.json  model.safetensors  normalization.json  depth_codec.json  tokenizer/  [text_embeddings.safetensors]
-
-Inference (``predict_chunk``) encodes only the conditioning prefix of the latent sequence (the current
-images; in ``sequence`` tokenizer mode only the causal prefix), decodes the future frames only when asked,
-and keeps its per-policy constants (condition mask, schedules, blank latent, instruction embeddings,
-the conditioning buffer) in an :class:`_InferenceBuffers` built on first use and dropped whenever the
-policy moves, changes dtype or loads weights. Optional: ``set_inference_dtype(torch.bfloat16)`` (autocast
-of the DiT) and ``compile()`` (``torch.compile`` in place). Measurements: BENCHMARKS.md.
 """
 from __future__ import annotations
 
-import contextlib
-from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -27,18 +21,18 @@ import torch
 from torch import nn
 
 from . import batch as K
-from .compiling import enable_cache as enable_compile_cache
 from .config import SAWAMConfig
 from .depth import DepthCodec
-from .diffusion import karras_sigmas, sample_2ab, sample_training_sigma, weighted_x0_loss
-from .images import as_tensor, model_to_rgb
+from .images import as_tensor
+from .inference import ChunkSampler, Generators, compile_in_place
 from .io import atomic_dir, read_json, read_safetensors, write_json, write_safetensors
-from .layout import SlotKind, tile
+from .loss import ChunkLoss, batch_instructions
 from .models.slot_encoder import slot_encoder
-from .models.text import CACHE_ONLY_KINDS, CachedEmbeddingsOnly
-from .models.text_cache import InstructionEmbedder, TextEmbeddingCache
+from .models.text import CACHE_ONLY_KINDS
+from .models.text_cache import InstructionEmbedder
 from .normalize import Normalization
 from .observation import Observation
+from .parts import check_codec, initial_dit, instruction_embedder
 from .protocols import PolicyMetadata
 from .transforms import PolicyInputs, PolicyOutputs
 
@@ -46,6 +40,8 @@ FORMAT_VERSION = 1
 
 
 class SAWAMPolicy(nn.Module):
+    """Tokenizer + denoiser + normalisation + depth codec + instruction embedder, wired (module docstring)."""
+
     needs_observation = True  # sawam.protocols.Policy: it reads the cameras, proprio and instruction
 
     def __init__(self, cfg: SAWAMConfig, tokenizer, denoiser, normalization: Normalization,
@@ -57,23 +53,14 @@ class SAWAMPolicy(nn.Module):
         self.denoiser = denoiser
         normalization.check_dims(cfg.policy.action_dim, cfg.policy.proprio_dim)
         self._normalization = normalization
-        if cfg.policy.with_depth:
-            if codec is None:
-                raise ValueError("this policy uses depth: fit a DepthCodec on the training depth and pass it")
-            missing = [c for c in cfg.policy.cameras if c not in codec.bounds]
-            if missing:
-                raise ValueError(f"the depth codec has no bounds for cameras {missing} (it has {list(codec.bounds)})")
-            if codec.mode != cfg.policy.depth_mode:
-                raise ValueError(f"depth codec mode {codec.mode!r} differs from the config's {cfg.policy.depth_mode!r}")
-        self._codec = codec
+        self._codec = check_codec(cfg.policy, codec)
         self._build_transforms()
         self.text = text or instruction_embedder(cfg.text)  # T5: cached embeddings only
         self._queue: torch.Tensor | None = None
-        self._generator_seed = cfg.seed
-        self._generator: torch.Generator | None = None
-        self._inference: _InferenceBuffers | None = None  # built by predict_chunk; never saved
-        self._inference_dtype: torch.dtype = torch.float32
         self.encoder = slot_encoder(self.cfg, tokenizer, self.layout)  # pixels <-> slot latents (tokenizer mode)
+        frame = self.latent_frame_shape
+        self.chunk_loss = ChunkLoss(self.layout, frame, self.cfg.diffusion)
+        self.sampler = ChunkSampler(self.layout, frame, self.cfg.diffusion, self.encoder, seed=self.cfg.seed)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -88,7 +75,7 @@ class SAWAMPolicy(nn.Module):
         from .models.tokenizer import build_tokenizer
 
         cfg = cfg.validate().require_pretrained()
-        dit = _initial_dit(cfg)
+        dit = initial_dit(cfg)
         norm = normalization or Normalization.identity(cfg.policy.action_dim, cfg.policy.proprio_dim)
         return cls(cfg, build_tokenizer(cfg.tokenizer), Denoiser(dit, cfg.diffusion), norm, codec,
                    instruction_embedder(cfg.text, text_embeddings))
@@ -118,16 +105,19 @@ class SAWAMPolicy(nn.Module):
 
     @property
     def metadata(self) -> PolicyMetadata:
-        """:class:`~sawam.protocols.PolicyMetadata` of ``cfg.policy`` (the instruction always conditions it)."""
+        """:class:`~sawam.protocols.PolicyMetadata` of ``cfg.policy`` (the instruction always conditions it; the
+        test-time centre crop is applied when the policy was trained with augmentation)."""
         pc = self.cfg.policy
         return PolicyMetadata(cameras=tuple(pc.cameras), image_size=tuple(pc.image_size), action_dim=pc.action_dim,
                               proprio_dim=pc.proprio_dim, action_horizon=pc.action_horizon, n_exec=pc.n_exec,
-                              with_depth=pc.with_depth, action_space=pc.action_space, uses_instruction=True)
+                              with_depth=pc.with_depth, action_space=pc.action_space, uses_instruction=True,
+                              test_time_crop=bool(self.cfg.train.augment))
 
     @property
     def latent_frame_shape(self) -> tuple[int, int, int]:
         """``C,h,w`` of one latent frame (VAE channels, latent height and width)."""
-        return self._frame_shape()
+        h, w = self.cfg.latent_hw
+        return (self.cfg.tokenizer.vae.z_dim, h, w)
 
     # ------------------------------------------------------------------ transforms
     @property
@@ -152,74 +142,36 @@ class SAWAMPolicy(nn.Module):
     def _build_transforms(self) -> None:
         """``input_transform`` / ``output_transform`` (:mod:`sawam.transforms`) of the current normalisation and
         depth codec; rebuilt whenever either is assigned."""
-        from .data.augment import center_crop
-
-        self.input_transform = PolicyInputs.build(self.layout, self.metadata, self._normalization, self._codec,
-                                                  center_crop)
+        self.input_transform = PolicyInputs.build(self.layout, self.metadata, self._normalization, self._codec)
         self.output_transform = PolicyOutputs.build(self._normalization)
 
     # ------------------------------------------------------------------ observation -> pixels
     def _pixels(self, obs: Mapping[str, Any], future: bool, crop: bool = False) -> dict[str, torch.Tensor]:
-        """Image slots' model inputs ``B,3,H,W`` in [-1,1], keyed by slot name, on the policy's device
-        (``input_transform.pixels``: :class:`~sawam.transforms.ImageInputs`).
-
-        ``obs``: an :class:`~sawam.observation.Observation` (checked: read as it is) or a training batch
-        (:mod:`sawam.batch` keys; its current or ``future`` images are checked by
-        :func:`~sawam.observation.validate_images`). ``crop``: the test-time view of a policy trained with
-        augmentation (the centred 90%-area crop, resized to the model's size), so a raw camera image is seen as
-        the training crops were.
-        """
+        """Image slots' model inputs ``B,3,H,W`` in [-1,1] by slot name, on the device, of an Observation or a
+        training batch (its current or ``future`` images; ``crop``: the test-time centre crop), through
+        ``input_transform.pixels`` (:class:`~sawam.transforms.ImageInputs`)."""
         return self.input_transform.pixels(obs, crop=crop, future=future, device=self.device)
 
-    def _vector(self, obs: Mapping[str, Any], key: str, size: int, batch: int) -> torch.Tensor:
-        """``B,size`` float32 on the device: an Observation's proprio (checked already), or a batch's vector."""
-        if isinstance(obs, Observation) and key == K.PROPRIO:
-            v = as_tensor(obs.proprio, key).to(self.device, torch.float32)
-            if v.shape != (batch, size):
-                raise ValueError(f"{key}: expected shape ({batch}, {size}), got {tuple(v.shape)}")
-            return v
-        if key not in obs:
-            raise KeyError(f"observation has no {key!r} (expected B,{size})")
-        v = as_tensor(obs[key], key).to(self.device, torch.float32)
-        if v.shape != (batch, size):
-            raise ValueError(f"{key}: expected shape ({batch}, {size}), got {tuple(v.shape)}")
-        if not torch.isfinite(v).all():
-            raise ValueError(f"{key}: contains NaN or inf")
-        return v
+    def _proprio(self, obs: Observation, b: int) -> torch.Tensor:
+        """``B,P`` normalised proprio of a checked Observation of ``b`` samples, on the device."""
+        v = as_tensor(obs.proprio, K.PROPRIO).to(self.device, torch.float32)
+        if v.shape != (b, self.cfg.policy.proprio_dim):
+            raise ValueError(f"{K.PROPRIO}: expected shape ({b}, {self.cfg.policy.proprio_dim}), got {tuple(v.shape)}")
+        return self.input_transform.proprio(v)
 
-    def _instructions(self, obs: Mapping[str, Any], batch: int) -> list[str]:
-        if isinstance(obs, Observation):
-            return list(obs.instruction)
-        text = obs.get(K.INSTRUCTION)
-        texts = [text] * batch if isinstance(text, str) else list(text or [])
-        if len(texts) != batch or not all(isinstance(t, str) for t in texts):
-            raise ValueError(f"{K.INSTRUCTION!r}: expected {batch} strings (or one string), got {text!r}")
-        return texts
-
-    # ------------------------------------------------------------------ pixels -> latents
-    def _encode(self, pixels: Mapping[str, torch.Tensor], upto: int) -> torch.Tensor:
-        """Raw latents ``B,C,upto,h,w`` of slots ``[0, upto)``; vector slots hold placeholders."""
-        return self.encoder.encode_sequence(pixels, upto)
-
+    # ------------------------------------------------------------------ training
     @torch.no_grad()
     def encode_latents(self, batch: Mapping[str, Any]) -> torch.Tensor:
         """``B,C,T,h,w`` tokenizer latents of every slot of a training batch (current and future images);
         vector slots hold placeholders. What a latent cache stores and ``batch["latents"]`` carries."""
         pix = {**self._pixels(batch, future=False), **self._pixels(batch, future=True)}
-        return self._encode(pix, len(self.layout))
-
-    def _frame_shape(self) -> tuple[int, int, int]:
-        h, w = self.cfg.latent_hw
-        return (self.cfg.tokenizer.vae.z_dim, h, w)
+        return self.encoder.encode_sequence(pix, len(self.layout))
 
     def pack_sequence(self, latents: torch.Tensor, vectors: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """Full ``B,C,T,h,w`` from raw latents (first slots) and normalised vectors; rest zero."""
-        parts = {s.name: latents[:, :, s.index] for s in self.layout.slots[: latents.shape[2]] if not s.is_vector}
-        parts.update(vectors)
-        zero = torch.zeros(1, *self._frame_shape(), device=latents.device)
-        return self.layout.pack(parts, self._frame_shape(), fill={s.name: zero for s in self.layout.slots})
+        """Full ``B,C,T,h,w`` from raw latents (first slots) and normalised vectors; rest zero
+        (:meth:`~sawam.loss.ChunkLoss.pack`)."""
+        return self.chunk_loss.pack(latents, vectors)
 
-    # ------------------------------------------------------------------ training
     def compute_loss(self, batch: Mapping[str, Any], generator: torch.Generator | None = None,
                      sample_seeds: Sequence[int] | None = None, denoiser: nn.Module | None = None
                      ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -232,246 +184,99 @@ class SAWAMPolicy(nn.Module):
         The metrics (``loss``, ``action_l1_norm``, ``sigma_mean``) are detached 0-d tensors on the device,
         so a training step never waits for the device; read them (``float``) only when logging.
         """
-        pc, lay = self.cfg.policy, self.layout
-        if K.LATENTS in batch:
-            latents = as_tensor(batch[K.LATENTS], K.LATENTS).to(self.device, torch.float32)
-            b = latents.shape[0]
-            want = (b, *self._frame_shape()[:1], len(lay), *self._frame_shape()[1:])
-            if tuple(latents.shape) != want:
-                raise ValueError(f"{K.LATENTS}: expected {want} (B,C,T,h,w), got {tuple(latents.shape)}")
-        else:
-            latents = self.encode_latents(batch)
-            b = latents.shape[0]
-        actions = as_tensor(batch[K.ACTIONS], K.ACTIONS).to(self.device, torch.float32)
-        if actions.shape != (b, pc.action_horizon, pc.action_dim):
-            raise ValueError(f"{K.ACTIONS}: expected ({b}, {pc.action_horizon}, {pc.action_dim}), got {tuple(actions.shape)}")
-        inputs = self.input_transform
-        vectors = {"proprio": inputs.proprio(self._vector(batch, K.PROPRIO, pc.proprio_dim, b)),
-                   "future_proprio": inputs.proprio(self._vector(batch, K.FUTURE_PROPRIO, pc.proprio_dim, b)),
-                   "action": inputs.actions(actions)}
-        if pc.with_value:
-            if K.VALUE not in batch:
-                raise KeyError(f"batch has no {K.VALUE!r} (expected B values in [-1,1])")
-            value = as_tensor(batch[K.VALUE], K.VALUE).reshape(-1, 1)
-            vectors["value"] = self._vector({K.VALUE: value}, K.VALUE, 1, b)
-        x0 = self.pack_sequence(latents, vectors)
-        weights = self._loss_weights(batch, b)
-        cfg = self.cfg.diffusion
-        sigma, noise = self._training_noise(x0.shape, generator, sample_seeds)
-        x_sigma = x0 + sigma.view(-1, 1, 1, 1, 1) * noise
-        text = self.text(self._instructions(batch, b), self.device)
+        loss, dev = self.chunk_loss, self.device
+        latents = loss.batch_latents(batch, dev) if K.LATENTS in batch else self.encode_latents(batch)
+        b = latents.shape[0]
+        noised = loss.noised(latents, loss.batch_vectors(batch, b, self.input_transform, dev),
+                             batch.get(K.ACTION_IS_PAD), generator=generator, sample_seeds=sample_seeds)
+        text = self.text(batch_instructions(batch, b), dev)
         model = self.denoiser if denoiser is None else denoiser  # (no truthiness: a compiled module has no len)
-        x0_hat = model(x_sigma, sigma, x0, ~lay.target_frames(self.device), text)
-        c, _, h, w = x0.shape[1:]
-        loss = weighted_x0_loss(x0_hat, x0, sigma, weights, cfg, c * h * w * len(lay.targets))
-        with torch.no_grad():
-            a_err = (lay.extract(x0_hat, "action") - vectors["action"]).abs().mean()
-            metrics = {"loss": loss.detach(), "action_l1_norm": a_err, "sigma_mean": sigma.mean()}
-        return loss, metrics
-
-    def _training_noise(self, shape, generator, sample_seeds) -> tuple[torch.Tensor, torch.Tensor]:
-        cfg, frames = self.cfg.diffusion, len(self.layout)
-        if sample_seeds is None:
-            sigma = sample_training_sigma(shape[0], cfg, frames, generator=generator)
-            noise = torch.randn(shape, generator=generator)
-        else:
-            if len(sample_seeds) != shape[0]:
-                raise ValueError(f"sample_seeds: expected {shape[0]} seeds, got {len(sample_seeds)}")
-            gens = [torch.Generator().manual_seed(int(s)) for s in sample_seeds]
-            sigma = torch.cat([sample_training_sigma(1, cfg, frames, generator=g) for g in gens])
-            noise = torch.stack([torch.randn(shape[1:], generator=g) for g in gens])
-        return sigma.to(self.device), noise.to(self.device)
-
-    def _loss_weights(self, batch: Mapping[str, Any], b: int) -> torch.Tensor:
-        """``B,1|C,T,h,w``: 1 on denoised slots, 0 on conditioning slots and on padded action steps."""
-        lay, shape = self.layout, self._frame_shape()
-        w = lay.target_frames(self.device).to(torch.float32).view(1, 1, -1, 1, 1).expand(b, shape[0], -1, *shape[1:])
-        w = w.clone()
-        pad = batch.get(K.ACTION_IS_PAD)
-        if pad is not None:
-            pad = as_tensor(pad, K.ACTION_IS_PAD).to(self.device).bool()
-            if pad.shape != (b, self.cfg.policy.action_horizon):
-                raise ValueError(f"{K.ACTION_IS_PAD}: expected ({b}, {self.cfg.policy.action_horizon}), got {tuple(pad.shape)}")
-            keep = (~pad).to(torch.float32).repeat_interleave(self.cfg.policy.action_dim, dim=1)
-            w[:, :, lay.index("action")] = tile(keep, shape)
-        return w
+        return loss(model, noised, text)
 
     # ------------------------------------------------------------------ inference
     def noise_stream(self, seed: int | None = None) -> torch.Generator:
         """The CPU generator ``predict_chunk(seed=seed)`` draws its noise from: a fresh one seeded ``seed``, else
         the policy's own stream (advanced by every such draw, restarted by ``reset``)."""
-        if seed is not None:
-            return torch.Generator().manual_seed(int(seed))
-        if self._generator is None:
-            self._generator = torch.Generator().manual_seed(self._generator_seed)
-        return self._generator
+        return self.sampler.noise_stream(seed)
 
     def noise_generator(self, seed: int | None = None) -> torch.Generator:
         """A CPU generator for ``predict_chunk(generator=...)``: seeded with ``seed``, or the config's seed, so
         it draws what a freshly ``reset`` policy draws."""
-        return torch.Generator().manual_seed(self.cfg.seed if seed is None else int(seed))
-
-    def _draw_noise(self, out: torch.Tensor, seed: int | None,
-                    generator: torch.Generator | Sequence[torch.Generator] | None) -> torch.Tensor:
-        """Fill the CPU buffer ``out: B,...`` with standard normal noise: from ``seed``, from ``generator`` (one
-        for the batch, or one per sample: sample ``i`` then draws exactly what it would draw alone from
-        ``generator[i]``), else from the policy's own stream (restarted by ``reset``)."""
-        if generator is None:
-            return torch.randn(out.shape, generator=self.noise_stream(seed), out=out)
-        if seed is not None:
-            raise ValueError("predict_chunk: pass seed or generator, not both")
-        if isinstance(generator, torch.Generator):
-            return torch.randn(out.shape, generator=generator, out=out)
-        gens = list(generator)
-        if len(gens) != out.shape[0] or not all(isinstance(g, torch.Generator) for g in gens):
-            raise ValueError(f"predict_chunk: generator must be one torch.Generator or {out.shape[0]} of them "
-                             f"(one per sample), got {len(gens)} objects")
-        for row, g in zip(out, gens):
-            torch.randn(row.shape, generator=g, out=row)
-        return out
+        return self.sampler.noise_generator(seed)
 
     @torch.inference_mode()
     def predict_chunk(self, obs: Mapping[str, Any], *, return_future: bool = False, seed: int | None = None,
-                      generator: torch.Generator | Sequence[torch.Generator] | None = None,
-                      num_steps: int | None = None, crop: bool | None = None) -> dict[str, Any]:
+                      generator: Generators = None, num_steps: int | None = None,
+                      crop: bool | None = None) -> dict[str, Any]:
         """One action chunk per sample of ``obs`` (an :class:`~sawam.observation.Observation`, or a mapping in the
         :mod:`sawam.batch` contract, checked once here; images of another size are resized).
 
-        Sampling noise: from ``seed``; else from ``generator`` (a CPU ``torch.Generator`` for the batch, or a
-        sequence of one per sample, so a batch of independent episodes draws what each would draw alone);
-        else from the policy's own stream, restarted by ``reset(seed)``.
-
-        ``crop``: apply the test-time centre crop (default: when the policy was trained with
-        augmentation, ``cfg.train.augment``); pass False for images already cropped by the data pipeline.
+        Sampling noise: from ``seed``; else from ``generator`` (a CPU ``torch.Generator`` for the batch, or one
+        per sample: each sample then draws what it would draw alone); else from the policy's own stream,
+        restarted by ``reset(seed)``. ``crop``: the test-time centre crop (default ``cfg.train.augment``);
+        pass False for images already cropped by the data pipeline.
 
         Returns ``actions: B,H,D`` (dataset units), ``value: B`` (in [-1,1], with ``with_value``) and,
         when ``return_future``: ``future_rgb {camera: B,3,H,W uint8}``, ``future_depth {camera: B,H,W
         metres}`` and ``future_proprio: B,P``. Same observation and ``seed``, same chunk.
 
-        Only the conditioning prefix is encoded (the denoised slots start from noise, so encoding
-        placeholders for them would change nothing), and the future frames are decoded only with
-        ``return_future``. Not thread-safe: calls share the noise stream and the conditioning buffer.
+        Only the conditioning prefix is encoded and the future frames are decoded only with ``return_future``
+        (:class:`~sawam.inference.ChunkSampler`). Not thread-safe: calls share the noise stream and buffers.
         """
         if self.training or self.denoiser.training or self.denoiser.dit.training:
             self.eval()  # a walk over every submodule: skipped when already in eval mode (the tokenizer always is)
-        pc, cfg = self.cfg.policy, self.cfg.diffusion
         obs = Observation.from_mapping(obs, meta=self.metadata, resize=True)  # the one check (shapes only if built)
         pix = self._pixels(obs, future=False, crop=self.cfg.train.augment if crop is None else crop)
         b = next(iter(pix.values())).shape[0]
-        proprio = self.input_transform.proprio(self._vector(obs, K.PROPRIO, pc.proprio_dim, b))
-        texts = self._instructions(obs, b)
-        bufs = self._inference_buffers()
-        text = bufs.text(self, texts)
-        cond, raw = self._conditioning(pix, proprio, bufs)
-        cond_frames = bufs.cond_frames
-        noise = bufs.noise(cond.shape)
-        self._draw_noise(noise, seed, generator)
-        x = torch.where(cond_frames.view(1, 1, -1, 1, 1), cond, cfg.sigma_max * noise.to(self.device))
-        sigmas, sigma_batch = bufs.schedule(num_steps or cfg.num_steps, b)
-
-        def denoise(x_t: torch.Tensor, sigma: float) -> torch.Tensor:
-            return self.denoiser(x_t, sigma_batch[sigma], cond, cond_frames, text)
-
-        with self.autocast():
-            x0 = sample_2ab(denoise, x, sigmas)
+        proprio = self._proprio(obs, b)
+        text = self.sampler.embed(self.text, list(obs.instruction), self.device)
+        x0, raw = self.sampler.sample(self.denoiser, pix, proprio, text, seed=seed, generator=generator,
+                                      num_steps=num_steps)
         return self.chunk_outputs(x0, raw, return_future)
 
     def chunk_outputs(self, x0: torch.Tensor, raw: torch.Tensor, return_future: bool) -> dict[str, Any]:
-        """What ``predict_chunk`` returns, read from the denoised sequence ``x0: B,C,T,h,w`` (``raw``: the raw
-        prefix latents ``B,C,n,h,w``, used to decode the future frames with ``return_future``), through
-        ``output_transform``."""
-        lay = self.layout
-        out: dict[str, Any] = {K.ACTIONS: self.output_transform.actions(lay.extract(x0, "action"))}
-        if self.cfg.policy.with_value:
-            out[K.VALUE] = lay.extract(x0, "value").clamp(-1.0, 1.0)
-        if return_future:
-            out.update(self._decode_future(x0, raw))
-        return out
-
-    def _conditioning(self, pix: Mapping[str, torch.Tensor], proprio: torch.Tensor,
-                      bufs: "_InferenceBuffers") -> tuple[torch.Tensor, torch.Tensor]:
-        """The ``B,C,T,h,w`` conditioning sequence (the prefix written into a reused buffer, the denoised
-        slots zero): what ``pack_sequence(_encode(pix, n), {"proprio": ...})`` computes, without encoding the blank
-        frame again or building a new sequence every call (``self.encoder.encode_prefix``). Also returns the
-        raw prefix latents ``B,C,n,h,w`` that ``_decode_future`` takes."""
-        lay, n = self.layout, self.layout.num_conditioning
-        cond = bufs.cond(proprio.shape[0])
-        raw = self.encoder.encode_prefix(pix, n, out=cond[:, :, :n], memo=bufs.encoder_memo)
-        cond[:, :, lay.index("proprio")] = tile(proprio, self._frame_shape())
-        return cond, raw
-
-    def _inference_buffers(self) -> "_InferenceBuffers":
-        bufs = self._inference
-        if bufs is None or bufs.device != self.device:
-            bufs = self._inference = _InferenceBuffers(self, self.device)
-        return bufs
+        """What ``predict_chunk`` returns, read from the denoised ``x0: B,C,T,h,w`` through ``output_transform``
+        (``raw``: the prefix latents ``B,C,n,h,w`` the future frames are decoded with)."""
+        return self.sampler.outputs(x0, raw, return_future, self.output_transform, self.codec)
 
     def clear_inference_cache(self) -> None:
         """Drop the inference constants (rebuilt on the next ``predict_chunk``). Done automatically on
         ``.to()``/dtype changes and ``load_state_dict``; call it after changing tokenizer weights in place."""
-        self._inference = None
+        self.sampler.clear()
 
     def set_inference_dtype(self, dtype: torch.dtype | None) -> "SAWAMPolicy":
         """Run the DiT of ``predict_chunk`` under autocast to ``dtype`` (``torch.bfloat16``; ``float16`` on
         GPU); ``None`` or ``torch.float32``: full precision (the default). The weights stay as they are;
         the tokenizer and the sampler's arithmetic stay in float32."""
-        dtype = torch.float32 if dtype is None else dtype
-        if dtype not in (torch.float32, torch.bfloat16, torch.float16):
-            raise ValueError(f"inference dtype must be float32, bfloat16 or float16, got {dtype}")
-        self._inference_dtype = dtype
+        self.sampler.set_dtype(dtype)
         return self
 
     @property
     def inference_dtype(self) -> torch.dtype:
-        return self._inference_dtype
+        return self.sampler.dtype
 
     def autocast(self):
         """The context ``predict_chunk`` runs the DiT under (``set_inference_dtype``; none in float32)."""
-        if self._inference_dtype == torch.float32:
-            return contextlib.nullcontext()
-        return torch.autocast(self.device.type, dtype=self._inference_dtype)
+        return self.sampler.autocast(self.device)
 
     def compile(self, *, tokenizer: bool = False, **kwargs: Any) -> "SAWAMPolicy":
-        """``torch.compile`` the denoiser (preconditioning + DiT) in place (``nn.Module.compile``: same
-        modules, same state dict, same checkpoints); ``tokenizer=True`` also compiles the VAE encoder and
-        decoder. ``kwargs`` go to ``torch.compile`` (default ``dynamic=False``). The first call per input
-        shape compiles: minutes on a CPU the first time on a machine, seconds afterwards, from the
-        persistent cache of :mod:`sawam.compiling`."""
-        enable_compile_cache()
-        kwargs.setdefault("dynamic", False)
-        self.denoiser.compile(**kwargs)
-        if tokenizer:
-            self.tokenizer.vae.encoder.compile(**kwargs)
-            self.tokenizer.vae.decoder.compile(**kwargs)
+        """``torch.compile`` the denoiser in place (same modules, state dict and checkpoints); ``tokenizer=True``
+        also the VAE encoder and decoder; ``kwargs`` go to ``torch.compile`` (:func:`~sawam.inference.compile_in_place`)."""
+        compile_in_place(self.denoiser, self.tokenizer.vae if tokenizer else None, **kwargs)
         return self
 
     def _apply(self, fn, recurse: bool = True):
-        self._inference = None  # device / dtype change: the cached constants would be stale
+        self.sampler.clear()  # device / dtype change: the cached constants would be stale
         return super()._apply(fn, recurse)
 
     def load_state_dict(self, *args, **kwargs):
-        self._inference = None
+        self.sampler.clear()
         return super().load_state_dict(*args, **kwargs)
-
-    def _decode_future(self, x0: torch.Tensor, raw: torch.Tensor) -> dict[str, Any]:
-        """The future RGB / depth / proprio of a denoised sequence ``x0: B,C,T,h,w`` (``raw``: the prefix
-        latents of ``_conditioning``), in the units ``predict_chunk`` returns."""
-        lay = self.layout
-        slots = lay.image_slots(future=True)
-        images = self.encoder.decode_future(x0, raw)
-        rgb = {s.camera: model_to_rgb(images[s.name]) for s in slots if s.kind is SlotKind.RGB}
-        depth = {s.camera: self.codec.decode(images[s.name], s.camera) for s in slots if s.kind is SlotKind.DEPTH}
-        out = {K.FUTURE_RGB: rgb, K.FUTURE_PROPRIO: self.output_transform.future_proprio(
-            lay.extract(x0, "future_proprio"))}
-        if depth:
-            out[K.FUTURE_DEPTH] = depth
-        return out
 
     def reset(self, seed: int | None = None) -> None:
         """Clear the action queue; restart the sampling noise stream (``seed`` or the config's)."""
         self._queue = None
-        self._generator_seed = self.cfg.seed if seed is None else int(seed)
-        self._generator = None
+        self.sampler.restart(seed)
 
     def select_action(self, obs: Mapping[str, Any]) -> torch.Tensor:
         """``B,D``: the next action; a new chunk is predicted (``predict_chunk(obs)``) every ``n_exec`` calls."""
@@ -523,108 +328,3 @@ class SAWAMPolicy(nn.Module):
                      codec, text)
         return policy.to(device)
 
-
-class _InferenceBuffers:
-    """What ``predict_chunk`` would otherwise rebuild every call, for one device: the condition mask,
-    the sampling schedules and per-batch sigma tensors, the slot encoder's constants (``encoder_memo``: the
-    placeholder image and blank latent), the instruction embeddings and the conditioning / noise buffers
-    (per batch size). Plain attributes, not
-    module buffers: never in a state dict or a checkpoint. The policy drops the whole object on ``.to()``,
-    dtype changes and ``load_state_dict``."""
-
-    MAX_ENTRIES = 32  # per dict: batch sizes, instruction tuples, step counts
-
-    def __init__(self, policy: SAWAMPolicy, device: torch.device) -> None:
-        self.device = device
-        self.cfg = policy.cfg
-        self.frame_shape = policy._frame_shape()
-        self.num_slots = len(policy.layout)
-        self.cond_frames = ~policy.layout.target_frames(device)
-        self.encoder_memo: dict = {}  # SlotEncoder.encode_prefix's constants (a few tensors)
-        self._cond: dict[int, torch.Tensor] = {}
-        self._noise: dict[tuple[int, ...], torch.Tensor] = {}
-        self._schedules: dict[tuple[int, int], tuple[torch.Tensor, dict[float, torch.Tensor]]] = {}
-        self._text: OrderedDict[tuple, torch.Tensor] = OrderedDict()
-
-    @classmethod
-    def _put(cls, table: dict, key, value):
-        if len(table) >= cls.MAX_ENTRIES:
-            table.pop(next(iter(table)))
-        table[key] = value
-        return value
-
-    def cond(self, batch: int) -> torch.Tensor:
-        """``B,C,T,h,w`` zeros; the caller rewrites the conditioning prefix, the denoised slots stay zero."""
-        buf = self._cond.get(batch)
-        if buf is None:
-            c, h, w = self.frame_shape
-            buf = self._put(self._cond, batch, torch.zeros(batch, c, self.num_slots, h, w, device=self.device))
-        return buf
-
-    def noise(self, shape: torch.Size) -> torch.Tensor:
-        """A CPU buffer for the sampling noise (the policy's generators are CPU generators)."""
-        key = tuple(shape)
-        buf = self._noise.get(key)
-        return buf if buf is not None else self._put(self._noise, key, torch.empty(key))
-
-    def schedule(self, steps: int, batch: int) -> tuple[torch.Tensor, dict[float, torch.Tensor]]:
-        """The Karras noise levels and, per level, the ``B`` sigma tensor the denoiser takes."""
-        key = (steps, batch)
-        hit = self._schedules.get(key)
-        if hit is None:
-            d = self.cfg.diffusion
-            sigmas = karras_sigmas(steps, d.sigma_min, d.sigma_max, d.rho)
-            per = {float(s): torch.full((batch,), float(s), device=self.device) for s in sigmas}
-            hit = self._put(self._schedules, key, (sigmas, per))
-        return hit
-
-    def text(self, policy: SAWAMPolicy, texts: list[str]) -> torch.Tensor:
-        """``B,L,D`` instruction embeddings on the device, looked up and stacked once per instruction tuple
-        (keyed by the embedding cache object too, so loading another cache is never served stale rows)."""
-        key = (policy.text.cache, tuple(texts))
-        emb = self._text.get(key)
-        if emb is None:
-            emb = self._put(self._text, key, policy.text(texts, self.device))
-        else:
-            self._text.move_to_end(key)
-        return emb
-
-
-def instruction_embedder(text_cfg: Any, path: str | Path | None = None) -> InstructionEmbedder:
-    """The instruction embedder of a policy, for ``text_cfg`` (a ``TextConfig``) and an optional cache file.
-
-    A heavy encoder (``text.kind`` in ``CACHE_ONLY_KINDS``: T5-11B) is never loaded here: every instruction
-    must be in ``path``, and one that is not raises ``MissingTextEmbeddingError`` (naming it and the file)
-    when it is first asked for. A light encoder (the bundled MiniLM) reads ``path`` when given and encodes
-    what is missing on first use. Errors in the file (not a cache, other width or length) name the file.
-    """
-    embedder = InstructionEmbedder(text_cfg)
-    if text_cfg.kind not in CACHE_ONLY_KINDS:
-        if path is not None:
-            embedder.load(path)
-        return embedder
-    stand_in = CachedEmbeddingsOnly(text_cfg.kind, text_cfg.max_tokens, text_cfg.dim, path)
-    if path is None:
-        embedder.cache = TextEmbeddingCache(stand_in)
-        return embedder
-    cache = TextEmbeddingCache.load(path, stand_in)
-    stand_in.fingerprint, stand_in.known = cache.fingerprint, cache.texts
-    embedder.cache = cache
-    return embedder
-
-
-def _initial_dit(cfg: SAWAMConfig) -> nn.Module:
-    """The DiT to start from: ``cfg.dit_weights`` (diffusers folder or original .pt) or a seeded random init."""
-    from .config import DiTConfig
-    from .models.backbone import build_dit, load_dit_original, load_dit_pretrained
-
-    if cfg.dit_weights is None:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(cfg.seed)
-            return build_dit(cfg.dit)
-    path = Path(cfg.dit_weights)
-    dit = load_dit_pretrained(path) if path.is_dir() else load_dit_original(path, cfg.dit)
-    got = DiTConfig.from_diffusers_kwargs(dict(dit.config))
-    if got != cfg.dit:
-        raise ValueError(f"DiT weights {str(path)!r} have architecture {got}, the config says {cfg.dit}")
-    return dit.train()

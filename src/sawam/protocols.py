@@ -29,6 +29,18 @@ Calls:
 - ``needs_observation`` (attribute): False for policies that never look at ``obs`` (the privileged experts
   and the random policy), so a caller may skip rendering.
 
+Optional members, each its own small protocol, checked with ``isinstance`` (never ``hasattr``):
+
+- :class:`SimulatorAware` ``attach(env)``: the policy reads the simulator it acts in (the privileged
+  scripted experts); the simulator's episode runner attaches it to its env after each ``reset``.
+- :class:`Closable` ``close()``: the policy holds resources to release when its user is done (the HTTP
+  client's session and connection).
+- :class:`Seedable` ``noise_generator(seed)``: a CPU ``torch.Generator`` that draws what a policy freshly
+  ``reset(seed)`` draws, for ``predict_chunk(generator=[...])`` (:class:`~sawam.policy.SAWAMPolicy`; what
+  the simulator's lockstep batching of independent episodes needs).
+
+:func:`check_policy` accepts a :class:`Policy` or raises a ``TypeError`` naming the members it lacks.
+
 Seeding contract: a policy owns one noise stream. ``reset(seed)`` restarts it from ``seed`` (``None``: the
 policy's default seed, for :class:`~sawam.policy.SAWAMPolicy` its config's ``seed``), so the same
 ``reset(seed)`` followed by the same calls gives the same actions. One call can override the stream without
@@ -46,7 +58,7 @@ then asks its server once; the answer is cached).
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, fields
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 if TYPE_CHECKING:
@@ -85,7 +97,10 @@ class PolicyMetadata:
     length ``P`` of ``obs["proprio"]`` (0: not read). ``action_horizon`` ``H`` and ``n_exec``: a chunk holds
     ``H`` actions of ``action_dim`` values, of which ``select_action`` executes ``n_exec`` (1 <= n_exec <= H).
     ``action_space``: one of :data:`ACTION_SPACES`. ``uses_instruction``: whether ``obs["instruction"]`` can
-    change the actions.
+    change the actions. ``test_time_crop``: whether ``predict_chunk`` centre-crops the images (the 90 % crop
+    of a policy trained with augmentation), so its predicted future frames show that view; ``None``: not
+    declared (a policy server of an older sawam; callers then assume the training default, a crop), and
+    always ``None`` or ``False`` for a policy without cameras.
     """
 
     cameras: tuple[str, ...]
@@ -97,6 +112,7 @@ class PolicyMetadata:
     with_depth: bool
     action_space: str
     uses_instruction: bool
+    test_time_crop: bool | None = None
 
     def __post_init__(self) -> None:
         cams = self.cameras
@@ -128,6 +144,11 @@ class PolicyMetadata:
         if self.action_space not in ACTION_SPACES:
             raise MetadataError("action_space", f"expected one of {list(ACTION_SPACES)}, got {self.action_space!r}")
         _bool("uses_instruction", self.uses_instruction)
+        if self.test_time_crop is not None:
+            _bool("test_time_crop", self.test_time_crop)
+            if self.test_time_crop and not cams:
+                raise MetadataError("test_time_crop", "a policy without cameras crops no image (expected None or "
+                                                      "False)")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: tuples as lists; ``PolicyMetadata.from_dict(m.to_dict()) == m``."""
@@ -138,17 +159,18 @@ class PolicyMetadata:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "PolicyMetadata":
-        """From :meth:`to_dict`'s form (lists or tuples); a missing or unknown key is a :class:`MetadataError`."""
+        """From :meth:`to_dict`'s form (lists or tuples); a missing required key (every field but
+        ``test_time_crop``, which older writers lack) or an unknown key is a :class:`MetadataError`."""
         if not isinstance(d, Mapping):
             raise MetadataError("(all)", f"expected a mapping of fields, got {type(d).__name__}")
         names = [f.name for f in fields(cls)]
-        missing = [n for n in names if n not in d]
+        missing = [f.name for f in fields(cls) if f.name not in d and f.default is MISSING]
         if missing:
             raise MetadataError(missing[0], f"missing (expected the fields {names})")
         unknown = sorted(set(d) - set(names))
         if unknown:
             raise MetadataError(unknown[0], f"unknown field (expected the fields {names})")
-        return cls(**{n: d[n] for n in names})
+        return cls(**{n: d[n] for n in names if n in d})
 
 
 @runtime_checkable
@@ -175,4 +197,55 @@ class Policy(Protocol):
         ...
 
 
-__all__ = ["ACTION_SPACES", "MetadataError", "Policy", "PolicyMetadata"]
+# the members of Policy, in the order a missing one is named (tests/test_protocols.py checks they are the protocol's)
+POLICY_MEMBERS = ("metadata", "needs_observation", "predict_chunk", "select_action", "reset")
+
+
+@runtime_checkable
+class SimulatorAware(Protocol):
+    """A policy that reads the simulator it acts in (the privileged scripted experts)."""
+
+    def attach(self, env: Any) -> None:
+        """Act in ``env`` (a :class:`~sawam.sim.env.SimEnv`) from now on; called after every episode's ``reset``."""
+        ...
+
+
+@runtime_checkable
+class Closable(Protocol):
+    """A policy holding resources (a server session, a connection) that its user releases when done."""
+
+    def close(self) -> None:
+        """Release them; calling it again does nothing."""
+        ...
+
+
+@runtime_checkable
+class Seedable(Protocol):
+    """A policy whose noise a caller can draw per sample: ``predict_chunk(generator=[g_0, ..., g_B-1])`` with
+    ``g_i = noise_generator(seed_i)`` gives sample ``i`` what a policy freshly ``reset(seed_i)`` draws."""
+
+    def noise_generator(self, seed: int | None = None) -> "torch.Generator":
+        """A fresh CPU generator seeded with ``seed`` (``None``: the policy's default seed)."""
+        ...
+
+
+def check_policy(obj: Any, what: str = "policy") -> Policy:
+    """``obj`` when it is a :class:`Policy` whose ``metadata`` is a :class:`PolicyMetadata` and whose
+    ``needs_observation`` is a bool; else a ``TypeError`` naming ``what`` and the members it lacks."""
+    name = type(obj).__name__
+    if not isinstance(obj, Policy) or isinstance(obj, type):
+        missing = [m for m in POLICY_MEMBERS if not hasattr(obj, m)]  # a diagnosis only: the check is isinstance
+        lacks = f"it has no {', '.join(missing)}" if missing else "it is a class, not an instance"
+        raise TypeError(f"{what}: {name} is not a sawam.protocols.Policy: {lacks} (a policy has "
+                        f"{', '.join(POLICY_MEMBERS)}; see sawam.protocols)")
+    meta = obj.metadata
+    if not isinstance(meta, PolicyMetadata):
+        raise TypeError(f"{what}: {name}.metadata is a {type(meta).__name__}, expected a "
+                        "sawam.protocols.PolicyMetadata")
+    if not isinstance(obj.needs_observation, bool):
+        raise TypeError(f"{what}: {name}.needs_observation is {obj.needs_observation!r}, expected a bool")
+    return obj
+
+
+__all__ = ["ACTION_SPACES", "POLICY_MEMBERS", "Closable", "MetadataError", "Policy", "PolicyMetadata", "Seedable",
+           "SimulatorAware", "check_policy"]

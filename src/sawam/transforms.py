@@ -7,33 +7,33 @@ and every path that turns an observation into model inputs, or model outputs int
 them, so the conversions are written once:
 
     ImageInputs          Observation | batch -> {slot name: B,3,H,W float32 in [-1,1]} (RGB: ``rgb_to_model``;
-                         depth: the codec, after ``resize_depth``; optionally a view such as the centre crop first)
-    NormalizeProprio     B,P dataset units -> B,P in [-1,1]          (inverse: UnnormalizeProprio)
-    UnnormalizeActions   B,H,D in [-1,1] -> B,H,D dataset units      (inverse: NormalizeActions, training targets)
+                         depth: the codec, after ``resize_depth``; optionally the test-time centre crop first,
+                         ``sawam.images.center_crop``)
+    Normalize            ...,D dataset units <-> [-1,1] by the policy's ``Normalization`` of the actions or the
+                         proprio (``unnormalize``: the other way; ``.inverse``: the opposite transform)
     Waypoints            ...,8 waypoints -> renormalised, sign-canonical quaternions (the serving layer's function)
 
-Only foundations are imported (below the models and the policy): the crop view (``sawam.data.augment``) and the
-waypoint canonicalisation (``sawam.serve.keystep``) sit in higher layers, so whoever builds these transforms passes
-those functions in.
+Only foundations are imported (below the models and the policy): the waypoint canonicalisation
+(``sawam.serve.keystep``) sits in a higher layer, so whoever builds :class:`Waypoints` passes that function in.
 """
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
 from .depth import DepthCodec
-from .images import as_tensor, resize_depth, rgb_to_model
+from .images import as_tensor, center_crop, resize_depth, rgb_to_model
 from .layout import LatentLayout, SlotKind
-from .normalize import Normalization
+from .normalize import MinMaxNormalizer, Normalization
 from .observation import Observation, channels_first, validate_images
 from .protocols import PolicyMetadata
 
 Device = torch.device | str | None
-View = Callable[[torch.Tensor, tuple[int, int]], torch.Tensor]  # (image, out size) -> image at out size
+Stats = Literal["action", "proprio"]  # which normaliser of a Normalization
 
 
 @runtime_checkable
@@ -75,59 +75,32 @@ def _float(x: Any, what: str, device: Device) -> torch.Tensor:
 
 
 @dataclass(frozen=True)
-class NormalizeProprio:
-    """``B,P`` proprio in dataset units (numpy or torch) -> ``B,P`` float32 in [-1,1] (``norm.proprio``)."""
+class Normalize:
+    """``...,D`` vectors (numpy or torch) -> float32 torch, through ``norm``'s normaliser of ``which``:
+    dataset units -> [-1,1] (:meth:`~sawam.normalize.MinMaxNormalizer.normalize`), or with ``unnormalize``
+    [-1,1] -> dataset units. Proprio ``B,P`` in (``Normalize(norm, "proprio")``), actions ``B,H,D`` out
+    (``Normalize(norm, "action", unnormalize=True)``); ``inverse`` is the other direction (training targets,
+    a predicted future proprio)."""
 
     norm: Normalization
+    which: Stats
+    unnormalize: bool = False
 
-    def __call__(self, x: Any, *, device: Device = None) -> torch.Tensor:
-        return self.norm.proprio.normalize(_float(x, "proprio", device))
-
-    @property
-    def inverse(self) -> "UnnormalizeProprio":
-        return UnnormalizeProprio(self.norm)
-
-
-@dataclass(frozen=True)
-class UnnormalizeProprio:
-    """``B,P`` in [-1,1] -> dataset units (a predicted future proprio)."""
-
-    norm: Normalization
-
-    def __call__(self, x: Any, *, device: Device = None) -> torch.Tensor:
-        return self.norm.proprio.unnormalize(_float(x, "proprio", device))
+    def __post_init__(self) -> None:
+        if self.which not in ("action", "proprio"):
+            raise ValueError(f"Normalize: which must be 'action' or 'proprio', got {self.which!r}")
 
     @property
-    def inverse(self) -> NormalizeProprio:
-        return NormalizeProprio(self.norm)
-
-
-@dataclass(frozen=True)
-class UnnormalizeActions:
-    """``B,H,D`` actions in [-1,1] (the model's) -> dataset units (``norm.action``)."""
-
-    norm: Normalization
+    def normalizer(self) -> MinMaxNormalizer:
+        return self.norm.action if self.which == "action" else self.norm.proprio
 
     def __call__(self, x: Any, *, device: Device = None) -> torch.Tensor:
-        return self.norm.action.unnormalize(_float(x, "actions", device))
+        v = _float(x, self.which, device)
+        return self.normalizer.unnormalize(v) if self.unnormalize else self.normalizer.normalize(v)
 
     @property
-    def inverse(self) -> "NormalizeActions":
-        return NormalizeActions(self.norm)
-
-
-@dataclass(frozen=True)
-class NormalizeActions:
-    """``B,H,D`` actions in dataset units -> [-1,1]: the training targets."""
-
-    norm: Normalization
-
-    def __call__(self, x: Any, *, device: Device = None) -> torch.Tensor:
-        return self.norm.action.normalize(_float(x, "actions", device))
-
-    @property
-    def inverse(self) -> UnnormalizeActions:
-        return UnnormalizeActions(self.norm)
+    def inverse(self) -> "Normalize":
+        return replace(self, unnormalize=not self.unnormalize)
 
 
 @dataclass(frozen=True)
@@ -150,9 +123,9 @@ class ImageInputs:
     image_size``, for the current (or, ``future``, a training batch's future) image slots of ``layout``.
 
     RGB ``B,H,W,3`` / ``B,3,H,W`` uint8 -> :func:`~sawam.images.rgb_to_model`; depth ``B,H,W`` metres ->
-    ``codec.encode`` after :func:`~sawam.images.resize_depth`. ``crop``: a view applied to each image first
-    (``crop(x, image_size)``, e.g. ``sawam.data.augment.center_crop``, the test-time view of a policy trained
-    with augmentation); depth then goes to the codec as the view returns it. ``meta``: the policy's metadata,
+    ``codec.encode`` after :func:`~sawam.images.resize_depth`. ``crop``: each image first goes through
+    :func:`~sawam.images.center_crop` to ``image_size`` (the test-time view of a policy trained with
+    augmentation); depth then goes to the codec as the crop returns it. ``meta``: the policy's metadata,
     against which a mapping that is no :class:`~sawam.observation.Observation` (a training batch) is checked
     (:func:`~sawam.observation.validate_images`, other image sizes resized); an Observation of the current
     images is read as it is (checked where it was built).
@@ -161,7 +134,7 @@ class ImageInputs:
     layout: LatentLayout
     image_size: tuple[int, int]
     codec: DepthCodec | None = None
-    crop: View | None = None
+    crop: bool = False
     future: bool = False
     meta: PolicyMetadata | None = None
 
@@ -171,17 +144,18 @@ class ImageInputs:
         if depth and self.codec is None:
             raise ValueError(f"ImageInputs: depth slots {depth} need a depth codec (codec=None)")
 
-    def with_view(self, *, crop: View | None = None, future: bool | None = None) -> "ImageInputs":
-        """The same conversions with another view and/or the other (current / future) image slots."""
-        return replace(self, crop=crop, future=self.future if future is None else future)
+    def with_view(self, *, crop: bool | None = None, future: bool | None = None) -> "ImageInputs":
+        """The same conversions with / without the crop and/or of the other (current / future) image slots
+        (None: as this one)."""
+        return replace(self, crop=self.crop if crop is None else crop, future=self.future if future is None else future)
 
     def rgb(self, x: torch.Tensor) -> torch.Tensor:
         """``B,3,H,W`` uint8 (on the device it is to be converted on) -> ``B,3,h,w`` float32 in [-1,1]."""
-        return rgb_to_model(self.crop(x, self.image_size) if self.crop is not None else x, self.image_size)
+        return rgb_to_model(center_crop(x, self.image_size) if self.crop else x, self.image_size)
 
     def depth(self, x: torch.Tensor, camera: str) -> torch.Tensor:
         """``B,H,W`` float32 metres of ``camera`` -> ``B,3,h,w`` float32 in [-1,1] (the codec's image)."""
-        x = self.crop(x, self.image_size) if self.crop is not None else resize_depth(x, self.image_size)
+        x = center_crop(x, self.image_size) if self.crop else resize_depth(x, self.image_size)
         return self.codec.encode(x, camera)
 
     def __call__(self, obs: Mapping[str, Any], *, device: Device = None) -> dict[str, torch.Tensor]:
@@ -204,30 +178,32 @@ class ImageInputs:
 # ------------------------------------------------------------------------------------------ a policy's
 @dataclass(frozen=True)
 class PolicyInputs:
-    """A policy's input side: its current images (as given, or through its crop view: ``cropped``), a training
-    batch's future images, its proprio normalisation and its training targets' action normalisation."""
+    """A policy's input side: its current images (as given, or through the centre crop: ``cropped``), a training
+    batch's future images (likewise: ``future_cropped``), its proprio normalisation and its training targets'
+    action normalisation."""
 
     images: ImageInputs
     cropped: ImageInputs
     future_images: ImageInputs
-    proprio: NormalizeProprio
-    actions: NormalizeActions
+    future_cropped: ImageInputs
+    proprio: Normalize
+    actions: Normalize
 
     @classmethod
-    def build(cls, layout: LatentLayout, meta: PolicyMetadata, norm: Normalization, codec: DepthCodec | None,
-              crop: View) -> "PolicyInputs":
-        """``crop``: the view of ``pixels(crop=True)`` (the policy passes ``sawam.data.augment.center_crop``)."""
+    def build(cls, layout: LatentLayout, meta: PolicyMetadata, norm: Normalization,
+              codec: DepthCodec | None) -> "PolicyInputs":
         images = ImageInputs(layout, meta.image_size, codec, meta=meta)
-        return cls(images, images.with_view(crop=crop), images.with_view(future=True), NormalizeProprio(norm),
-                   UnnormalizeActions(norm).inverse)
+        future = images.with_view(future=True)
+        return cls(images, images.with_view(crop=True), future, future.with_view(crop=True),
+                   Normalize(norm, "proprio"), Normalize(norm, "action"))
 
     def pixels(self, obs: Mapping[str, Any], *, crop: bool = False, future: bool = False,
                device: Device = None) -> dict[str, torch.Tensor]:
-        """:class:`ImageInputs` of ``obs``: its current or ``future`` images, through the crop view or not."""
-        if crop and future:
-            images = self.future_images.with_view(crop=self.cropped.crop, future=True)
+        """:class:`ImageInputs` of ``obs``: its current or ``future`` images, through the centre crop or not."""
+        if future:
+            images = self.future_cropped if crop else self.future_images
         else:
-            images = self.future_images if future else self.cropped if crop else self.images
+            images = self.cropped if crop else self.images
         return images(obs, device=device)
 
 
@@ -235,13 +211,12 @@ class PolicyInputs:
 class PolicyOutputs:
     """A policy's output side: its denoised actions and future proprio back to dataset units."""
 
-    actions: UnnormalizeActions
-    future_proprio: UnnormalizeProprio
+    actions: Normalize
+    future_proprio: Normalize
 
     @classmethod
     def build(cls, norm: Normalization) -> "PolicyOutputs":
-        return cls(UnnormalizeActions(norm), NormalizeProprio(norm).inverse)
+        return cls(Normalize(norm, "action", unnormalize=True), Normalize(norm, "proprio", unnormalize=True))
 
 
-__all__ = ["Compose", "ImageInputs", "NormalizeActions", "NormalizeProprio", "PolicyInputs", "PolicyOutputs",
-           "Transform", "UnnormalizeActions", "UnnormalizeProprio", "View", "Waypoints"]
+__all__ = ["Compose", "ImageInputs", "Normalize", "PolicyInputs", "PolicyOutputs", "Stats", "Transform", "Waypoints"]

@@ -11,10 +11,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before robosuite imports mujoco
 pytest.importorskip("robosuite")
 
 from sawam.analysis.attribution import attribute, input_names, markdown_table, record_observations, swap  # noqa: E402
+from tests.sim.policies import ScriptedPolicy  # noqa: E402
 
 
-class ProprioPolicy:
+class ProprioPolicy(ScriptedPolicy):
     """Deterministic chunks from the end-effector position only."""
+
+    H = 6
 
     def reset(self, seed=None):
         pass
@@ -25,8 +28,10 @@ class ProprioPolicy:
         return {"actions": np.repeat(a[:, None], 6, axis=1)}
 
 
-class WristPolicy:
+class WristPolicy(ScriptedPolicy):
     """Chunks from the wrist image's mean colour, plus seeded sampler noise."""
+
+    H = 6
 
     def reset(self, seed=None):
         self.rng = np.random.default_rng(seed)
@@ -84,7 +89,8 @@ def test_swap_and_bad_input(env):
         attribute(ProprioPolicy(), [{0: a}], n_exec=2)
     with pytest.raises(ValueError, match="same steps"):
         attribute(ProprioPolicy(), [{0: a}, {1: b}], n_exec=2)
-    with pytest.raises(TypeError, match="has no predict_chunk"):
+    with pytest.raises(TypeError, match=r"attribution \(it compares predicted chunks\): object is not a "
+                                        r"sawam.protocols.Policy: it has no metadata, needs_observation, predict_chunk"):
         attribute(object(), [{0: a}, {0: b}], n_exec=2)
 
 

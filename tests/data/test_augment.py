@@ -11,14 +11,12 @@ from sawam.data.augment import (
     AugmentParams,
     _hsv_to_rgb,
     _rgb_to_hsv,
-    apply_depth,
-    apply_rgb,
-    center_crop,
     color_jitter,
     draw_params,
     policy_view,
     seeded_generator,
 )
+from sawam.images import Warp, apply_depth, apply_rgb, center_crop
 
 
 def box_scene(h=60, w=72, box=(18, 40, 20, 46)):
@@ -108,6 +106,21 @@ def test_colour_jitter_maths():
     flat = color_jitter(x, AugmentParams(contrast=0.0))
     assert torch.allclose(flat.std(dim=(-2, -1)), torch.zeros(2, 3), atol=1e-6)
     assert torch.allclose(color_jitter(x, AugmentParams(brightness=0.5)), x * 0.5)
+
+
+def test_augment_params_are_a_warp_whose_colour_is_the_jitter():
+    """The geometry of a draw is a plain :class:`~sawam.images.Warp`; its colour hook is :func:`color_jitter`."""
+    img = torch.randint(0, 256, (2, 3, 40, 48), dtype=torch.uint8, generator=torch.Generator().manual_seed(4))
+    p = draw_params(torch.Generator().manual_seed(2))
+    geometry = Warp(p.scale, p.offset_y, p.offset_x, p.angle)
+    plain = AugmentParams(p.scale, p.offset_y, p.offset_x, p.angle)
+    assert torch.equal(apply_rgb(img, plain, (32, 32)), apply_rgb(img, geometry, (32, 32)))
+    assert not torch.equal(apply_rgb(img, p, (32, 32)), apply_rgb(img, geometry, (32, 32)))
+    assert torch.equal(apply_depth(img[:, 0].float(), p, (32, 32)), apply_depth(img[:, 0].float(), geometry, (32, 32)))
+    x = img.float() / 255
+    assert torch.equal(p.colour(x), color_jitter(x, p)) and plain.colour(x) is x
+    center = AugmentParams.center(0.8)
+    assert isinstance(center, AugmentParams) and center == AugmentParams(scale=math.sqrt(0.8)) and not center.has_jitter
 
 
 def test_center_crop_is_the_central_90_percent():

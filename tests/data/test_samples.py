@@ -1,4 +1,5 @@
-"""Sample builder (targets, padding, value), the episode split, the dataset and its collate."""
+"""Sample builder (targets, padding, value), frame checks, the episode split, the dataset and its collate."""
+import dataclasses
 import pickle
 
 import numpy as np
@@ -8,7 +9,12 @@ from torch.utils.data import DataLoader
 
 from sawam import batch as K
 from sawam.data.samples import GAMMA, SampleIndex, TrainingDataset, build_sample, collate
-from sawam.formats.episode import Episode
+from sawam.formats.episode import Episode, EpisodeList, EpisodeSource, Frame
+from sawam.formats.hdf5 import HDF5Dataset, HDF5Mapping
+from sawam.formats.lerobot import LeRobotDataset
+from sawam.observation import ObservationError
+from tests.formats.rgbd_episodes import make_episodes, write_robomimic
+from tests.formats.test_lerobot import write as write_lerobot
 from tests.helpers import micro_config
 
 
@@ -37,28 +43,11 @@ def synthetic_episode(length, cameras=("wrist", "agentview"), hw=(40, 48), seed=
                    proprio=rng.uniform(-1, 1, (length, proprio_dim)).astype(np.float32))
 
 
-class MemorySource:
-    """An in-memory EpisodeSource."""
+class MemorySource(EpisodeList):
+    """An in-memory EpisodeSource (``EpisodeList``: the default ``frame``)."""
 
     def __init__(self, episodes, path="memory://synthetic"):
-        self.episodes, self.path = list(episodes), path
-
-    def __len__(self):
-        return len(self.episodes)
-
-    def episode(self, index):
-        return self.episodes[index]
-
-    def lengths(self):
-        return [e.length for e in self.episodes]
-
-    @property
-    def cameras(self):
-        return self.episodes[0].cameras
-
-    @property
-    def has_depth(self):
-        return bool(self.episodes[0].depth)
+        super().__init__(episodes, path)
 
 
 @pytest.fixture(scope="module")
@@ -136,23 +125,169 @@ def test_dataset_collate_matches_the_batch_contract_and_loads_in_workers(cfg):
     assert plain[0][K.RGB]["wrist"].shape == (3, 32, 32)
 
 
+def _equal_samples(a, b):
+    """Bit-identical samples (NaN depth holes compare equal)."""
+    assert a.keys() == b.keys()
+    for key, x in a.items():
+        if isinstance(x, dict):
+            assert x.keys() == b[key].keys(), key
+            for c in x:
+                assert torch.equal(x[c].nan_to_num(), b[key][c].nan_to_num()), (key, c)
+        elif isinstance(x, torch.Tensor):
+            assert torch.equal(x, b[key]), key
+        else:
+            assert x == b[key], key
+
+
 def test_sources_with_frame_access_give_the_same_samples(cfg):
-    class FrameSource(MemorySource):  # like LeRobotDataset: frame(episode, step), episode(i, rgb=False)
+    class FrameSource(MemorySource):  # like LeRobotDataset: its own frame(episode, step), episode(i, rgb=False)
         decoded = 0
 
-        def episode(self, index, rgb=True):
+        def episode(self, index, *, rgb=True):
             FrameSource.decoded += rgb
             return self.episodes[index]
 
-        def frame(self, e, t):
-            ep = self.episodes[e]
-            return {"rgb": {c: ep.rgb[c][t] for c in ep.rgb}, "depth": {c: ep.depth[c][t] for c in ep.depth}}
+        def frame(self, episode, step):
+            ep = self.episodes[episode]
+            return Frame(rgb={c: ep.rgb[c][step].copy() for c in ep.rgb}, depth={c: ep.depth[c][step].copy() for c in ep.depth},
+                         proprio=ep.proprio[step].copy(), action=ep.actions[step].copy())
 
     eps = [synthetic_episode(10, seed=i) for i in range(2)]
     fast = TrainingDataset(FrameSource(eps), cfg, augment=True, split="all")
     slow = TrainingDataset(MemorySource(eps), cfg, augment=True, split="all")
     for i in (0, 9, 13):
-        a, b = fast[i], slow[i]
-        assert torch.equal(a[K.FUTURE_RGB]["wrist"], b[K.FUTURE_RGB]["wrist"]) and torch.equal(a[K.ACTIONS], b[K.ACTIONS])
-        assert torch.equal(a[K.DEPTH]["agentview"].nan_to_num(), b[K.DEPTH]["agentview"].nan_to_num())
+        _equal_samples(fast[i], slow[i])
     assert FrameSource.decoded == 0
+    for t in (0, 9):  # and the dataset's sample at resolution 40x48 is build_sample's before the resize
+        built = build_sample(eps[1], t, cfg)
+        assert torch.equal(built[K.FUTURE_RGB]["agentview"], torch.from_numpy(eps[1].rgb["agentview"][min(t + 8, 9)]).permute(2, 0, 1))
+
+
+def test_the_default_frame_indexes_the_episode():
+    class Counting(EpisodeSource):  # implements only what a reader must: frame is the protocol's default
+        path, calls = "memory://counting", []
+
+        def __init__(self, episodes):
+            self.episodes = episodes
+
+        def __len__(self):
+            return len(self.episodes)
+
+        def episode(self, index, *, rgb=True):
+            self.calls.append((index, rgb))
+            return self.episodes[index]
+
+        def lengths(self):
+            return [e.length for e in self.episodes]
+
+    eps = [synthetic_episode(6, seed=i) for i in range(2)]
+    src = Counting(eps)
+    for e, t in ((0, 0), (1, 5), (1, 2)):
+        f = src.frame(e, t)
+        assert set(f.rgb) == {"wrist", "agentview"} and set(f.depth) == set(f.rgb)
+        for c in f.rgb:
+            np.testing.assert_array_equal(f.rgb[c], eps[e].rgb[c][t])
+            np.testing.assert_array_equal(f.depth[c], eps[e].depth[c][t])
+            assert np.shares_memory(f.rgb[c], eps[e].rgb[c])  # a view, not a copy
+        np.testing.assert_array_equal(f.proprio, eps[e].proprio[t])
+        np.testing.assert_array_equal(f.action, eps[e].actions[t])
+    assert src.calls == [(0, True), (1, True), (1, True)]  # one decode per frame
+    with pytest.raises(IndexError, match=r"step 6 is outside the episode \(0\.\.5\)"):
+        src.frame(0, 6)
+
+
+class BadFrames(MemorySource):
+    """Episode ``bad_episode``'s step ``bad_step`` is broken by ``breaks(frame) -> frame``."""
+
+    def __init__(self, episodes, bad_episode, bad_step, breaks):
+        super().__init__(episodes, path="memory://bad")
+        self.bad, self.breaks = (bad_episode, bad_step), breaks
+
+    def frame(self, episode, step):
+        f = super().frame(episode, step)
+        return self.breaks(f) if (episode, step) == self.bad else f
+
+
+def _without(group, cam):
+    return {c: v for c, v in group.items() if c != cam}
+
+
+BREAKS = {  # what breaks -> the error (ObservationError: a KeyError, TypeError or ValueError)
+    "missing camera": (lambda f: dataclasses.replace(f, rgb=_without(f.rgb, "agentview")),
+                       r"memory://bad: episode 1 step 8: frame\.rgb has no camera 'agentview' \(cameras given: "
+                       r"\['wrist'\]; expected: \['wrist', 'agentview'\]\)"),
+    "missing depth": (lambda f: dataclasses.replace(f, depth=_without(f.depth, "wrist")),
+                      r"memory://bad: episode 1 step 8: frame\.depth has no camera 'wrist'"),
+    "float rgb": (lambda f: dataclasses.replace(f, rgb={**f.rgb, "wrist": f.rgb["wrist"].astype(np.float32)}),
+                  r"memory://bad: episode 1 step 8: frame\.rgb/wrist: expected uint8 pixels in \[0, 255\], got float32"),
+    "rgb without channels": (lambda f: dataclasses.replace(f, rgb={**f.rgb, "wrist": f.rgb["wrist"][..., 0]}),
+                             r"episode 1 step 8: frame\.rgb/wrist: expected shape B,3,H,W or B,H,W,3 \(uint8\), "
+                             r"got shape \(1, 40, 48\)"),
+    "millimetre depth": (lambda f: dataclasses.replace(f, depth={**f.depth, "agentview": np.full((40, 48), 800, np.uint16)}),
+                         r"episode 1 step 8: frame\.depth/agentview: expected float metres, got uint16 \(integer depth"),
+    "depth of another size": (lambda f: dataclasses.replace(f, depth={**f.depth, "wrist": f.depth["wrist"][:, :40]}),
+                              r"episode 1 step 8: frame\.depth/wrist: expected depth B,H,W in metres matching "
+                              r"rgb/wrist \(40x48\), got shape \(1, 40, 40\)"),
+    "NaN proprio": (lambda f: dataclasses.replace(f, proprio=np.full(9, np.nan, np.float32)),
+                    r"episode 1 step 8: frame\.proprio: contains NaN or inf"),
+    "short proprio": (lambda f: dataclasses.replace(f, proprio=f.proprio[:5]),
+                      r"episode 1 step 8: frame\.proprio: expected shape \(1, 9\) \(B,P\), got \(1, 5\)"),
+}
+
+
+@pytest.mark.parametrize("what", list(BREAKS))
+def test_a_bad_frame_fails_naming_the_episode_step_and_camera(cfg, what):
+    breaks, message = BREAKS[what]
+    eps = [synthetic_episode(10, seed=i) for i in range(2)]
+    ds = TrainingDataset(BadFrames(eps, 1, 8, breaks), cfg, augment=False, split="all")
+    for i in (10, 18):  # episode 1: step 0 shows step 8 as its future, step 8 as its present
+        with pytest.raises(ObservationError, match=message):
+            ds[i]
+    assert ds.index[11] == (1, 1)  # episode 1, steps 1 and 9: the same source's other samples still load
+    assert all(ds[i][K.FUTURE_RGB]["wrist"].shape == (3, 32, 32) for i in (9, 11))
+
+
+def test_build_sample_checks_the_episode_frames(cfg):
+    ep = synthetic_episode(10)
+    ep.depth["wrist"][4] = np.nan  # a depth frame without any measurement: holes, filled by the codec as at inference
+    assert torch.isnan(build_sample(ep, 4, cfg)[K.DEPTH]["wrist"]).all()
+    ep.rgb["wrist"] = ep.rgb["wrist"].astype(np.float32)
+    with pytest.raises(ObservationError, match=r"demo_3 step 4: frame\.rgb/wrist: expected uint8"):
+        build_sample(ep, 4, cfg, where="demo_3")
+    ep.rgb["wrist"] = ep.rgb["wrist"].astype(np.uint8)
+    with pytest.raises(ObservationError, match=r"^episode step 0: frame\.proprio: expected shape \(1, 9\)"):
+        build_sample(synthetic_episode(10, proprio_dim=4), 0, cfg)
+    with pytest.raises(KeyError, match=r"frame\.rgb has no camera 'agentview'"):
+        build_sample(synthetic_episode(10, cameras=("wrist",)), 0, cfg)
+    rgb_only = build_sample(dataclasses.replace(ep, depth={}), 4, cfg.replace(**{"policy.with_depth": False}))
+    assert K.DEPTH not in rgb_only and rgb_only[K.RGB]["wrist"].shape == (3, 40, 48)  # depth is not read
+
+
+@pytest.fixture(scope="module")
+def file_sources(tmp_path_factory):
+    """The same three episodes as a LeRobot v3 folder (video RGB) and a robomimic HDF5 file (flipped images)."""
+    tmp = tmp_path_factory.mktemp("sources")
+    eps = make_episodes(3)
+    return (LeRobotDataset(write_lerobot(tmp / "lerobot", eps), cache_episodes=1),
+            HDF5Dataset(write_robomimic(tmp / "demo.hdf5", eps, flip="vertical"), HDF5Mapping(flip_images=True)))
+
+
+@pytest.mark.parametrize("kind", [0, 1], ids=["lerobot", "hdf5"])
+def test_file_readers_frames_give_the_samples_of_their_episodes(file_sources, kind):
+    """``frame`` of LeRobotDataset / HDF5Dataset (one step decoded) equals their ``episode()`` arrays, so a
+    dataset over the reader gives bit-identical samples to one over the decoded episodes."""
+    src = file_sources[kind]
+    decoded = MemorySource([src.episode(i) for i in range(len(src))])
+    for e, t in ((2, 11), (0, 0), (2, 4)):
+        f, ep = src.frame(e, t), decoded.episodes[e]
+        assert set(f.rgb) == set(ep.rgb) == {"wrist", "agentview"} and set(f.depth) == set(ep.depth)
+        for c in f.rgb:
+            np.testing.assert_array_equal(f.rgb[c], ep.rgb[c][t])
+            np.testing.assert_array_equal(f.depth[c], ep.depth[c][t])
+        np.testing.assert_array_equal(f.proprio, ep.proprio[t])
+        np.testing.assert_array_equal(f.action, ep.actions[t])
+    cfg = micro_config()
+    a = TrainingDataset(src, cfg, augment=True, split="all", seed=3)
+    b = TrainingDataset(decoded, cfg, augment=True, split="all", seed=3)
+    for i in (0, 11, 17, 35):
+        _equal_samples(a[i], b[i])

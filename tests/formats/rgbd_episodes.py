@@ -45,6 +45,19 @@ def make_episode(seed: int = 0, steps: int = 12, size: int = 32, cameras=CAMERAS
                    extrinsics=extr, states=rng.normal(size=(steps, 5)), meta={"seed": seed})
 
 
+def assert_frames_match_episode(ds, index: int, steps) -> Episode:
+    """``ds.frame(index, step)`` equals step ``step`` of ``ds.episode(index)`` in every camera and field."""
+    ep = ds.episode(index)
+    for step in steps:
+        f = ds.frame(index, step)
+        for cam in ds.cameras:
+            np.testing.assert_array_equal(f.rgb[cam], ep.rgb[cam][step])
+            np.testing.assert_array_equal(f.depth[cam], ep.depth[cam][step])
+        np.testing.assert_array_equal(f.proprio, ep.proprio[step])
+        np.testing.assert_array_equal(f.action, ep.actions[step])
+    return ep
+
+
 def make_episodes(n: int = 3, **kw) -> list[Episode]:
     return [make_episode(s, **kw) for s in range(n)]
 

@@ -8,7 +8,7 @@ import pytest
 from sawam.formats.hdf5 import PRESETS, HDF5Dataset, HDF5Mapping, instruction_from_filename, write_hdf5
 from sawam.formats.lerobot import LeRobotDataset, LeRobotWriter
 
-from .rgbd_episodes import make_episodes, write_robomimic
+from .rgbd_episodes import assert_frames_match_episode, make_episodes, write_robomimic
 from .test_lerobot import VIDEO_MAX_MEAN_ABS, VIDEO_MIN_PSNR_DB, psnr
 
 
@@ -40,9 +40,10 @@ def test_mapping_flip_proprio_and_instruction(robosuite_file, eps):
         assert ep.meta["proprio_names"][:3] == ["robot0_gripper_qpos.0", "robot0_gripper_qpos.1", "robot0_eef_pos.0"]
     unflipped = HDF5Dataset(robosuite_file).episode(0)
     np.testing.assert_array_equal(unflipped.rgb["wrist"], eps[0].rgb["wrist"][:, ::-1])
-    f = ds.frame(1, 7)
-    np.testing.assert_array_equal(f["rgb"]["agentview"], eps[1].rgb["agentview"][7])
-    np.testing.assert_array_equal(f["action"], eps[1].actions[7])
+    assert_frames_match_episode(ds, 1, (7, 0, 11))  # one step read by slicing (flipped the same way)
+    np.testing.assert_array_equal(ds.frame(1, 7).rgb["agentview"], eps[1].rgb["agentview"][7])
+    with pytest.raises(IndexError, match="data/demo_1 has 12 steps, step 12 is out of range"):
+        ds.frame(1, 12)
 
 
 def test_round_trip_hdf5_lerobot_hdf5(tmp_path, robosuite_file, eps):

@@ -9,7 +9,7 @@ import pytest
 from sawam.formats.lerobot import LeRobotDataset, LeRobotWriter, check_lerobot_v3
 from sawam.formats.lerobot_schema import DEFAULT_FEATURES, INFO_KEYS, STAGING_DIR, read_info
 
-from .rgbd_episodes import make_episode, make_episodes
+from .rgbd_episodes import assert_frames_match_episode, make_episode, make_episodes
 
 VIDEO_MIN_PSNR_DB = 32.0  # measured >= 34.5 dB on these 32x32 frames (libx264 CRF 18, yuv420p); docs/datasets.md
 VIDEO_MAX_MEAN_ABS = 4.0  # measured <= 3.0 (of 255)
@@ -122,16 +122,9 @@ def test_checker_reports_broken_datasets(video_ds, tmp_path):
 
 def test_frame_random_access_matches_episode(video_ds):
     ds = LeRobotDataset(video_ds[0], cache_episodes=1)
-    ep = ds.episode(2)
-    for step in (11, 0, 5):
-        f = ds.frame(2, step)
-        for cam in ds.cameras:
-            np.testing.assert_array_equal(f["rgb"][cam], ep.rgb[cam][step])
-            np.testing.assert_array_equal(f["depth"][cam], ep.depth[cam][step])
-        np.testing.assert_array_equal(f["proprio"], ep.proprio[step])
-        np.testing.assert_array_equal(f["action"], ep.actions[step])
+    assert_frames_match_episode(ds, 2, (11, 0, 5))
     f0 = ds.frame(0, 3)  # another episode, evicting the cache
-    np.testing.assert_array_equal(f0["action"], ds.episode(0).actions[3])
+    np.testing.assert_array_equal(f0.action, ds.episode(0).actions[3])
     with pytest.raises(IndexError, match="episode 2 has 12 steps"):
         ds.frame(2, 12)
     light = ds.episode(1, rgb=False)

@@ -62,7 +62,7 @@ def test_reads_the_dataset_lerobot_wrote():
             want = np.stack([fx.rgb("agentview", e, t) for t in range(n)])
             assert psnr(ep.rgb["agentview"], want) > AV1_MIN_PSNR_DB
             f = ds.frame(e, n - 1)
-            np.testing.assert_array_equal(f["depth"]["wrist"], ep.depth["wrist"][n - 1])
+            np.testing.assert_array_equal(f.depth["wrist"], ep.depth["wrist"][n - 1])
 
 
 def test_nested_list_depth_is_read_as_one_numeric_array():
@@ -206,7 +206,7 @@ def test_reads_lerobot_06_depth_maps(tmp_path):
             assert np.all(np.abs(ep.depth["agentview"][k] - d) <= tol)
             np.testing.assert_array_equal(ep.depth["wrist"][k], fx.stored_depth("wrist", e, k) / np.float32(1000))
         f = ds.frame(e, n - 1)
-        np.testing.assert_array_equal(f["depth"]["agentview"], ep.depth["agentview"][n - 1])
+        np.testing.assert_array_equal(f.depth["agentview"], ep.depth["agentview"][n - 1])
     holes = to_lerobot06(tmp_path / "holes")  # code 0 (a sensor's 0, at or below depth_min) is a hole
     vpath = holes / "videos/observation.images.agentview_depth/chunk-000/file-000.mp4"
     codes = np.stack([lerobot_codes(fx.depth_m("agentview", e, k)) for e, n in enumerate(fx.LENGTHS)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from sawam.sim.evaluate import EvalConfig, evaluate, wilson_interval
+from tests.sim.policies import ScriptedPolicy
 
 
 def _outcomes(report):
@@ -52,7 +53,7 @@ def test_worker_count_does_not_change_results(tmp_path):
     assert [e["object_error"] for e in one["episodes_detail"]] == [e["object_error"] for e in two["episodes_detail"]]
 
 
-class ChunkPolicy:
+class ChunkPolicy(ScriptedPolicy):
     """Chunks of H small random actions; 'predicts' the current frame as the future (a stand-in world model)."""
 
     H = 6
@@ -102,8 +103,10 @@ def test_sawam_policy_in_the_loop(tmp_path):
     assert ep["length"] == 6 and ep["video"] and rep["config"]["image_size"] is None
 
 
-class StepPolicy:
-    """select_action only: observed at every step."""
+class StepPolicy(ScriptedPolicy):
+    """Chunks of one action, its select_action: observed at every step."""
+
+    cameras = ("wrist",)
 
     def reset(self, seed=None):
         self.seen = 0
@@ -112,6 +115,9 @@ class StepPolicy:
         self.seen += 1
         assert obs["depth"]["wrist"].shape == (1, 32, 32) and obs["proprio"].shape == (1, 9)
         return np.zeros((1, 7), np.float32)
+
+    def predict_chunk(self, obs, return_future=False):
+        return {"actions": self.select_action(obs)[:, None]}
 
 
 def test_select_action_policy_is_observed_every_step():

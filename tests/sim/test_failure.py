@@ -8,7 +8,7 @@ import pytest
 import torch
 from sklearn.metrics import roc_auc_score
 
-from sawam.data.augment import center_crop
+from sawam.images import center_crop
 from sawam.sim.failure import FailureMonitor, backproject, object_error, pixel_rays, roc_report, view_intrinsics
 from sawam.sim.records import iter_records, read_record, write_record
 

@@ -1,29 +1,27 @@
 """Failure records and the online monitor in closed-loop evaluation, and `sawam eval --failure-records` ->
 `sawam failure` end to end (a tiny random SAWAMPolicy, the scripted expert, the random policy)."""
 import json
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
-from sawam.data.augment import center_crop
+from sawam.images import center_crop
 from sawam.sim.evaluate import EvalConfig, evaluate
 from sawam.sim.failure import view_intrinsics
 from sawam.sim.records import iter_records, read_record
+from tests.sim.policies import ScriptedPolicy
 
 
-class GraspAt:
+class GraspAt(ScriptedPolicy):
     """Chunks of ``H`` actions, ``n_exec`` executed; the gripper closes from step ``close_at`` on. Its "world
-    model" predicts the current wrist depth in its own 48 px centre-cropped view; it keeps what it observed."""
+    model" predicts the current wrist depth in its own 48 px centre-cropped view (its metadata's image size,
+    ``test_time_crop``); it keeps what it observed."""
 
-    H, n_exec, size = 6, 3, (48, 48)
+    H, n_exec, size, test_time_crop = 6, 3, (48, 48), True
 
     def __init__(self, close_at=5):
         self.close_at = close_at
-        self.cfg = SimpleNamespace(policy=SimpleNamespace(cameras=("wrist", "agentview"), image_size=self.size,
-                                                          action_horizon=self.H, n_exec=self.n_exec),
-                                   train=SimpleNamespace(augment=True))
 
     def reset(self, seed=None):
         self.t, self.seen = 0, {}
@@ -78,7 +76,6 @@ def test_records_do_not_change_what_a_perturbed_policy_sees(tmp_path):
     for extra in ({}, {"failure_records": str(tmp_path), "monitor": 0.01}):
         policy = GraspAt(close_at=4)
         policy.size = (32, 32)
-        policy.cfg.policy.image_size = (32, 32)
         evaluate(policy, EvalConfig("Lift", **cfg, **extra))
         seen.append(policy.seen)
     assert seen[0].keys() == seen[1].keys() and len(seen[0]) == 5

@@ -3,11 +3,13 @@ batched call. The records (success, length, final simulator state hash, renders)
 one-episode-at-a-time path for the same seeds, in process and with worker processes, with a video (which asks
 for the decoded future of one episode only) in the mix. The policy is a random-weight micro SAWAMPolicy (no
 published weights here); its random actions make every episode's final state a sensitive fingerprint."""
+import numpy as np
 import pytest
+import torch
 
+from sawam.observation import Observation, ObservationError
 from sawam.sim.evaluate import EvalConfig, evaluate
-
-pytest.importorskip("diffusers")
+from tests.sim.policies import ScriptedPolicy
 
 
 def _outcomes(report):
@@ -17,6 +19,7 @@ def _outcomes(report):
 
 @pytest.fixture(scope="module")
 def micro_policy(tmp_path_factory):
+    pytest.importorskip("diffusers")
     from tests.helpers import saved_micro_policy
 
     folder, _ = saved_micro_policy(tmp_path_factory.mktemp("lockstep") / "policy")
@@ -39,10 +42,7 @@ def test_lockstep_matches_one_episode_at_a_time(micro_policy, tmp_path):
 
 
 def test_lockstep_refuses_a_policy_without_per_sample_noise():
-    class Chunks:
-        def reset(self, seed=None):
-            pass
-
+    class Chunks(ScriptedPolicy):  # a Policy, but not a Seedable one
         def predict_chunk(self, obs, return_future=False):
             raise AssertionError("must not be called")
 
@@ -54,3 +54,76 @@ def test_lockstep_refuses_a_policy_without_per_sample_noise():
 def test_batch_and_workers_are_validated():
     with pytest.raises(ValueError, match="batch must be >= 1"):
         EvalConfig("Lift", batch=0)
+
+
+class Noisy(ScriptedPolicy):
+    """A Seedable policy: chunks of small actions drawn from the episode's generator (its own stream, reset per
+    episode, alone; ``generator[k]`` for sample ``k`` of a batch). It checks what it is given as a SAWAMPolicy
+    does and keeps every sample, per episode seed, as a batch of one."""
+
+    H, n_exec, cameras = 4, 2, ("wrist",)
+
+    def __init__(self):
+        self.seen = {}
+
+    def noise_generator(self, seed=None):
+        return torch.Generator().manual_seed(0 if seed is None else int(seed))
+
+    def reset(self, seed=None):
+        self.stream = self.noise_generator(seed)
+
+    def predict_chunk(self, obs, *, return_future=False, seed=None, generator=None, num_steps=None):
+        obs = Observation.from_mapping(obs, meta=self.metadata)
+        gens = [self.stream] if generator is None else list(generator)
+        for k, g in enumerate(gens):
+            self.seen.setdefault(g.initial_seed(), []).append(obs.take(k))
+        acts = [0.2 * torch.rand(self.H, 7, generator=g, dtype=torch.float64) - 0.1 for g in gens]
+        return {"actions": torch.stack(acts).numpy()}
+
+
+def test_lockstep_batches_the_rendered_observations_checked_once(monkeypatch):
+    """Each rendered frame is checked once (its Observation is built when it is rendered); the batches of them
+    are concatenated without another check, and each sample is the frame its episode rendered alone."""
+    checks = []
+    post_init, from_mapping = Observation.__post_init__, Observation.from_mapping.__func__
+
+    def counted_post_init(self):
+        checks.append("constructor")
+        post_init(self)
+
+    def counted_from_mapping(cls, obs, **kw):
+        if not isinstance(obs, Observation):  # a mapping: the full check (an Observation: shapes against meta)
+            checks.append("mapping")
+        return from_mapping(cls, obs, **kw)
+
+    monkeypatch.setattr(Observation, "__post_init__", counted_post_init)
+    monkeypatch.setattr(Observation, "from_mapping", classmethod(counted_from_mapping))
+    common = dict(episodes=3, seeds=(0,), horizon=7, progress=False)
+    alone, batched = Noisy(), Noisy()
+    one = evaluate(alone, EvalConfig("Lift", **common))
+    assert checks == ["constructor"] * sum(r["renders"] for r in one["episodes_detail"])
+    checks.clear()
+    together = evaluate(batched, EvalConfig("Lift", batch=3, **common))
+    assert _outcomes(together) == _outcomes(one)
+    renders = sum(r["renders"] for r in together["episodes_detail"])
+    assert renders == 12 and checks == ["constructor"] * renders  # 3 episodes x ceil(7 / n_exec=2) chunks
+    assert alone.seen.keys() == batched.seen.keys() and len(alone.seen) == 3
+    for s in alone.seen:
+        assert len(alone.seen[s]) == len(batched.seen[s]) == 4
+        for a, b in zip(alone.seen[s], batched.seen[s]):
+            assert a.instruction == b.instruction and a.cameras == b.cameras == ("wrist",)
+            np.testing.assert_array_equal(a.rgb["wrist"], b.rgb["wrist"])
+            np.testing.assert_array_equal(a.depth["wrist"], b.depth["wrist"])
+            np.testing.assert_array_equal(a.proprio, b.proprio)
+
+
+def test_concat_names_a_camera_of_another_size():
+    def obs(size):
+        return Observation(rgb={"wrist": np.zeros((1, *size, 3), np.uint8)}, depth={},
+                           proprio=np.zeros((1, 9), np.float32), instruction="lift")
+
+    both = Observation.concat([obs((8, 8)), obs((8, 8))])
+    assert both.batch_size == 2 and both.rgb["wrist"].shape == (2, 8, 8, 3) and both.instruction == ("lift",) * 2
+    with pytest.raises(ObservationError, match=r"observation 1\.rgb/wrist: images of \(8, 6\) pixels, the first "
+                                               r"observation's are \(8, 8\)"):
+        Observation.concat([obs((8, 8)), obs((8, 6))])

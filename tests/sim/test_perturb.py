@@ -4,6 +4,7 @@ import pytest
 
 from sawam.sim.perturb import AXES, Perturbation, PerturbationSpec, parse_perturbations, sample_layout
 from sawam.sim.tasks import TASKS, TaskSpec
+from tests.sim.policies import ScriptedPolicy
 
 
 def test_parse():
@@ -250,8 +251,10 @@ def test_language_paraphrases():
         assert len(t.paraphrases) >= 3 and t.instruction not in t.paraphrases
 
 
-class _Recorder:
-    """A real (trivial) policy: holds still and keeps what it was shown."""
+class _Recorder(ScriptedPolicy):
+    """A real (trivial) policy: holds still (chunks of one action) and keeps what it was shown."""
+
+    cameras = ("agentview",)
 
     def __init__(self):
         self.seen = []
@@ -262,6 +265,9 @@ class _Recorder:
     def select_action(self, obs):
         self.seen.append((obs["instruction"], obs["proprio"][0].copy(), {c: v[0].copy() for c, v in obs["rgb"].items()}))
         return np.zeros(7)
+
+    def predict_chunk(self, obs, return_future=False):
+        return {"actions": self.select_action(obs)[None, None]}
 
 
 def test_evaluate_applies_axes():

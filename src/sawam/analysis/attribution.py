@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from ..batch import to_numpy
+from ..protocols import SimulatorAware, check_policy
 from ..sim.evaluate import episode_seed
 
 Obs = dict[str, Any]
@@ -68,9 +69,7 @@ def swap(obs: Obs, other: Obs, name: str) -> Obs:
 
 
 def _require_chunks(policy) -> None:
-    if not (hasattr(policy, "predict_chunk") and hasattr(policy, "reset")):
-        raise TypeError(f"{type(policy).__name__} has no predict_chunk(obs) and reset(seed); "
-                        "attribution compares predicted chunks")
+    check_policy(policy, "attribution (it compares predicted chunks)")
 
 
 def _chunk(policy, obs: Obs, n_exec: int) -> np.ndarray:
@@ -95,7 +94,7 @@ def record_observations(policy, env, seed: int, episodes: int, steps: Sequence[i
         s = episode_seed(seed, i)
         env.reset(seed=s)
         policy.reset(seed=s)
-        if hasattr(policy, "attach"):
+        if isinstance(policy, SimulatorAware):
             policy.attach(env)
         seen, queue = {}, []
         for t in range(max(steps) + 1):

@@ -8,7 +8,7 @@ Every policy plays episodes ``0 .. episodes-1`` of run seed ``seed`` on the nomi
 (:data:`sawam.sim.perturb.AXES`, or ``axis_specs``); episode ``i`` resets the env, the policy and the
 perturbation from ``episode_seed(seed, i)``, so each cell of one axis sees the same initial states, camera
 offsets, lights, colours and instructions for every policy (checked: ``identical_episodes``). The
-language axis is skipped for a policy that ignores its instruction (``conditions_on_text = False``: the
+language axis is skipped for a policy that ignores its instruction (``metadata.uses_instruction`` False: the
 scripted expert, the random policy) and reported as such.
 
 Output folder: ``robustness.json`` (format ``sawam-robustness-v1``: the config, the policies, the axes and
@@ -41,6 +41,7 @@ from typing import Any
 
 from ..intervals import mcnemar_exact
 from ..io import atomic_path
+from ..protocols import Closable, Policy, check_policy
 from ..sim.evaluate import EvalConfig, evaluate, evaluate_perturbations, load_policy, wilson_interval
 from ..sim.perturb import AXES, parse_perturbations
 
@@ -96,14 +97,10 @@ class RobustnessConfig:
         return {NOMINAL: {}, **{a: parse_perturbations(known[a]).to_dict() for a in self.axes}}
 
 
-def conditions_on_text(policy: Any) -> bool:
-    """Whether a policy reads the instruction: its ``conditions_on_text`` attribute if it has one, else False
-    for policies that observe nothing (``needs_observation = False``) and True otherwise (a SAWAMPolicy
-    embeds it; a policy server receives it)."""
-    flag = getattr(policy, "conditions_on_text", None)
-    if flag is not None:
-        return bool(flag)
-    return bool(getattr(policy, "needs_observation", True))
+def conditions_on_text(policy: Policy) -> bool:
+    """Whether a policy reads the instruction: its metadata's ``uses_instruction`` (False for the scripted
+    experts and the random policy; a SAWAMPolicy embeds it; a policy server reports its policy's)."""
+    return check_policy(policy).metadata.uses_instruction
 
 
 def _spec_name(spec: Any) -> str:
@@ -218,12 +215,12 @@ def _policy_cells(cfg: RobustnessConfig, name: str, axes: Mapping[str, Mapping[s
             evaluate_perturbations(policy if cfg.workers <= 1 else spec, ecfg, todo, on_report=finished)
             return info, {a: cells[a] for a in axes}, reused
         play = spec if isinstance(spec, (str, os.PathLike)) or cfg.workers > 1 else policy
-        if play is not policy and hasattr(policy, "close"):
+        if play is not policy and isinstance(policy, Closable):
             policy.close()  # each cell's evaluate() loads (and closes) its own
         for axis, perturb in todo.items():
             rec = str(records_dir(out, name, axis))
             finished(axis, evaluate(play, dataclasses.replace(ecfg, perturb=perturb, failure_records=rec)))
-    elif hasattr(policy, "close"):
+    elif isinstance(policy, Closable):
         policy.close()
     return info, {a: cells[a] for a in axes}, reused
 

@@ -4,7 +4,7 @@ For sampled steps ``t`` of held-out episodes the policy predicts (``predict_chun
 the future RGB(-D) at ``t' = min(t + H, T - 1)`` (``H`` = ``cfg.policy.action_horizon``, as training targets,
 :func:`sawam.data.samples.future_index`); it is compared with the true frame at ``t'`` in the policy's view:
 the truth goes through the policy's own preprocessing, the test-time centre crop (90 % area,
-``sawam.data.augment.center_crop``) when the policy crops (``cfg.train.augment``), else the plain resize to
+``sawam.images.center_crop``) when the policy crops (``cfg.train.augment``), else the plain resize to
 ``cfg.policy.image_size`` (RGB: antialiased bilinear as the policy's input; depth and masks: nearest).
 
 Per camera (mean over samples): PSNR, SSIM, LPIPS (None = unavailable without weights) and their masked

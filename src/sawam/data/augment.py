@@ -1,24 +1,19 @@
 """Training-time image augmentation as Cosmos-Policy does it, in plain torch ops (no torchvision).
 
 One :class:`AugmentParams` is drawn per training sample and applied to ALL its images (every camera,
-current and future, RGB and depth), so the views stay consistent with each other:
+current and future, RGB and depth) by :func:`sawam.images.apply_rgb` / :func:`sawam.images.apply_depth`,
+so the views stay consistent with each other:
 
-* geometry: a random crop of ``area`` (0.9) of the image, aspect ratio kept (a square crop of a square
-  image), at a random position, rotated by a random angle in +-5 degrees about the crop centre, resampled
-  straight to ``out_size``. Crop, rotation and resize are ONE warp (one resampling, less blur than three);
-  output pixels whose source lies outside the original image are black (RGB) / holes (depth, 0).
-* colour (RGB only): brightness 0.7-1.3, contrast 0.6-1.4, saturation 0.5-1.5, hue +-0.05, applied in a
-  random order (as torchvision's ColorJitter). Every op maps black to black, so black frames stay black.
-* depth: the same warp with nearest-neighbour sampling (a hole, 0 or NaN, stays a hole and never blends
-  with valid depth; pixels from outside the image become 0), no colour change.
+* geometry (:class:`sawam.images.Warp`, which :class:`AugmentParams` extends): a random crop of ``area``
+  (0.9) of the image, aspect ratio kept, at a random position, rotated by a random angle in +-5 degrees
+  about the crop centre, resampled straight to ``out_size`` in one warp.
+* colour (RGB only, :meth:`AugmentParams.colour`): brightness 0.7-1.3, contrast 0.6-1.4, saturation
+  0.5-1.5, hue +-0.05, applied in a random order (as torchvision's ColorJitter). Every op maps black to
+  black, so black frames stay black.
+* depth: the same warp with nearest-neighbour sampling (holes stay holes), no colour change.
 
-Geometry is defined in normalised image coordinates, so cameras of different resolutions (and a depth
-map and its RGB image) get the same crop of the scene. Test time: :func:`center_crop` (the centred 90%
-crop, no rotation, no jitter, resized to ``out_size``) -- the view a policy trained with augmentation
-must be evaluated on.
-
-Shapes: ``apply_rgb(img N,3,H,W | 3,H,W uint8) -> N,3,h,w | 3,h,w uint8``;
-``apply_depth(depth N,H,W | H,W float) -> N,h,w | h,w float`` (same dtype), ``(h, w) = out_size``.
+Test time: :func:`sawam.images.center_crop` (the centred 90% crop, no rotation, no jitter);
+:func:`policy_view` puts ground truth into the policy's view.
 """
 from __future__ import annotations
 
@@ -27,37 +22,31 @@ import math
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 
-from ..images import model_to_rgb, resize_depth, rgb_to_model
+from ..images import Warp, center_crop, model_to_rgb, resize_depth, rgb_to_model
 
-VERSION = 1  # bump when the maths below changes: latent caches built with another version are refused
+VERSION = 1  # bump when the maths here or of sawam.images' warp changes: latent caches of another are refused
 _GRAY = (0.299, 0.587, 0.114)
 
 
 @dataclass(frozen=True)
-class AugmentParams:
-    """One draw. ``offset_y/x`` in [0,1] place the crop (0 top/left, 0.5 centred); ``scale`` is its side as
-    a fraction of the image side (sqrt(area)); ``angle`` in degrees; jitter factors are 1 / 0 for none."""
+class AugmentParams(Warp):
+    """One draw: the warp (:class:`~sawam.images.Warp`: ``scale``, ``offset_y/x``, ``angle``) and the colour
+    jitter factors (1 / 0 for none) in the order ``order`` (0 brightness, 1 contrast, 2 saturation, 3 hue)."""
 
-    scale: float = math.sqrt(0.9)
-    offset_y: float = 0.5
-    offset_x: float = 0.5
-    angle: float = 0.0
     brightness: float = 1.0
     contrast: float = 1.0
     saturation: float = 1.0
     hue: float = 0.0
-    order: tuple[int, ...] = (0, 1, 2, 3)  # brightness, contrast, saturation, hue
-
-    @classmethod
-    def center(cls, area: float = 0.9) -> "AugmentParams":
-        """The test-time view: centred crop of ``area``, no rotation, no colour change."""
-        return cls(scale=math.sqrt(area))
+    order: tuple[int, ...] = (0, 1, 2, 3)
 
     @property
     def has_jitter(self) -> bool:
         return (self.brightness, self.contrast, self.saturation, self.hue) != (1.0, 1.0, 1.0, 0.0)
+
+    def colour(self, x: torch.Tensor) -> torch.Tensor:
+        """``N,3,h,w`` float in [0,1] -> the same through :func:`color_jitter` (unchanged without jitter)."""
+        return color_jitter(x, self) if self.has_jitter else x
 
 
 def draw_params(generator: torch.Generator | None = None, *, area: float = 0.9, max_angle: float = 5.0,
@@ -78,75 +67,7 @@ def seeded_generator(*keys: int | str) -> torch.Generator:
     return torch.Generator().manual_seed(int.from_bytes(digest[:8], "little") >> 1)
 
 
-# ---------------------------------------------------------------------------------------------- geometry
-def _grid(p: AugmentParams, in_hw: tuple[int, int], out_hw: tuple[int, int]) -> torch.Tensor:
-    """``1,h,w,2`` sampling grid (x, y) in the input's normalised coordinates (align_corners=False)."""
-    (H, W), (h, w) = in_hw, out_hw
-    s = p.scale
-    cy, cx = -1 + s + 2 * p.offset_y * (1 - s), -1 + s + 2 * p.offset_x * (1 - s)
-    v = (torch.arange(h, dtype=torch.float64) * 2 + 1) / h - 1
-    u = (torch.arange(w, dtype=torch.float64) * 2 + 1) / w - 1
-    dv, du = torch.meshgrid(v * s * H / 2, u * s * W / 2, indexing="ij")  # offsets from the centre, in pixels
-    a = math.radians(p.angle)
-    dx, dy = math.cos(a) * du - math.sin(a) * dv, math.sin(a) * du + math.cos(a) * dv
-    return torch.stack([cx + dx / (W / 2), cy + dy / (H / 2)], dim=-1).unsqueeze(0)
-
-
-def _batched(x: torch.Tensor, ndim: int, what: str) -> tuple[torch.Tensor, bool]:
-    if x.ndim == ndim - 1:
-        return x.unsqueeze(0), True
-    if x.ndim != ndim:
-        raise ValueError(f"{what}: expected {ndim}-D (or {ndim - 1}-D) input, got shape {tuple(x.shape)}")
-    return x, False
-
-
-def apply_rgb(img: torch.Tensor, params: AugmentParams, out_size: tuple[int, int]) -> torch.Tensor:
-    """``N,3,H,W`` (or ``3,H,W``) uint8 -> same layout at ``out_size``, uint8: warp (bilinear) then jitter."""
-    x, single = _batched(img, 4, "rgb")
-    if x.dtype != torch.uint8 or x.shape[1] != 3:
-        raise TypeError(f"rgb: expected N,3,H,W uint8, got {tuple(x.shape)} {x.dtype}")
-    H, W = x.shape[-2:]
-    h, w = map(int, out_size)
-    f = x.to(torch.float32) / 255.0
-    # downscale first (antialiased) so the warp samples at ~1:1 and does not alias
-    ph, pw = min(H, round(h / params.scale)), min(W, round(w / params.scale))
-    if (ph, pw) != (H, W):
-        f = F.interpolate(f, size=(ph, pw), mode="bilinear", antialias=True, align_corners=False)
-    grid = _grid(params, (H, W), (h, w)).to(f.dtype).expand(f.shape[0], -1, -1, -1)
-    f = F.grid_sample(f, grid, mode="bilinear", padding_mode="zeros", align_corners=False).clamp(0.0, 1.0)
-    if params.has_jitter:
-        f = color_jitter(f, params)
-    out = (f * 255.0).round().to(torch.uint8)
-    return out[0] if single else out
-
-
-def apply_depth(depth: torch.Tensor, params: AugmentParams, out_size: tuple[int, int]) -> torch.Tensor:
-    """``N,H,W`` (or ``H,W``) float metres -> same layout at ``out_size``: the warp of :func:`apply_rgb` with
-    nearest-neighbour sampling from the full-resolution map; out-of-image pixels are holes (0)."""
-    d, single = _batched(depth, 3, "depth")
-    if not d.is_floating_point():
-        raise TypeError(f"depth: expected float metres, got {d.dtype}")
-    N, H, W = d.shape
-    grid = _grid(params, (H, W), tuple(map(int, out_size)))[0]
-    col = torch.floor((grid[..., 0] + 1) / 2 * W).long()
-    row = torch.floor((grid[..., 1] + 1) / 2 * H).long()
-    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
-    flat = (row.clamp(0, H - 1) * W + col.clamp(0, W - 1)).reshape(-1)
-    out = d.reshape(N, H * W)[:, flat].reshape(N, *row.shape)
-    out = torch.where(inside, out, torch.zeros((), dtype=d.dtype))
-    return out[0] if single else out
-
-
-def center_crop(x: torch.Tensor, out_size: tuple[int, int] | None = None, area: float = 0.9) -> torch.Tensor:
-    """Test-time view: the centred crop of ``area`` resized to ``out_size`` (default: the input size).
-
-    uint8 input is RGB (``N,3,H,W`` / ``3,H,W``, bilinear); floating input is depth (``N,H,W`` / ``H,W``,
-    nearest). The same warp as training with the crop centred, no rotation and no colour change."""
-    out_size = tuple(out_size) if out_size is not None else tuple(x.shape[-2:])
-    p = AugmentParams.center(area)
-    return apply_rgb(x, p, out_size) if x.dtype == torch.uint8 else apply_depth(x, p, out_size)
-
-
+# ---------------------------------------------------------------------------------------------- views
 def policy_view(cfg, rgb: torch.Tensor, depth: torch.Tensor | None = None, mask: torch.Tensor | None = None,
                 crop_view: bool = False) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
     """Truth in the policy's view: ``rgb N,3,H,W uint8``, ``depth N,H,W`` metres, ``mask N,H,W`` bool ->

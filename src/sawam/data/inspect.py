@@ -74,13 +74,9 @@ def contact_sheet(source: EpisodeSource, out_path, *, episodes: Sequence[int] = 
     row = 0
     for e in episodes:
         steps = _steps(lengths[e], frames)
-        got = [source.frame(e, s) for s in steps] if hasattr(source, "frame") else None
-        if got is None:
-            ep = source.episode(e)
-            got = [{"rgb": {c: ep.rgb[c][s] for c in ep.rgb}, "depth": {c: ep.depth[c][s] for c in ep.depth}}
-                   for s in steps]
+        got = [source.frame(e, s) for s in steps]
         for cam in cams:
-            ds = [g["depth"].get(cam) for g in got]
+            ds = [g.depth.get(cam) for g in got]
             vmin = vmax = None
             if stats is not None and cam in stats.depth:
                 vmin, vmax = stats.depth[cam]["p_lo"], stats.depth[cam]["p_hi"]
@@ -96,7 +92,7 @@ def contact_sheet(source: EpisodeSource, out_path, *, episodes: Sequence[int] = 
                     a_rgb.axis("off")
                     a_d.axis("off")
                     continue
-                a_rgb.imshow(got[j]["rgb"][cam])
+                a_rgb.imshow(got[j].rgb[cam])
                 a_rgb.set_title(f"{cam} ep{e} t={steps[j]}", fontsize=7)
                 d = ds[j]
                 if d is None or cam not in depth_cams:

@@ -21,13 +21,18 @@ Keys and shapes (``sawam.batch``); one unbatched sample / a batch of ``B`` from 
     latents                C,T,h,w float32 (cache only, replaces the four image keys) -> B,C,T,h,w
     episode, step          int (extras for bookkeeping)      -> B int64
 
+Checks: each sample's current and future step is read as a :class:`~sawam.formats.episode.Frame` and checked
+as an :class:`~sawam.observation.Observation` against the config (:func:`frame_observation`: its cameras, RGB
+H,W,3 uint8, float metric depth of the RGB's size where it uses depth (holes allowed, as at inference), proprio of
+``cfg.policy.proprio_dim``), so a bad frame fails naming the dataset, episode, step and camera / field.
+
 Resolution: :func:`build_sample` returns images at the EPISODE's resolution; :class:`TrainingDataset`
 resizes them to ``cfg.policy.image_size`` (random augmentation crop, or the test-time 90% centre crop
 without augmentation), so a collated batch is already at the model's size and the policy resizes nothing.
 """
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -35,8 +40,11 @@ import torch
 from torch.utils.data import Dataset
 
 from .. import batch as K
-from ..formats.episode import Episode, EpisodeSource
-from .augment import AugmentParams, apply_depth, apply_rgb, draw_params, seeded_generator
+from ..formats.episode import Episode, EpisodeSource, Frame
+from ..images import apply_depth, apply_rgb
+from ..observation import Observation
+from ..protocols import PolicyMetadata
+from .augment import AugmentParams, draw_params, seeded_generator
 
 GAMMA = 0.99
 IMAGE_KEYS = (K.RGB, K.DEPTH, K.FUTURE_RGB, K.FUTURE_DEPTH)
@@ -74,31 +82,43 @@ def build_vectors(actions: np.ndarray, proprio: np.ndarray, success: bool, instr
             K.INSTRUCTION: instruction, "step": t}
 
 
-def build_sample(ep: Episode, t: int, cfg) -> dict[str, Any]:
-    """One unbatched training sample (module docstring), images at the episode's resolution."""
-    out = build_vectors(ep.actions, ep.proprio, ep.success, ep.instruction, t, cfg.policy.action_horizon)
-    _check_cameras(ep.rgb, ep.depth, cfg)
-    return _add_images(out, lambda s: ({c: ep.rgb[c][s] for c in ep.rgb}, {c: ep.depth[c][s] for c in ep.depth}),
-                       t, future_index(t, ep.length, cfg.policy.action_horizon), cfg)
+def build_sample(ep: Episode, t: int, cfg, *, where: str = "episode") -> dict[str, Any]:
+    """One unbatched training sample (module docstring), images at the episode's resolution; ``where`` names
+    the episode in errors."""
+    return _sample(ep, ep.frame, t, cfg, where)
 
 
-def _check_cameras(rgb: Mapping, depth: Mapping, cfg) -> None:
+def frame_metadata(cfg) -> PolicyMetadata:
+    """What a sample's frames are checked against: ``cfg.policy``'s cameras, depth and proprio width."""
     pc = cfg.policy
-    missing = [c for c in pc.cameras if c not in rgb or (pc.with_depth and c not in depth)]
-    if missing:
-        raise KeyError(f"episode lacks {'rgb/depth' if pc.with_depth else 'rgb'} for cameras {missing} "
-                       f"(it has rgb {list(rgb)}, depth {list(depth)})")
+    return PolicyMetadata(cameras=tuple(pc.cameras), image_size=tuple(pc.image_size), action_dim=pc.action_dim,
+                          proprio_dim=pc.proprio_dim, action_horizon=pc.action_horizon, n_exec=pc.n_exec,
+                          with_depth=pc.with_depth, action_space=pc.action_space, uses_instruction=True)
 
 
-def _add_images(out: dict, frame_at, t: int, tf: int, cfg) -> dict:
-    """Add current/future images; ``frame_at(step) -> ({cam: H,W,3 uint8}, {cam: H,W float})``."""
-    pc = cfg.policy
+def frame_observation(frame: Frame, instruction: str, meta: PolicyMetadata, where: str) -> Observation:
+    """``frame`` as a checked :class:`Observation` of batch 1 (views, no copy of a contiguous image): exactly
+    ``meta``'s cameras, RGB ``1,H,W,3`` uint8, depth ``1,H,W`` float metres (when ``meta.with_depth``; 0 / NaN /
+    inf are holes, as at inference, where the codec fills them: a frame without any measurement is kept), proprio ``1,P`` finite of ``meta.proprio_dim``; any size (samples are resized later).
+    Errors (:class:`~sawam.observation.ObservationError`) start with ``where`` (dataset, episode, step)."""
+    obs = Observation.from_mapping({K.RGB: {c: v[None] for c, v in frame.rgb.items()},
+                                    K.DEPTH: {c: v[None] for c, v in frame.depth.items()},
+                                    K.PROPRIO: np.asarray(frame.proprio)[None], K.INSTRUCTION: instruction},
+                                   meta=meta, resize=True, where=where)
+    return obs
+
+
+def _sample(ep: Episode, frame_at: Callable[[int], Frame], t: int, cfg, where: str) -> dict[str, Any]:
+    """The sample at step ``t``: vectors from ``ep`` (its images are not read), images of ``frame_at(t)`` and
+    ``frame_at(t')`` checked by :func:`frame_observation` (errors name ``where`` and the step)."""
+    pc, meta = cfg.policy, frame_metadata(cfg)
+    out = build_vectors(ep.actions, ep.proprio, ep.success, ep.instruction, t, pc.action_horizon)
+    tf = future_index(t, ep.length, pc.action_horizon)
     for key, dkey, step in ((K.RGB, K.DEPTH, t), (K.FUTURE_RGB, K.FUTURE_DEPTH, tf)):
-        rgb, depth = frame_at(step)
-        out[key] = {c: torch.from_numpy(np.ascontiguousarray(np.asarray(rgb[c]).transpose(2, 0, 1)))
-                    for c in pc.cameras}
+        obs = frame_observation(frame_at(step), ep.instruction, meta, f"{where} step {step}: frame")
+        out[key] = {c: torch.from_numpy(np.ascontiguousarray(obs.rgb_chw(c)[0])) for c in pc.cameras}
         if pc.with_depth:
-            out[dkey] = {c: torch.from_numpy(np.array(depth[c], dtype=np.float32)) for c in pc.cameras}
+            out[dkey] = {c: torch.from_numpy(np.array(obs.depth[c][0], dtype=np.float32)) for c in pc.cameras}
     return out
 
 
@@ -187,29 +207,17 @@ class TrainingDataset(Dataset):
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_last": None}
 
-    def _episode(self, e: int, **kw) -> Episode:
+    def _episode(self, e: int) -> Episode:
+        """Episode ``e`` without images (``rgb=False``), kept while consecutive samples read it."""
         if self._last is None or self._last[0] != e:
-            self._last = (e, self.source.episode(e, **kw))
+            self._last = (e, self.source.episode(e, rgb=False))
         return self._last[1]
 
     def _pixel_sample(self, e: int, t: int) -> dict[str, Any]:
-        """``build_sample``; a source with ``frame(episode, step)`` (``LeRobotDataset``) decodes only the two
-        frames the sample needs instead of the whole episode."""
-        frame = getattr(self.source, "frame", None)
-        if frame is None:
-            return build_sample(self._episode(e), t, self.cfg)
-        try:
-            ep = self._episode(e, rgb=False)  # low-dim arrays only
-        except TypeError:
-            ep = self._episode(e)
-        out = build_vectors(ep.actions, ep.proprio, ep.success, ep.instruction, t, self.cfg.policy.action_horizon)
-
-        def frame_at(step):
-            f = frame(e, step)
-            _check_cameras(f["rgb"], f.get("depth", {}), self.cfg)
-            return f["rgb"], f.get("depth", {})
-
-        return _add_images(out, frame_at, t, future_index(t, ep.length, self.cfg.policy.action_horizon), self.cfg)
+        """``build_sample`` through the source: the episode's arrays without images, and only the two frames
+        the sample shows (``source.frame``: a reader that can decodes just those steps)."""
+        return _sample(self._episode(e), lambda step: self.source.frame(e, step), t, self.cfg,
+                       f"{self.source.path}: episode {e}")
 
     def params(self, episode: int, draw: int | None, generator: torch.Generator) -> AugmentParams:
         """The augmentation of a sample: fresh from ``generator``, or the cache's draw ``draw`` of ``episode``."""

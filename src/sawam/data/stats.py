@@ -171,10 +171,7 @@ class _Moments:
 
 
 def _numeric_episode(source: EpisodeSource, i: int) -> Episode:
-    try:
-        return source.episode(i, rgb=False)  # sawam's readers: skip decoding images
-    except TypeError:
-        return source.episode(i)
+    return source.episode(i, rgb=False)  # depth and vectors only: readers skip decoding images
 
 
 def compute_stats(source: EpisodeSource, depth_mode: str = "log", *, percentiles: tuple[float, float] = (2.0, 98.0),

@@ -1,7 +1,8 @@
 """One episode interface for every dataset format (LeRobot v3, robomimic-style HDF5, collected sims).
 
 An :class:`Episode` holds whole per-step arrays in memory (one demonstration is tens of MB);
-datasets are read lazily one episode at a time through :class:`EpisodeSource`.
+datasets are read lazily one episode at a time through :class:`EpisodeSource`, and one step at a time as a
+:class:`Frame` (``EpisodeSource.frame``: the two steps a training sample shows, without decoding the episode).
 
 Per step (``T`` steps):
     rgb[camera]         T,H,W,3 uint8, top-down (row 0 is the top of the image)
@@ -17,13 +18,31 @@ Per episode:
 """
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
 from ..depth import MAX_PLAUSIBLE_METRES, valid_mask
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One step of an episode, as a reader gives it (views into the episode's arrays where it holds them)::
+
+        rgb[camera]    H,W,3 uint8, top-down
+        depth[camera]  H,W float32 metres (holes 0 / NaN / inf); empty without depth
+        proprio        P float32
+        action         D float32 (applied after observing this step)
+
+    Not checked here: :func:`sawam.data.samples.frame_observation` checks it as an
+    :class:`~sawam.observation.Observation` against a config."""
+
+    rgb: Mapping[str, np.ndarray]
+    depth: Mapping[str, np.ndarray]
+    proprio: np.ndarray
+    action: np.ndarray
 
 
 @dataclass
@@ -52,6 +71,13 @@ class Episode:
 
     def valid_mask(self, camera: str) -> np.ndarray:
         return valid_mask(self.depth[camera])
+
+    def frame(self, step: int) -> Frame:
+        """Step ``step`` (``0 <= step < length``) as a :class:`Frame` of views (no copy)."""
+        if not 0 <= step < self.length:
+            raise IndexError(f"step {step} is outside the episode (0..{self.length - 1})")
+        return Frame(rgb={c: v[step] for c, v in self.rgb.items()}, depth={c: v[step] for c, v in self.depth.items()},
+                     proprio=self.proprio[step], action=self.actions[step])
 
     def validate(self, where: str = "episode") -> "Episode":
         """Check shapes, dtypes and values; errors name ``where`` (file / episode), the key and the expectation."""
@@ -102,13 +128,18 @@ def _expect(arr: Any, shape: Sequence[int | None], kind: type, what: str) -> Non
 
 
 class EpisodeSource(Protocol):
-    """A dataset read one episode at a time (LeRobot v3 folder, HDF5 file, ...)."""
+    """A dataset read one episode at a time (LeRobot v3 folder, HDF5 file, :class:`EpisodeList` in memory).
+
+    Readers subclass it (``class Reader(EpisodeSource)``) and so inherit the default :meth:`frame`."""
 
     path: str
 
     def __len__(self) -> int: ...
 
-    def episode(self, index: int) -> Episode: ...
+    def episode(self, index: int, *, rgb: bool = True) -> Episode:
+        """Episode ``index``. ``rgb=False``: the caller reads no image, so a reader may skip decoding them
+        (``Episode.rgb`` is then empty); everything else is read and checked as with ``rgb=True``."""
+        ...
 
     def lengths(self) -> list[int]:
         """Steps per episode, read from metadata without decoding images."""
@@ -119,6 +150,37 @@ class EpisodeSource(Protocol):
 
     @property
     def has_depth(self) -> bool: ...
+
+    def frame(self, episode: int, step: int) -> Frame:
+        """Step ``step`` of episode ``episode``, equal to ``self.episode(episode).frame(step)``.
+
+        This default decodes the episode once per call and indexes it (views): right where the episode is
+        in memory; a reader that can read one step (``LeRobotDataset``, ``HDF5Dataset``) overrides it."""
+        return self.episode(episode).frame(step)
+
+
+class EpisodeList(EpisodeSource):
+    """Episodes held in memory as an :class:`EpisodeSource` (``episodes``: the list, read as given)."""
+
+    def __init__(self, episodes: Sequence[Episode], path: str = "memory://episodes") -> None:
+        self.episodes, self.path = list(episodes), path
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def episode(self, index: int, *, rgb: bool = True) -> Episode:
+        return self.episodes[index]
+
+    def lengths(self) -> list[int]:
+        return [e.length for e in self.episodes]
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.episodes[0].cameras if self.episodes else ()
+
+    @property
+    def has_depth(self) -> bool:
+        return bool(self.episodes) and bool(self.episodes[0].depth)
 
 
 def iter_episodes(source: EpisodeSource) -> Iterator[Episode]:

@@ -28,7 +28,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .episode import Episode
+from .episode import Episode, EpisodeSource, Frame
 from .hdf5_mapping import (
     GENERIC_PROPRIO_KEY,
     PRESETS,
@@ -49,7 +49,7 @@ ROBOSUITE_INSTRUCTIONS = {
 }
 
 
-class HDF5Dataset:
+class HDF5Dataset(EpisodeSource):
     """A robomimic-style HDF5 file as an :class:`EpisodeSource` (one demo = one episode, read lazily)."""
 
     def __init__(self, path, mapping: HDF5Mapping | None = None, *, cameras: Sequence[str] | None = None) -> None:
@@ -121,15 +121,14 @@ class HDF5Dataset:
         name = self._demo(index)
         return self._read(name, slice(None), rgb)
 
-    def frame(self, episode_index: int, step: int) -> dict:
-        """One step: ``{"rgb": {cam: H,W,3}, "depth": {cam: H,W}, "proprio": P, "action": D}`` (h5py slicing)."""
-        name = self._demo(episode_index)
-        n = self.lengths()[episode_index]
+    def frame(self, episode: int, step: int) -> Frame:
+        """Step ``step`` of demo ``episode``, read by h5py slicing (one step, not the demo); equal to
+        ``self.episode(episode).frame(step)``."""
+        name = self._demo(episode)
+        n = self.lengths()[episode]
         if not 0 <= step < n:
             raise IndexError(f"{self.path}: data/{name} has {n} steps, step {step} is out of range")
-        ep = self._read(name, slice(step, step + 1), True, validate=False)
-        return {"rgb": {c: v[0] for c, v in ep.rgb.items()}, "depth": {c: v[0] for c, v in ep.depth.items()},
-                "proprio": ep.proprio[0], "action": ep.actions[0]}
+        return self._read(name, slice(step, step + 1), True, validate=False).frame(0)
 
     def close(self) -> None:
         if self._h5 is not None:

@@ -1,7 +1,7 @@
 """LeRobot v3.0 datasets, read and written with pyarrow and PyAV (no ``lerobot`` dependency).
 
 :class:`LeRobotDataset` reads a local v3 folder (written by sawam or by LeRobot) as :class:`Episode`s and
-gives fast random access to single steps (:meth:`LeRobotDataset.frame`); :class:`LeRobotWriter` writes
+gives fast random access to single steps (:meth:`LeRobotDataset.frame`, a :class:`Frame`); :class:`LeRobotWriter` writes
 one durably, episode by episode. The on-disk format, the depth conventions read (``lerobot_depth``: numeric
 ``(H, W)``/``(H, W, 1)`` columns in metres or millimetres, LeRobot >= 0.6's 12-bit depth-map videos and TIFF
 images) and the video tolerance are described in ``docs/datasets.md``; ``check_lerobot_v3`` verifies a folder
@@ -24,7 +24,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from .episode import Episode
+from .episode import Episode, EpisodeSource, Frame
 from .lerobot_check import check_lerobot_v3, validate_lerobot_v3, video_problems
 from .lerobot_depth import DEPTH_VIDEO_PIX_FMT, DepthSpec, decode_depth_image, depth_specs, is_depth_feature
 from .lerobot_frames import assert_metric_depth, column_numpy
@@ -55,7 +55,7 @@ __all__ = ["LeRobotDataset", "LeRobotWriter", "check_lerobot_v3", "validate_lero
 KEY_NEXT_SUCCESS = "next.success"  # a per-frame success flag some LeRobot sim datasets carry
 
 
-class LeRobotDataset:
+class LeRobotDataset(EpisodeSource):
     """A local LeRobot v3 folder as an :class:`EpisodeSource`.
 
     ``cameras``: the RGB cameras to read (names after ``observation.images.``); default all of them.
@@ -175,16 +175,17 @@ class LeRobotDataset:
         ep.rgb = {}
         return ep
 
-    def frame(self, episode_index: int, step: int) -> dict:
-        """One step: ``{"rgb": {cam: H,W,3 uint8}, "depth": {cam: H,W float32}, "proprio": P, "action": D}``."""
-        i = self._check_index(episode_index)
+    def frame(self, episode: int, step: int) -> Frame:
+        """Step ``step`` of episode ``episode``, decoding only that step's images (the parquet columns of the
+        episode are cached); equal to ``self.episode(episode).frame(step)``."""
+        i = self._check_index(episode)
         n = int(self._rows[i]["length"])
         if not 0 <= step < n:
             raise IndexError(f"{self.path}: episode {i} has {n} steps, step {step} is out of range")
         cols = self._columns(i)
-        return {"rgb": {cam: self._images(i, cam, step, 1, cols)[0] for cam in self._cameras},
-                "depth": {cam: self._depth_frames(i, cam, step, 1, cols)[0] for cam in self._depth},
-                "proprio": cols["proprio"][step], "action": cols["actions"][step]}
+        return Frame(rgb={cam: self._images(i, cam, step, 1, cols)[0] for cam in self._cameras},
+                     depth={cam: self._depth_frames(i, cam, step, 1, cols)[0] for cam in self._depth},
+                     proprio=cols["proprio"][step], action=cols["actions"][step])
 
     def close(self) -> None:
         self._videos.close()

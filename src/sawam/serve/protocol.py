@@ -222,6 +222,7 @@ class ServerMetadata:
     num_steps: int
     action_names: tuple[str, ...] = ()
     uses_instruction: bool = True
+    test_time_crop: bool | None = None  # PolicyMetadata's; None from a server that does not say (older sawam)
     action_units: str = "dataset units"
     proprio_units: str = "dataset units"
     depth_units: dict[str, str] = field(default_factory=lambda: dict(DEPTH_UNITS))

@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 
 from ..batch import to_numpy
+from ..observation import Observation
+from ..protocols import Closable, Policy, SimulatorAware, check_policy
 from .env import SimEnv
 from .experts import ExpertPolicy, RandomPolicy
 from .perturb import Perturbation, PerturbationSpec
@@ -30,11 +32,11 @@ from .video import RolloutVideo
 
 @dataclass(frozen=True)
 class ChunkRequest:
-    """What an episode asks of the policy: a chunk for ``obs`` (a batch of one, :mod:`sawam.batch`), with the
-    decoded future frames when ``return_future``. ``episode_seed``: the seed the policy's noise stream was
-    reset to for this episode (a batched caller draws this episode's noise from a generator with that seed)."""
+    """What an episode asks of the policy: a chunk for ``obs`` (a checked batch of one), with the decoded
+    future frames when ``return_future``. ``episode_seed``: the seed the policy's noise stream was reset to
+    for this episode (a batched caller draws this episode's noise from a generator with that seed)."""
 
-    obs: dict[str, Any]
+    obs: Observation
     return_future: bool
     episode_seed: int
 
@@ -44,13 +46,22 @@ def episode_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
 
 
+def load_policy(spec: Any, task: str) -> Policy:
+    """The :class:`~sawam.protocols.Policy` a spec names: a Policy itself; a factory (a class or a function of no
+    arguments) that returns one; or a string: ``"random"``, ``"expert"`` / ``"expert:NOISE"`` (the scripted
+    expert of ``task``, arm noise std NOISE, default 0.05), an ``http(s)://`` policy server, else a policy
+    folder. Anything else, or a factory's result that is no Policy, is a ``TypeError`` naming what it lacks."""
+    if isinstance(spec, (str, os.PathLike)):
+        return check_policy(_named_policy(str(spec), task), f"policy {str(spec)!r}")
+    if not isinstance(spec, type) and isinstance(spec, Policy):
+        return check_policy(spec)
+    if callable(spec):
+        return check_policy(spec(), f"the policy made by {spec!r}"[:200])
+    return check_policy(spec)
 
-def load_policy(spec: Any, task: str):
-    """A policy object from a spec (see the module docstring)."""
-    if not isinstance(spec, (str, os.PathLike)):
-        is_policy = hasattr(spec, "select_action") or hasattr(spec, "predict_chunk")
-        return spec if is_policy and not isinstance(spec, type) else spec()
-    spec = str(spec)
+
+def _named_policy(spec: str, task: str) -> Any:
+    """The policy a string spec names (see :func:`load_policy`)."""
     if spec == "random":
         return RandomPolicy()
     if spec == "expert" or spec.startswith("expert:"):
@@ -64,13 +75,10 @@ def load_policy(spec: Any, task: str):
     return SAWAMPolicy.from_pretrained(spec)
 
 
-def policy_info(policy) -> dict[str, Any]:
+def policy_info(policy: Policy) -> dict[str, Any]:
     """cameras, image_size, n_exec from a policy's ``metadata`` (:class:`sawam.protocols.PolicyMetadata`; a
-    policy without cameras, such as the scripted experts, gives None for both); a bare object without
-    ``metadata`` gives None and its ``n_exec`` attribute, if any."""
-    meta = getattr(policy, "metadata", None)
-    if meta is None:
-        return {"cameras": None, "image_size": None, "n_exec": getattr(policy, "n_exec", None)}
+    policy without cameras, such as the scripted experts, gives None for both)."""
+    meta = policy.metadata
     return {"cameras": tuple(meta.cameras) or None, "image_size": meta.image_size, "n_exec": int(meta.n_exec)}
 
 
@@ -102,17 +110,22 @@ def torch_threads(n: int | None):
 
 
 class EpisodeRunner:
-    """One env + one policy; ``run(seed, index)`` plays one episode and returns its record."""
+    """One env + one :class:`~sawam.protocols.Policy`; ``run(seed, index)`` plays one episode and returns its
+    record. A policy that observes (``needs_observation``) is asked for chunks (``predict_chunk``, the runner
+    executes ``n_exec`` of each and renders only when a new one is due); one that does not (the experts, the
+    random policy) for one ``select_action`` per step, without rendering. A
+    :class:`~sawam.protocols.SimulatorAware` policy is attached to the env after each reset; a
+    :class:`~sawam.protocols.Closable` one is closed by :meth:`close`."""
 
-    def __init__(self, cfg: "EvalConfig", policy_spec: Any, policy: Any = None) -> None:  # noqa: F821
-        """``cfg``: a :class:`~sawam.sim.evaluate.EvalConfig`; ``policy``: an already loaded policy to share
-        (``policy_spec`` then only names it in failure records)."""
+    def __init__(self, cfg: "EvalConfig", policy_spec: Any, policy: Policy | None = None) -> None:  # noqa: F821
+        """``cfg``: a :class:`~sawam.sim.evaluate.EvalConfig`; ``policy_spec``: what :func:`load_policy` takes;
+        ``policy``: an already loaded policy to share (``policy_spec`` then only names it in failure records)."""
         self.cfg = cfg
-        self.policy = policy if policy is not None else load_policy(policy_spec, cfg.task)
+        self.policy = check_policy(policy) if policy is not None else load_policy(policy_spec, cfg.task)
         info = policy_info(self.policy)
         self.n_exec = cfg.n_exec or info["n_exec"]
-        self.needs_obs = getattr(self.policy, "needs_observation", True)
-        self.chunked = self.needs_obs and hasattr(self.policy, "predict_chunk")
+        self.needs_obs = self.policy.needs_observation
+        self.chunked = self.needs_obs
         self.env = policy_env(cfg.task, info, cfg.cameras, cfg.image_size, cfg.horizon)
         self.probe = None
         if cfg.failure_records or cfg.monitor is not None:
@@ -155,7 +168,7 @@ class EpisodeRunner:
             env.reset(seed=s)
         instruction = pert.instruction(env.spec) if pert is not None else env.instruction
         policy.reset(seed=s)
-        if hasattr(policy, "attach"):
+        if isinstance(policy, SimulatorAware):
             policy.attach(env)
         chunked, probe = self.chunked, self.probe
         if probe is not None:
@@ -223,5 +236,5 @@ class EpisodeRunner:
 
     def close(self) -> None:
         self.env.close()
-        if hasattr(self.policy, "close"):
+        if isinstance(self.policy, Closable):
             self.policy.close()

@@ -5,11 +5,13 @@
 
 ``policy``: a policy folder (:class:`~sawam.policy.SAWAMPolicy`), ``http(s)://...`` (a
 :class:`~sawam.client.PolicyClient`), ``expert`` / ``expert:NOISE`` (the scripted expert), ``random``,
-a picklable zero-argument factory, or (one worker only) a policy object. A policy has ``reset(seed)``
-and ``predict_chunk(obs, return_future=...)`` (chunks of ``n_exec`` actions are executed from its
-queue; the scene is rendered only when a new chunk is needed) and/or ``select_action(obs)``
-(rendered every step). ``needs_observation = False`` (experts, random) skips rendering;
-``attach(env)`` gives privileged access to the :class:`~sawam.sim.env.SimEnv`.
+a picklable zero-argument factory of one, or (one worker only) a policy object: a
+:class:`sawam.protocols.Policy` (:func:`~sawam.sim.episode.load_policy`; anything else is refused, naming
+what it lacks). A policy that observes is asked for chunks (``predict_chunk(obs, return_future=...)``;
+``n_exec`` actions of each are executed from the runner's queue; the scene is rendered only when a new
+chunk is needed); one with ``needs_observation = False`` (experts, random) for ``select_action`` every
+step, without rendering. A :class:`~sawam.protocols.SimulatorAware` policy (the experts) is attached to
+the :class:`~sawam.sim.env.SimEnv` for privileged access.
 
 Failure analysis (:mod:`sawam.sim.probe`): ``failure_records=DIR`` writes one ``sawam-rollout-v1`` record
 per rollout (predicted vs realised depth of ``failure_camera`` inside the target object's mask, at the
@@ -17,7 +19,8 @@ chunk predicted at / right after the grasp attempt) for ``sawam failure``; ``mon
 :class:`~sawam.sim.failure.FailureMonitor` online on every chunk and reports flagged rollouts.
 
 Lockstep (``batch=N``): each process steps N environments together and predicts the chunks they need in one
-batched ``predict_chunk`` (:mod:`sawam.sim.lockstep`; sawam policies only); same records as ``batch=1``.
+batched ``predict_chunk`` (:mod:`sawam.sim.lockstep`; :class:`~sawam.protocols.Seedable` policies: sawam
+policies); same records as ``batch=1``. The report (``out``) is written atomically (:func:`sawam.io.write_json`).
 
 Determinism: episode ``i`` of seed ``s`` resets the env, the policy and the perturbations with
 ``episode_seed(s, i)``, so results do not depend on the worker count or order. Workers are spawned
@@ -26,9 +29,7 @@ counts when ``threads`` (torch threads per episode runner) is the same.
 """
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
-import os
 import pickle
 import queue
 import time
@@ -42,6 +43,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..intervals import wilson_interval
+from ..io import write_json
 from .episode import EpisodeRunner, episode_seed, load_policy, policy_env, policy_info, torch_threads
 from .lockstep import play_lockstep
 from .perturb import PerturbationSpec, parse_perturbations
@@ -225,7 +227,8 @@ def evaluate(policy: Any, cfg: EvalConfig) -> dict[str, Any]:
             bar.close()
     report = _report(policy, cfg, records, time.perf_counter() - t0)
     if cfg.out:
-        _write_json(cfg.out, report)
+        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
+        write_json(cfg.out, report, default=str)
     return report
 
 
@@ -278,14 +281,6 @@ def _tick(bar, records: list[dict]) -> None:
     if bar is not None:
         bar.update(1)
         bar.set_postfix(success=f"{np.mean([r['success'] for r in records]):.0%}")
-
-
-def _write_json(path: str | os.PathLike, data: Any) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
-    os.replace(tmp, path)
 
 
 def format_report(report: dict[str, Any]) -> str:

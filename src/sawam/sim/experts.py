@@ -7,8 +7,8 @@ Actions are proportional moves towards the phase's end-effector target (see :mod
 for the 7-D action units) plus Gaussian noise of std ``noise`` on the six arm dimensions, clipped
 to [-1, 1]; the recorded actions are the noisy ones that were executed.
 
-Both implement :class:`sawam.protocols.Policy`, plus ``attach(env)`` once per episode (the expert's
-privileged access; the random policy ignores everything). They act in one simulator: ``select_action(obs)``
+Both implement :class:`sawam.protocols.Policy`; the expert is also :class:`sawam.protocols.SimulatorAware`
+(``attach(env)`` once per episode: its privileged access; the random policy ignores everything). They act in one simulator: ``select_action(obs)``
 returns ``(7,)`` (no batch axis, as collection steps the env with it); ``predict_chunk`` returns the next
 action(s) as a 1-step chunk ``B,1,D`` (``B = 1`` for the expert; the random policy takes ``B`` from the
 observation, 1 when it holds no arrays), and advances the policy exactly as ``select_action`` does. Their

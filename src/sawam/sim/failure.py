@@ -115,7 +115,7 @@ def object_error(pred_depth, real_depth, mask, K, cam_to_world=None, method: str
 
 def view_intrinsics(K, in_hw: tuple[int, int], out_hw: tuple[int, int], crop_area: float | None = None) -> np.ndarray:
     """``K`` of an ``in_hw`` image after the centred crop of ``crop_area`` (None: no crop; the policy's
-    test-time view uses 0.9) resized to ``out_hw`` (pixel-centre convention, as ``sawam.data.augment``)."""
+    test-time view uses 0.9) resized to ``out_hw`` (pixel-centre convention, as ``sawam.images``' crop warp)."""
     K = _check_k(K).copy()
     (H, W), (h, w) = in_hw, out_hw
     s = math.sqrt(crop_area) if crop_area else 1.0

@@ -2,14 +2,16 @@
 predicted in one batched ``predict_chunk`` call.
 
 Each environment slot plays episodes one after another (an :class:`~sawam.sim.episode.EpisodeRunner` per slot);
-whenever some episodes ask for a chunk, their observations are concatenated and predicted together, each with
-its own noise generator seeded as the one-episode path seeds the policy (``policy.noise_generator(episode
-seed)``, what ``reset(seed=episode seed)`` restarts). A slot whose episode ends takes the next job at once
-(continuous batching). Per sample, the batched chunk is what the one-episode path computes: with the same
+whenever some episodes ask for a chunk, their observations (each an :class:`~sawam.observation.Observation`,
+checked once when it was rendered) are concatenated by :meth:`Observation.concat` without a second check and
+predicted together, each with its own noise generator seeded as the one-episode path seeds the policy
+(``policy.noise_generator(episode seed)``, what ``reset(seed=episode seed)`` restarts). A slot whose episode
+ends takes the next job at once (continuous batching). Per sample, the batched chunk is what the one-episode path computes: with the same
 torch thread count the actions are bit-identical on CPU (checked by tests/sim/test_lockstep.py), decoded future
 frames agree to float rounding; so the records are those of :meth:`EpisodeRunner.run`.
 
-Needs a policy whose ``predict_chunk`` takes per-sample generators (:class:`~sawam.policy.SAWAMPolicy`).
+Needs a :class:`~sawam.protocols.Policy` that is :class:`~sawam.protocols.Seedable` (per-sample noise
+generators for ``predict_chunk(generator=[...])``: :class:`~sawam.policy.SAWAMPolicy`).
 """
 from __future__ import annotations
 
@@ -17,7 +19,9 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from ..batch import FUTURE_DEPTH, FUTURE_PROPRIO, FUTURE_RGB, concat_observations, take_sample
+from ..batch import FUTURE_DEPTH, FUTURE_PROPRIO, FUTURE_RGB, take_sample
+from ..observation import Observation
+from ..protocols import Policy, Seedable
 from .episode import ChunkRequest, EpisodeRunner
 
 Job = tuple  # (run seed, episode index, perturbation or None)
@@ -25,8 +29,9 @@ _FUTURE_KEYS = (FUTURE_RGB, FUTURE_DEPTH, FUTURE_PROPRIO)
 
 
 def batchable(policy: Any) -> bool:
-    """Whether ``policy`` can predict a batch of independent episodes (per-sample noise generators)."""
-    return callable(getattr(policy, "predict_chunk", None)) and callable(getattr(policy, "noise_generator", None))
+    """Whether ``policy`` can predict a batch of independent episodes: a :class:`~sawam.protocols.Policy` that
+    is :class:`~sawam.protocols.Seedable` (per-sample noise generators)."""
+    return isinstance(policy, Policy) and isinstance(policy, Seedable)
 
 
 @dataclass
@@ -46,7 +51,8 @@ def play_lockstep(runners: Sequence[EpisodeRunner], jobs: Iterator[tuple[int, Jo
         raise ValueError("play_lockstep: the runners must share one policy object")
     if not batchable(policy):
         raise ValueError(f"lockstep evaluation needs a policy whose predict_chunk takes per-sample noise generators "
-                         f"(a sawam policy folder); {type(policy).__name__} has none: evaluate it with batch 1")
+                         f"(a sawam.protocols.Seedable: noise_generator(seed), as a sawam policy folder's); "
+                         f"{type(policy).__name__} has none: evaluate it with batch 1")
     running: dict[int, _Running] = {}
 
     def start(slot: int) -> None:
@@ -66,7 +72,7 @@ def play_lockstep(runners: Sequence[EpisodeRunner], jobs: Iterator[tuple[int, Jo
         slots = sorted(running)
         requests = [running[s].request for s in slots]
         future = any(r.return_future for r in requests)
-        out = policy.predict_chunk(concat_observations([r.obs for r in requests]), return_future=future,
+        out = policy.predict_chunk(Observation.concat([r.obs for r in requests]), return_future=future,
                                    generator=[running[s].generator for s in slots])
         for k, slot in enumerate(slots):
             job = running[slot]

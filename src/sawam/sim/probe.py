@@ -37,6 +37,7 @@ import torch
 
 from ..batch import to_numpy
 from ..data.augment import policy_view
+from ..protocols import Policy
 from .env import target_mask
 from .failure import FailureMonitor, object_error, view_intrinsics
 from .records import FORMAT, write_record
@@ -44,27 +45,24 @@ from .records import FORMAT, write_record
 DEFAULT_HORIZON = 8  # due offset for the static predictor when the policy declares no action_horizon
 
 
-def policy_view_info(policy) -> dict[str, Any]:
-    """``image_size``, ``crop`` and ``action_horizon`` of the view the policy predicts in (None: unknown).
-    A :class:`~sawam.serve.client.PolicyClient`'s metadata does not say whether the server crops: assumed
-    to (the training default, ``train.augment = True``)."""
-    cfg = getattr(policy, "cfg", None)
-    pc = getattr(cfg, "policy", None)
-    if pc is not None:
-        return {"image_size": tuple(pc.image_size), "crop": bool(cfg.train.augment),
-                "action_horizon": int(pc.action_horizon), "crop_assumed": False}
-    m = getattr(policy, "metadata", None) if getattr(policy, "needs_observation", True) else None
-    if m is not None:  # sawam.protocols.PolicyMetadata (a PolicyClient's); experts / random observe nothing
-        return {"image_size": tuple(m.image_size), "crop": bool(getattr(m, "test_time_crop", True)),
-                "action_horizon": int(m.action_horizon), "crop_assumed": not hasattr(m, "test_time_crop")}
-    return {"image_size": None, "crop": False, "action_horizon": getattr(policy, "action_horizon", None),
-            "crop_assumed": False}
+def policy_view_info(policy: Policy) -> dict[str, Any]:
+    """``image_size``, ``crop`` and ``action_horizon`` of the view the policy predicts in, from its
+    :class:`~sawam.protocols.PolicyMetadata` (``image_size``, ``test_time_crop``, ``action_horizon``); all
+    unknown (None, no crop) for a policy that observes nothing (experts, random). A policy that does not
+    declare ``test_time_crop`` (a policy server of an older sawam) is assumed to crop, the training default
+    (``train.augment = True``): ``crop_assumed``."""
+    m = policy.metadata
+    if not policy.needs_observation or m.image_size is None:
+        return {"image_size": None, "crop": False, "action_horizon": None, "crop_assumed": False}
+    assumed = m.test_time_crop is None
+    return {"image_size": m.image_size, "crop": True if assumed else m.test_time_crop,
+            "action_horizon": m.action_horizon, "crop_assumed": assumed}
 
 
 class FailureProbe:
     """Grasp detection, the failure record and the online monitor of one runner (see the module docstring)."""
 
-    def __init__(self, cfg, env, policy, info: dict[str, Any], chunked: bool) -> None:
+    def __init__(self, cfg, env, policy: Policy, info: dict[str, Any], chunked: bool) -> None:
         self.cfg, self.env = cfg, env
         self.camera = cfg.failure_camera
         if self.camera not in env.cameras:

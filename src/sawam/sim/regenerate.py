@@ -29,7 +29,7 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from ..formats.episode import Episode
+from ..formats.episode import Episode, EpisodeSource
 from ..formats.lerobot import LeRobotDataset, LeRobotWriter
 from .collect import to_episode
 from .env import SimEnv
@@ -59,7 +59,7 @@ def _open_source(source) -> Any:
     return LeRobotDataset(path)
 
 
-class _Episodes:
+class _Episodes(EpisodeSource):
     """A list of Episodes as an EpisodeSource."""
 
     def __init__(self, path: str, episodes: list) -> None:
@@ -68,7 +68,7 @@ class _Episodes:
     def __len__(self) -> int:
         return len(self._eps)
 
-    def episode(self, i: int):
+    def episode(self, i: int, *, rgb: bool = True):
         return self._eps[i]
 
     def lengths(self) -> list[int]:
