@@ -9,7 +9,7 @@ from torch.utils.data import DataLoader
 
 from sawam import batch as K
 from sawam.data.samples import GAMMA, SampleIndex, TrainingDataset, build_sample, collate
-from sawam.formats.episode import Episode, EpisodeList, EpisodeSource, Frame
+from sawam.formats.episode import Episode, EpisodeList, Frame
 from sawam.formats.hdf5 import HDF5Dataset, HDF5Mapping
 from sawam.formats.lerobot import LeRobotDataset
 from sawam.observation import ObservationError
@@ -164,21 +164,12 @@ def test_sources_with_frame_access_give_the_same_samples(cfg):
 
 
 def test_the_default_frame_indexes_the_episode():
-    class Counting(EpisodeSource):  # implements only what a reader must: frame is the protocol's default
-        path, calls = "memory://counting", []
-
-        def __init__(self, episodes):
-            self.episodes = episodes
-
-        def __len__(self):
-            return len(self.episodes)
+    class Counting(EpisodeList):  # frame is the protocol's default: it reads through episode()
+        calls = []
 
         def episode(self, index, *, rgb=True):
             self.calls.append((index, rgb))
-            return self.episodes[index]
-
-        def lengths(self):
-            return [e.length for e in self.episodes]
+            return super().episode(index, rgb=rgb)
 
     eps = [synthetic_episode(6, seed=i) for i in range(2)]
     src = Counting(eps)

@@ -6,28 +6,23 @@ import pytest
 
 from sawam.data import stats as S
 from sawam.depth import DepthCodec
-from sawam.formats.episode import Episode
+from sawam.formats.episode import Episode, EpisodeList
 from sawam.formats.hdf5 import HDF5Dataset, write_hdf5
 from sawam.formats.lerobot import LeRobotDataset, LeRobotWriter
 from sawam.normalize import Normalization
 from tests.formats.rgbd_episodes import make_episodes
 
 
-class ListSource:
+class ListSource(EpisodeList):
     """An in-memory EpisodeSource that records how it is read."""
 
     def __init__(self, episodes, path="mem"):
-        self.episodes, self.path, self.calls = episodes, path, []
-
-    def __len__(self):
-        return len(self.episodes)
+        super().__init__(episodes, path)
+        self.calls = []
 
     def episode(self, i, *, rgb=True):
         self.calls.append((i, rgb))
-        return self.episodes[i]
-
-    def lengths(self):
-        return [e.length for e in self.episodes]
+        return super().episode(i, rgb=rgb)
 
     cameras = ("wrist", "agentview")
     has_depth = True

@@ -101,9 +101,9 @@ def test_regenerate_rerenders_from_states(lift_dataset, tmp_path):
 
 
 def test_regenerate_drops_noops_and_failed_replays(lift_dataset, tmp_path):
-    from sawam.formats.episode import Episode
+    from sawam.formats.episode import Episode, EpisodeList
     from sawam.formats.lerobot import LeRobotDataset
-    from sawam.sim.regenerate import _Episodes, noop_mask, regenerate
+    from sawam.sim.regenerate import noop_mask, regenerate
 
     acts = np.array([[0.1] * 6 + [-1], [0] * 6 + [-1], [0] * 6 + [1], [0] * 6 + [1]], np.float32)
     np.testing.assert_array_equal(noop_mask(acts), [False, True, False, True])
@@ -116,7 +116,7 @@ def test_regenerate_drops_noops_and_failed_replays(lift_dataset, tmp_path):
                      good.extrinsics, good.states, good.meta)
     bad = Episode(good.rgb, good.proprio, good.actions, good.instruction, good.depth, True, good.intrinsics,
                   good.extrinsics, np.repeat(good.states[:1], good.length, 0), good.meta)  # never lifts the cube
-    report = regenerate(_Episodes("mem", [padded, bad]), tmp_path / "r", image_size=(32, 32), progress=False)
+    report = regenerate(EpisodeList([padded, bad], "mem"), tmp_path / "r", image_size=(32, 32), progress=False)
     assert report["episodes_out"] == 1 and report["noops_dropped"] == 3
     assert report["dropped"] == [{"episode": 1, "reason": "final recorded state does not satisfy the task"}]
     assert LeRobotDataset(tmp_path / "r").episode(0).length == good.length - 3

@@ -29,7 +29,7 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from ..formats.episode import Episode, EpisodeSource
+from ..formats.episode import Episode, EpisodeList
 from ..formats.lerobot import LeRobotDataset, LeRobotWriter
 from .collect import to_episode
 from .env import SimEnv
@@ -59,27 +59,7 @@ def _open_source(source) -> Any:
     return LeRobotDataset(path)
 
 
-class _Episodes(EpisodeSource):
-    """A list of Episodes as an EpisodeSource."""
-
-    def __init__(self, path: str, episodes: list) -> None:
-        self.path, self._eps = path, episodes
-
-    def __len__(self) -> int:
-        return len(self._eps)
-
-    def episode(self, i: int, *, rgb: bool = True):
-        return self._eps[i]
-
-    def lengths(self) -> list[int]:
-        return [e.length for e in self._eps]
-
-    @property
-    def cameras(self) -> tuple[str, ...]:
-        return self._eps[0].cameras if self._eps else ()
-
-
-def read_rendered_hdf5(path: str | os.PathLike) -> _Episodes:
+def read_rendered_hdf5(path: str | os.PathLike) -> EpisodeList:
     """Episodes from the HDF5 that ``scripts/libero/regenerate_libero.py`` writes::
 
         data.attrs: instruction, task, cameras (JSON), fps
@@ -102,7 +82,7 @@ def read_rendered_hdf5(path: str | os.PathLike) -> _Episodes:
                 intrinsics={c: g["intrinsics"][c][()] for c in cams},
                 extrinsics={c: g["obs"][f"{c}_extrinsics"][()] for c in cams},
                 states=g["states"][()], meta=meta))
-    return _Episodes(str(path), eps)
+    return EpisodeList(eps, str(path))
 
 
 def _subset(ep, keep: np.ndarray, meta: dict):
