@@ -125,14 +125,13 @@ class EpisodeRunner:
         info = policy_info(self.policy)
         self.n_exec = cfg.n_exec or info["n_exec"]
         self.needs_obs = self.policy.needs_observation
-        self.chunked = self.needs_obs
         self.env = policy_env(cfg.task, info, cfg.cameras, cfg.image_size, cfg.horizon)
         self.probe = None
         if cfg.failure_records or cfg.monitor is not None:
             from .probe import FailureProbe
 
             name = str(policy_spec) if isinstance(policy_spec, (str, os.PathLike)) else type(self.policy).__name__
-            self.probe = FailureProbe(cfg, self.env, self.policy, {"spec": name}, self.chunked)
+            self.probe = FailureProbe(cfg, self.env, self.policy, {"spec": name})
 
     def _observe(self, pert: Perturbation | None, step: int, masks: bool = False, for_policy: bool = True):
         """``(clean frame, policy frame)``: the render, and (``for_policy``) the render with the pixel
@@ -170,7 +169,7 @@ class EpisodeRunner:
         policy.reset(seed=s)
         if isinstance(policy, SimulatorAware):
             policy.attach(env)
-        chunked, probe = self.chunked, self.probe
+        chunked, probe = self.needs_obs, self.probe  # a policy that observes is asked for chunks
         if probe is not None:
             probe.reset(seed, index, s)
         video = None
@@ -189,7 +188,7 @@ class EpisodeRunner:
             live = length is None
             frame = None
             probe_due = probe is not None and probe.due(t)
-            wants = (video is not None and live) or (self.needs_obs and not (chunked and queue))
+            wants = (video is not None and live) or (chunked and not queue)
             if wants or probe_due:
                 clean, frame = self._observe(pert, t, masks=probe_due, for_policy=wants)
                 renders += int(wants and live)

@@ -62,7 +62,7 @@ def policy_view_info(policy: Policy) -> dict[str, Any]:
 class FailureProbe:
     """Grasp detection, the failure record and the online monitor of one runner (see the module docstring)."""
 
-    def __init__(self, cfg, env, policy: Policy, info: dict[str, Any], chunked: bool) -> None:
+    def __init__(self, cfg, env, policy: Policy, info: dict[str, Any]) -> None:
         self.cfg, self.env = cfg, env
         self.camera = cfg.failure_camera
         if self.camera not in env.cameras:
@@ -75,11 +75,11 @@ class FailureProbe:
             raise ValueError(f"failure_horizon must be >= 1, got {cfg.failure_horizon}")
         self.K = view_intrinsics(env.intrinsics()[self.camera], env.image_size, self.size,
                                  0.9 if self.view["crop"] else None)
-        self.chunked = chunked
+        self.chunked = policy.needs_observation  # the runner asks an observing policy for chunks
         self.policy_name = info.get("spec", "")
         self.monitor = None
         if cfg.monitor is not None:
-            if not chunked:
+            if not self.chunked:
                 raise ValueError("monitor needs a chunked policy that predicts future depth (predict_chunk)")
             self.monitor = FailureMonitor(float(cfg.monitor), camera=self.camera, K=self.K)
 
