@@ -2,13 +2,17 @@
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_sim.py experts --episodes 50 --noise 0.05
     MUJOCO_GL=egl .venv/bin/python benchmarks/bench_sim.py render --steps 40
+    MUJOCO_GL=egl .venv/bin/python benchmarks/bench_sim.py physics --steps 400
 
 ``experts``: each task's expert from seeded initial states (episode seeds as the evaluator derives them
 from ``--seed``), no rendering; success rate with a Wilson 95% interval, mean/max episode length.
 ``render``: Lift, one observation per step (step + render of every camera), for 2 cameras (wrist,
 agentview) and 3 (+ side) at 64/128/224 px, with MuJoCo's default look (4x MSAA, shadows,
 reflections) and sawam's tuned settings; plus physics alone and robosuite's own camera observations
-(``use_camera_obs=True`` with depth) as references. Prints a markdown table; ``--json`` writes it too.
+(``use_camera_obs=True`` with depth) as references. ``physics``: where a physics-only Lift step goes
+(cProfile over ``--steps`` random actions, no rendering): robosuite's controllers (``robot.control``, run at
+every one of the 25 physics substeps), MuJoCo's ``mj_step1``/``mj_step2``, the rest. Prints a markdown table;
+``--json`` writes it too.
 """
 from __future__ import annotations
 
@@ -122,6 +126,46 @@ def bench_render(args) -> list[dict]:
     return rows
 
 
+PHYSICS_PARTS = (("robosuite controllers (robot.control, per substep; cumulative)", "fixed_base_robot.py", "control"),
+                 ("MuJoCo mj_step1 + mj_step2", None, "mj_step"))
+
+
+def bench_physics(args) -> list[dict]:
+    """cProfile of ``args.steps`` physics-only Lift steps: cumulative time of each part / the total."""
+    import cProfile
+    import pstats
+
+    from sawam.sim.env import SimEnv
+
+    env = SimEnv("Lift", cameras=None)
+    env.reset(seed=0)
+    acts = np.random.default_rng(0).uniform(-0.3, 0.3, size=(args.steps + 50, 7))
+    for a in acts[:50]:  # warm-up
+        env.step(a)
+    prof = cProfile.Profile()
+    t0 = time.perf_counter()
+    prof.enable()
+    for a in acts[50:]:
+        env.step(a)
+    prof.disable()
+    wall = time.perf_counter() - t0
+    stats = pstats.Stats(prof).stats  # (file, line, name) -> (calls, primitive calls, tottime, cumtime, callers)
+    total = sum(v[2] for v in stats.values())
+    rows = []
+    for label, file, name in PHYSICS_PARTS:
+        if file is None:
+            t = sum(v[2] for (f, _, n), v in stats.items() if name in n)
+        else:
+            t = sum(v[3] for (f, _, n), v in stats.items() if f.endswith(file) and n == name)
+        rows.append({"part": label, "s": t, "share": t / total})
+    rest = total - sum(r["s"] for r in rows)
+    rows.append({"part": "the rest (robosuite's step, observables, sawam's wrapper)", "s": rest, "share": rest / total})
+    for r in rows:
+        print(f"| {r['part']} | {1000 * r['s'] / args.steps:.2f} | {r['share']:.0%} |")
+    print(f"\n{args.steps} steps, {1000 * wall / args.steps:.2f} ms per step under the profiler")
+    return rows
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="mode", required=True)
@@ -133,7 +177,9 @@ def main(argv=None) -> int:
     r = sub.add_parser("render")
     r.add_argument("--steps", type=int, default=40)
     r.add_argument("--skip-robosuite", action="store_true")
-    for q in (e, r):
+    ph = sub.add_parser("physics")
+    ph.add_argument("--steps", type=int, default=400)
+    for q in (e, r, ph):
         q.add_argument("--json", help="also write the rows here")
     args = p.parse_args(argv)
     print(f"# {args.mode} | MUJOCO_GL={os.environ.get('MUJOCO_GL')} | {platform.processor() or platform.machine()} "
@@ -141,6 +187,9 @@ def main(argv=None) -> int:
     if args.mode == "experts":
         print("| task | episodes | noise | success [95% CI] | mean / max length | wall |\n|---|---|---|---|---|---|")
         rows = bench_experts(args)
+    elif args.mode == "physics":
+        print("| part | ms per control step | share |\n|---|---|---|")
+        rows = bench_physics(args)
     else:
         print("| cameras | px | rendering | env steps/s | ms/step |\n|---|---|---|---|---|")
         rows = bench_render(args)

@@ -88,3 +88,50 @@ def test_demo_evaluates_the_shipped_checkpoints(tmp_path):
         assert ev["config"]["seeds"] == [cfg.eval_seed]
         wins = _check_successes(ev, episodes=1, horizon=10)
         assert f"| {name} | {wins:.0%} ({wins}/1) |" in text
+
+
+def test_image_size_is_a_protocol_option():
+    """``--image-size`` reaches the protocol and the run's config; a size the VAE and patch cannot tile is refused
+    when the protocol is built, before anything is collected."""
+    import argparse
+
+    from sawam.experiment import add_protocol_arguments, protocol_config
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--out", default="runs/x")
+    add_protocol_arguments(p)
+    cfg = protocol_config(p.parse_args(["--image-size", "96", "--task", "Stack"]))
+    assert cfg.image_size == 96 and cfg.policy_config(True).policy.image_size == (96, 96)
+    assert protocol_config(p.parse_args([])).image_size == 64
+    with pytest.raises(ValueError, match=r"image size 100: .*multiple of 16"):
+        DemoConfig(image_size=100)
+
+
+@pytest.mark.parametrize("change", [{"task": "Stack"}, {"image_size": 96}])
+def test_demo_refuses_the_shipped_checkpoints_for_another_protocol(tmp_path, change):
+    """The shipped checkpoints are Lift at 64 px: another task or image size without --from-scratch is an error
+    naming the difference, raised before anything is collected."""
+    cfg = DemoConfig(out=tmp_path / "demo", progress=False, **change)
+    key, value = next(iter(change.items()))
+    with pytest.raises(ValueError, match=rf"{key} {value!r} \(shipped: .*--from-scratch"):
+        run_demo(cfg)
+    assert not cfg.out.exists()
+
+
+def test_ablation_at_96_px(tmp_path):
+    """A 96 px protocol end to end: collected frames, latent cache, trained policy and evaluation all at 96 px."""
+    from sawam.formats.lerobot import LeRobotDataset
+    from sawam.policy import SAWAMPolicy
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    cfg = DemoConfig(out=tmp_path / "ab", episodes=2, image_size=96, steps=1, batch_size=2, draws=1, eval_episodes=1,
+                     workers=1, videos=0, horizon=8, progress=False)
+    rows = run_ablation(cfg, ["log"])
+    data = LeRobotDataset(cfg.out / "data" / "lift_96px")
+    frame = data.frame(0, 0)
+    assert {c: v.shape for c, v in frame.rgb.items()} == {"wrist": (96, 96, 3), "agentview": (96, 96, 3)}
+    assert {c: v.shape for c, v in frame.depth.items()} == {"wrist": (96, 96), "agentview": (96, 96)}
+    assert [p.name for p in (cfg.out / "cache").iterdir()] == ["sawam_96px_d1"]
+    policy = SAWAMPolicy.from_pretrained(cfg.out / "sawam" / "policy")
+    assert policy.metadata.image_size == (96, 96) and policy.cfg.policy.with_depth
+    _check_successes(rows["log"]["eval"], episodes=1, horizon=8)

@@ -1,6 +1,6 @@
 """``sawam demo``: the main job on the embedded default — SA-WAM acts in robosuite Lift.
 
-    1. collect scripted RGB-D demonstrations (wrist + agentview, 64 px), cached in ``<out>/data``
+    1. collect scripted RGB-D demonstrations (wrist + agentview, 64 px unless ``--image-size``), cached in ``<out>/data``
     2. the policy: by default the shipped checkpoint (``sawam/assets/demo_lift``, trained by the command in
        its ``README.md``: this very pipeline with ``--from-scratch``); with ``--from-scratch``, pre-encode the
        demonstrations with the shipped frozen tokenizer (latent cache, ``<out>/cache``) and train the
@@ -93,6 +93,9 @@ def write_report(cfg: DemoConfig, results: dict[str, dict], runs: dict[str, Path
 
 def run_demo(cfg: DemoConfig) -> Path:
     t0 = time.perf_counter()
+    if not cfg.from_scratch and cfg.shipped_mismatch:
+        raise ValueError(f"sawam demo: the shipped checkpoints ({CHECKPOINT_ASSET}) cannot be evaluated with "
+                         f"{cfg.shipped_mismatch}; add --from-scratch to train for this protocol")
     cfg.out.mkdir(parents=True, exist_ok=True)
     if not TOKENIZER_ASSET.is_dir():
         log(cfg, f"warning: no shipped tokenizer at {TOKENIZER_ASSET}; using a randomly initialised VAE")

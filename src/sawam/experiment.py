@@ -15,6 +15,7 @@ from .config import SAWAMConfig, preset
 
 TOKENIZER_ASSET = Path(__file__).parent / "assets" / "tiny_wan_vae"
 CHECKPOINT_ASSET = Path(__file__).parent / "assets" / "demo_lift"  # <variant>/{policy/, metrics.jsonl}
+SHIPPED_PROTOCOL = {"task": "Lift", "image_size": 64}  # what the shipped checkpoints were trained on
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,19 @@ class DemoConfig:
     baseline: bool = False
     from_scratch: bool = False  # train instead of evaluating the shipped checkpoint
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        try:
+            self.policy_config(True)  # the run's config validates the image size (VAE and patch multiples)
+        except ValueError as e:
+            raise ValueError(f"image size {self.image_size}: {e}") from None
+
+    @property
+    def shipped_mismatch(self) -> str | None:
+        """Why the shipped checkpoints cannot serve this protocol (another task or image size), else None."""
+        diff = [f"{k} {getattr(self, k)!r} (shipped: {v!r})" for k, v in SHIPPED_PROTOCOL.items()
+                if getattr(self, k) != v]
+        return ", ".join(diff) or None
 
     @property
     def evaluation_seeds(self) -> tuple[int, ...]:
@@ -76,8 +90,8 @@ def variant_name(with_depth: bool, depth_mode: str = "log") -> str:
     return "sawam" if depth_mode == "log" else f"sawam_{depth_mode}"
 
 
-PROTOCOL_FIELDS = ("task", "episodes", "collect_seed", "steps", "batch_size", "draws", "eval_episodes", "eval_seed",
-                   "workers", "eval_batch")
+PROTOCOL_FIELDS = ("task", "episodes", "collect_seed", "image_size", "steps", "batch_size", "draws", "eval_episodes",
+                   "eval_seed", "workers", "eval_batch")
 
 
 def add_protocol_arguments(p, steps: int | None = None) -> None:
@@ -86,6 +100,8 @@ def add_protocol_arguments(p, steps: int | None = None) -> None:
     p.add_argument("--task", default=d.task)
     p.add_argument("--episodes", type=int, default=d.episodes, help="scripted demonstrations to collect")
     p.add_argument("--collect-seed", type=int, default=d.collect_seed, help="run seed of the collected demonstrations")
+    p.add_argument("--image-size", type=int, default=d.image_size,
+                   help="pixels per side of every camera, collected and trained (a multiple of 16: 64, 96, 128)")
     p.add_argument("--steps", type=int, default=d.steps if steps is None else steps)
     p.add_argument("--batch-size", type=int, default=d.batch_size)
     p.add_argument("--draws", type=int, default=d.draws)
@@ -116,5 +132,5 @@ def protocol_config(a, **kw) -> DemoConfig:
                       **{f: getattr(a, f) for f in PROTOCOL_FIELDS}, **kw)
 
 
-__all__ = ["ABLATION_VARIANTS", "CHECKPOINT_ASSET", "PROTOCOL_FIELDS", "TOKENIZER_ASSET", "DemoConfig", "add_protocol_arguments",
+__all__ = ["ABLATION_VARIANTS", "CHECKPOINT_ASSET", "PROTOCOL_FIELDS", "SHIPPED_PROTOCOL", "TOKENIZER_ASSET", "DemoConfig", "add_protocol_arguments",
            "protocol_config", "seed_list", "variant_name"]
