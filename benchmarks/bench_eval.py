@@ -69,14 +69,9 @@ class ReplayPolicy:
 
     def __init__(self, path: str) -> None:
         data = np.load(path, allow_pickle=False)
-        self.meta = json.loads(str(data["metadata"]))
+        self.metadata = PolicyMetadata.from_dict(json.loads(str(data["metadata"])))
         self.chunks = {int(k.split("_")[1]): data[k] for k in data.files if k.startswith("seed_")}
         self._queue: list[np.ndarray] = []
-
-    @property
-    def metadata(self) -> PolicyMetadata:
-        m = dict(self.meta)
-        return PolicyMetadata(**{**m, "cameras": tuple(m["cameras"]), "image_size": tuple(m["image_size"])})
 
     def reset(self, seed=None) -> None:
         self._queue = list(self.chunks[int(seed)])
@@ -89,15 +84,12 @@ class ReplayPolicy:
 
 
 def save_recording(rec: RecordingPolicy, path: str) -> None:
-    meta = rec.metadata
-    fields = {k: getattr(meta, k) for k in ("cameras", "image_size", "action_dim", "proprio_dim", "action_horizon",
-                                              "n_exec", "with_depth", "action_space", "uses_instruction",
-                                              "test_time_crop")}
-    np.savez(path, metadata=json.dumps(fields), **{f"seed_{s}": np.stack(c) for s, c in rec.chunks.items()})
+    np.savez(path, metadata=json.dumps(rec.metadata.to_dict()),
+             **{f"seed_{s}": np.stack(c) for s, c in rec.chunks.items()})
 
 
-def _outcomes(rep: dict) -> list[tuple]:
-    return [(r["index"], r["success"], r["length"], r["final_state"]) for r in rep["episodes_detail"]]
+def _outcomes(records: list[dict]) -> list[tuple]:
+    return [(r["index"], r["success"], r["length"], r["final_state"]) for r in records]
 
 
 def ceiling(args) -> dict:
@@ -120,9 +112,9 @@ def ceiling(args) -> dict:
             t0 = time.perf_counter()
             rep = evaluate(spec, two)
             walls[name].append(time.perf_counter() - t0)
-            outcomes[name] = _outcomes(rep)
+            outcomes[name] = _outcomes(rep["episodes_detail"])
             episode_s[name].append(sum(r["wall_s"] for r in rep["episodes_detail"]) / 2)
-    same = outcomes["policy"] == outcomes["replay"] == _outcomes({"episodes_detail": recorded})
+    same = outcomes["policy"] == outcomes["replay"] == _outcomes(recorded)
     med = {k: median(v) for k, v in walls.items()}
     steady = {k: median(v) for k, v in episode_s.items()}
     print(f"{args.task}, {args.episodes} episodes, {args.repeats} interleaved repeats, 2 workers x 1; load average "
@@ -171,7 +163,7 @@ def main() -> None:
             t0 = time.perf_counter()
             rep = evaluate(args.policy, cfg)
             walls[(w, b)].append(time.perf_counter() - t0)
-            outcomes[(w, b)] = _outcomes(rep)
+            outcomes[(w, b)] = _outcomes(rep["episodes_detail"])
     base = median(walls[configs[0]])
     same = all(o == outcomes[configs[0]] for o in outcomes.values())
     rows = []

@@ -44,10 +44,11 @@ class DemoConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        try:
-            self.policy_config(True)  # the run's config validates the image size (VAE and patch multiples)
+        s = self.image_size
+        try:  # the tiny preset's policy config checks the size against the VAE and patch multiples
+            preset("tiny").replace(**{"policy.image_size": [s, s]})
         except ValueError as e:
-            raise ValueError(f"image size {self.image_size}: {e}") from None
+            raise ValueError(f"image size {s}: {e}") from None
 
     @property
     def shipped_mismatch(self) -> str | None:
