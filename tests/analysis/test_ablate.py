@@ -1,10 +1,12 @@
 """``sawam ablate``'s pooling over training seeds and its table (numbers only; the end-to-end run is in
 tests/test_demo.py)."""
+import json
+
 import pytest
 
-from sawam.analysis.ablate import ablation_table, pooled_eval
+from sawam.analysis.ablate import ablation_table, pooled_eval, run_differences, write_ablation
 from sawam.experiment import DemoConfig
-from sawam.intervals import wilson_interval
+from sawam.intervals import excess_sd, mean_interval, welch_interval, wilson_interval
 
 
 def _eval(wins_per_seed: list[int], episodes: int, mean_length: float) -> dict:
@@ -32,7 +34,9 @@ def test_table_shows_each_training_seed_when_there_are_several():
                          "eval": pooled_eval(per_seed)}}
     table = ablation_table(rows)
     assert "| rgb_only | none (RGB only) | 60% (24/40) | 45%-74% |" in table
-    assert table.splitlines()[0].endswith("per training seed |") and "| 0: 35%, 1: 85% |" in table
+    assert "per training seed |" in table.splitlines()[0] and "| 0: 35%, 1: 85% |" in table
+    _, lo, hi = mean_interval([0.35, 0.85])  # -258% .. +378%: two runs say little, and the table says so
+    assert lo < 0 and hi > 1 and "| 60% [0%, 100%] | 35% (" in table
     one = {"rgb_only": {"metrics": {"loss": 0.5}, "seeds": {0: per_seed[0]}, "eval": per_seed[0]["eval"]}}
     assert "per training seed" not in ablation_table(one)
 
@@ -42,3 +46,32 @@ def test_run_names_keep_seed_zero_and_suffix_the_others():
     cfg = DemoConfig(train_seed=3)
     assert cfg.run_name(True, "linear") == "sawam_linear_seed3" and cfg.run_name(False) == "rgb_only_seed3"
     assert cfg.policy_config(True).seed == 3 and DemoConfig().policy_config(False).seed == 0
+
+
+def test_across_runs_reports_the_mean_its_t_interval_and_the_spread_beyond_episodes():
+    per_seed = {s: {"eval": _eval(k, 50, 100.0)} for s, k in [(0, [30, 28, 32]), (1, [20, 22, 18]), (2, [25, 26, 24])]}
+    runs = pooled_eval(per_seed)["across_runs"]
+    m, lo, hi = mean_interval([90 / 150, 60 / 150, 75 / 150])
+    assert runs["runs"] == 3 and runs["mean"] == pytest.approx(m) and runs["ci95"] == pytest.approx([lo, hi])
+    assert runs["sd"] == pytest.approx(0.1) and runs["excess_sd"] == pytest.approx(excess_sd([90, 60, 75], [150] * 3))
+    assert 0.08 < runs["excess_sd"] < 0.1  # 10 points between runs, ~4 of them episode noise (in quadrature)
+
+
+def test_differences_from_rgb_only_use_welch_over_training_runs(tmp_path):
+    def row(wins):
+        per_seed = {s: {"run": f"r{s}", "metrics": {"loss": 0.1}, "eval": _eval(w, 50, 90.0)}
+                    for s, w in enumerate(wins)}
+        return {"run": "r0", "metrics": {"loss": 0.1}, "seeds": per_seed, "eval": pooled_eval(per_seed)}
+    rows = {"rgb_only": row([[20, 21, 19], [25, 24, 26], [15, 16, 14]]), "log": row([[30, 31, 29], [35, 34, 36]]),
+            "linear": {"run": "x", "metrics": {}, "seeds": {0: {"run": "x", "metrics": {}, "eval": _eval([5], 50, 1.0)}},
+                       "eval": _eval([5], 50, 1.0)}}
+    (diff,) = run_differences(rows)  # linear has one run: no interval over runs
+    d, lo, hi = welch_interval([90 / 150, 105 / 150], [60 / 150, 75 / 150, 45 / 150])
+    assert diff["variant"] == "log" and diff["runs"] == [2, 3]
+    assert diff["difference"] == pytest.approx(d) == pytest.approx(0.25) and diff["ci95"] == pytest.approx([lo, hi])
+    assert diff["separated"] == (lo > 0)
+    assert run_differences({"log": rows["log"]}) == []
+    cfg = DemoConfig(out=str(tmp_path), eval_episodes=50, eval_seeds=(100, 101, 102))
+    md = write_ablation(cfg, rows).read_text()
+    assert "| log | rgb_only | 2 vs 3 | +25.0% |" in md
+    assert json.loads((tmp_path / "ablation.json").read_text())["_differences"][0]["difference"] == pytest.approx(0.25)

@@ -12,7 +12,10 @@ trained by separate processes (``--variants``, ``--train-seeds``) and tabulated 
     sawam ablate --out runs/ablate --steps 1000 --eval-episodes 20 [--data DATASET] [--variants rgb_only,log]
                  [--train-seeds 0,1,2]
 
-Writes ``<out>/ablation.md`` (success with Wilson 95% intervals, final losses) and ``<out>/ablation.json``.
+Writes ``<out>/ablation.md`` (success with Wilson 95% intervals, final losses) and ``<out>/ablation.json``. With two
+or more training seeds per variant it also reports what the episode interval leaves out: the mean over training
+runs with a Student t 95% interval, the run-to-run spread beyond episode noise, and each variant's difference
+from RGB-only with Welch's interval (:mod:`sawam.intervals`).
 """
 from __future__ import annotations
 
@@ -22,7 +25,7 @@ from pathlib import Path
 
 from ..experiment import ABLATION_VARIANTS as VARIANTS
 from ..experiment import DemoConfig
-from ..intervals import wilson_interval
+from ..intervals import excess_sd, mean_interval, welch_interval, wilson_interval
 from ..io import atomic_path, write_json
 from ..pipeline import ensure_data, evaluate_policy, train_variant
 
@@ -89,15 +92,59 @@ def pooled_eval(per_seed: dict[int, dict]) -> dict:
         per_train.append({"train_seed": seed, "successes": k, "episodes": ev["episodes"],
                           "success_rate": ev["success_rate"], "ci95": list(ev["ci95"])})
     return {"success_rate": wins / n, "ci95": list(wilson_interval(wins, n)), "episodes": n,
-            "mean_length": length / n, "per_seed": per_eval, "per_train_seed": per_train}
+            "mean_length": length / n, "per_seed": per_eval, "per_train_seed": per_train,
+            "across_runs": across_runs(per_train)}
+
+
+def across_runs(per_train: list[dict]) -> dict:
+    """Success over training runs (``per_train``: ``[{"successes", "episodes"}]``, 2+ runs): the mean of the runs'
+    rates with its Student t 95% interval (clipped to [0, 1]), their standard deviation, and ``excess_sd``, the
+    part of it the runs' episode noise does not explain (:func:`sawam.intervals.excess_sd`)."""
+    rates = [r["successes"] / r["episodes"] for r in per_train]
+    m, lo, hi = mean_interval(rates)
+    sd = (sum((x - m) ** 2 for x in rates) / (len(rates) - 1)) ** 0.5
+    return {"runs": len(rates), "mean": m, "ci95": [max(0.0, lo), min(1.0, hi)], "sd": sd,
+            "excess_sd": excess_sd([r["successes"] for r in per_train], [r["episodes"] for r in per_train])}
+
+
+def run_differences(rows: dict[str, dict], reference: str = "rgb_only") -> list[dict]:
+    """Each variant's mean success over training runs minus ``reference``'s, with Welch's 95% interval, for the
+    variants that (like the reference) have two or more evaluated training runs; ``[]`` otherwise."""
+    def rates(row: dict) -> list[float]:
+        ev = row.get("eval") or {}
+        return [r["successes"] / r["episodes"] for r in ev.get("per_train_seed", [])]
+    ref = rates(rows[reference]) if reference in rows else []
+    if len(ref) < 2:
+        return []
+    out = []
+    for v, row in rows.items():
+        mine = rates(row)
+        if v == reference or len(mine) < 2:
+            continue
+        d, lo, hi = welch_interval(mine, ref)
+        out.append({"variant": v, "reference": reference, "runs": [len(mine), len(ref)], "difference": d,
+                    "ci95": [max(-1.0, lo), min(1.0, hi)], "separated": lo > 0 or hi < 0})
+    return out
+
+
+def differences_table(diffs: list[dict]) -> str:
+    """Markdown of :func:`run_differences`."""
+    lines = ["| variant | minus | training runs | difference of mean success | 95% interval (Welch, over runs) |",
+             "|---|---|---|---|---|"]
+    for d in diffs:
+        lo, hi = d["ci95"]
+        lines.append(f"| {d['variant']} | {d['reference']} | {d['runs'][0]} vs {d['runs'][1]} | "
+                     f"{d['difference']:+.1%} | {lo:+.0%} to {hi:+.0%} |")
+    return "\n".join(lines)
 
 
 def ablation_table(rows: dict[str, dict]) -> str:
     """Markdown: one line per variant (pooled over its training seeds when it has several)."""
     several = any(len(r.get("seeds", {})) > 1 for r in rows.values())
     lines = ["| variant | depth codec | success | 95% interval | mean episode length | final train loss | "
-             "val action L1 |" + (" per training seed |" if several else ""),
-             "|---|---|---|---|---|---|---|" + ("---|" if several else "")]
+             "val action L1 |" + (" per training seed | mean over runs (t 95%) | run-to-run sd (beyond episodes) |"
+                                   if several else ""),
+             "|---|---|---|---|---|---|---|" + ("---|---|---|" if several else "")]
     for v, row in rows.items():
         ev, m = row.get("eval"), row["metrics"]
         if ev:
@@ -114,12 +161,15 @@ def ablation_table(rows: dict[str, dict]) -> str:
             parts = [f"{s}: {r['eval']['success_rate']:.0%}" if r.get("eval") else f"{s}: -"
                      for s, r in row.get("seeds", {}).items()]
             line += f" {', '.join(parts)} |"
+            runs = (ev or {}).get("across_runs")
+            line += (f" {runs['mean']:.0%} [{runs['ci95'][0]:.0%}, {runs['ci95'][1]:.0%}] | {runs['sd']:.0%} "
+                     f"({runs['excess_sd']:.0%}) |" if runs else " - | - |")
         lines.append(line)
     return "\n".join(lines)
 
 
 def _eval_summary(ev: dict | None) -> dict | None:
-    keys = ("success_rate", "ci95", "episodes", "mean_length", "per_seed", "per_train_seed")
+    keys = ("success_rate", "ci95", "episodes", "mean_length", "per_seed", "per_train_seed", "across_runs")
     return None if ev is None else {k: ev[k] for k in keys if k in ev}
 
 
@@ -134,13 +184,18 @@ def write_ablation(cfg: DemoConfig, rows: dict[str, dict]) -> Path:
             f"of each evaluation seed {', '.join(map(str, cfg.evaluation_seeds))}"
             + (" per training seed (pooled; the interval covers episodes, not training runs)" if len(seeds) > 1
                else "") + ".\n\n")
+    diffs = run_differences(rows)
+    if diffs:
+        table += ("\n\nAcross training runs (each run's success rate one observation, so the interval includes "
+                  "run-to-run variance):\n\n" + differences_table(diffs))
     with atomic_path(out / "ablation.md") as tmp:
         tmp.write_text(head + table + "\n")
     write_json(out / "ablation.json", {v: {
         "run": r["run"], "metrics": r["metrics"], "eval": _eval_summary(r["eval"]),
         "seeds": {str(s): {"run": x["run"], "metrics": x["metrics"], "eval": _eval_summary(x["eval"])}
-                  for s, x in r.get("seeds", {}).items()}} for v, r in rows.items()})
+                  for s, x in r.get("seeds", {}).items()}} for v, r in rows.items()} | {"_differences": diffs})
     return out / "ablation.md"
 
 
-__all__ = ["VARIANTS", "ablation_table", "pooled_eval", "run_ablation", "write_ablation"]
+__all__ = ["VARIANTS", "ablation_table", "across_runs", "differences_table", "pooled_eval", "run_ablation",
+           "run_differences", "write_ablation"]
