@@ -66,6 +66,10 @@ def test_config_is_validated():
         RobustnessConfig("Lift", {"a": "expert"}, out="x", axis_specs={"wind": "wind=3"})
     cfg = RobustnessConfig("Lift", {"a": "expert"}, out="x", axes=["layout"], axis_specs={"layout": "layout=0.04"})
     assert cfg.axis_table() == {"nominal": {}, "layout": {"layout": 0.04}}
+    with pytest.raises(ValueError, match=r"group 'g': expected two or more .*\['c'\] unknown"):
+        RobustnessConfig("Lift", {"a": "expert", "b": "random"}, out="x", groups={"g": ["a", "c"]})
+    with pytest.raises(ValueError, match="group 'g': expected two or more"):
+        RobustnessConfig("Lift", {"a": "expert", "b": "random"}, out="x", groups={"g": ["a", "a"]})
 
 
 def test_cli_errors_name_the_option(tmp_path, capsys):
@@ -77,6 +81,12 @@ def test_cli_errors_name_the_option(tmp_path, capsys):
     assert main(["robustness", "--policy", "expert", "--policy", "expert", "--task", "Lift", "--out",
                  str(tmp_path)]) == 2
     assert "two policies named 'expert'" in capsys.readouterr().err
+    assert main(["robustness", "--policy", "a=expert", "--policy", "b=random", "--task", "Lift", "--group", "ab",
+                 "--out", str(tmp_path)]) == 2
+    assert "--group expects distinct NAME=POLICY,POLICY" in capsys.readouterr().err
+    assert main(["robustness", "--policy", "a=expert", "--policy", "b=random", "--task", "Lift", "--group",
+                 "g=a,zz", "--out", str(tmp_path)]) == 2
+    assert "group 'g'" in capsys.readouterr().err and not (tmp_path / "cells").exists()
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -252,3 +262,32 @@ def test_paired_comparison_counts_discordant_episodes_and_mcnemar():
                                     [dict(c, successes=sum(e["success"] for e in c["episodes_detail"]), episodes=6)
                                      for c in cells]))
     assert "| nominal | a | b | 5 | 3 | 1 | 1 | 0.625 |" in md
+
+
+def test_groups_compare_training_runs_per_axis():
+    """Two groups of two 'training runs' each: per axis the group means, the drops and the Welch differences
+    are those of the per-run rates; the table and the markdown carry them."""
+    from sawam.analysis.runs import run_difference
+
+    names = ["s0", "s1", "r0", "r1"]
+    wins = {"nominal": [8, 6, 7, 5], "layout": [4, 4, 2, 1]}
+    cfg = RobustnessConfig("Lift", dict.fromkeys(names, "expert"), out="unused", axes=["layout"], episodes=10,
+                           groups={"rgbd": ["s0", "s1"], "rgb": ["r0", "r1"]})
+    cells = [{"axis": a, "policy": n, "successes": k, "episodes": 10, "episodes_detail": _episodes(range(10))}
+             for a, ks in wins.items() for n, k in zip(names, ks)]
+    policies = {n: {"spec": "expert", "conditions_on_text": False} for n in names}
+    table = build_table(cfg, cfg.axis_table(), policies, cells)
+    nominal, layout = table["groups"]
+    assert [r["axis"] for r in table["groups"]] == ["nominal", "layout"] and "mean_drop" not in nominal["groups"]["rgb"]
+    assert nominal["groups"]["rgbd"]["mean"] == pytest.approx(0.7) and layout["groups"]["rgb"]["mean"] == pytest.approx(0.15)
+    assert layout["groups"]["rgbd"]["mean_drop"] == pytest.approx(0.3) and layout["groups"]["rgb"]["mean_drop"] == pytest.approx(0.45)
+    (d,) = layout["differences"]
+    assert (d["a"], d["b"]) == ("rgbd", "rgb")
+    for got, want in [(d["success"], run_difference([0.4, 0.4], [0.2, 0.1])),
+                      (d["drop"], run_difference([0.4, 0.2], [0.5, 0.4]))]:
+        assert got["difference"] == pytest.approx(want["difference"]) and got["ci95"] == pytest.approx(want["ci95"])
+    assert d["drop"]["difference"] == pytest.approx(-0.15) and not d["drop"]["separated"]
+    md = markdown_table(table)
+    assert "groups: rgbd = s0, s1; rgb = r0, r1" in md and "| layout | rgbd | 2 | 40% [40%, 40%] | 0% (0%) | +30 pp |" in md
+    assert "| layout | rgbd - rgb | +25.0 pp [" in md and table["group_members"] == {"rgbd": ["s0", "s1"], "rgb": ["r0", "r1"]}
+    assert build_table(RobustnessConfig("Lift", {"a": "expert"}, out="u", axes=[]), {"nominal": {}}, {}, [])["groups"] == []

@@ -15,7 +15,7 @@ trained by separate processes (``--variants``, ``--train-seeds``) and tabulated 
 Writes ``<out>/ablation.md`` (success with Wilson 95% intervals, final losses) and ``<out>/ablation.json``. With two
 or more training seeds per variant it also reports what the episode interval leaves out: the mean over training
 runs with a Student t 95% interval, the run-to-run spread beyond episode noise, and each variant's difference
-from RGB-only with Welch's interval (:mod:`sawam.intervals`).
+from RGB-only with Welch's interval (:mod:`sawam.analysis.runs`).
 """
 from __future__ import annotations
 
@@ -25,9 +25,10 @@ from pathlib import Path
 
 from ..experiment import ABLATION_VARIANTS as VARIANTS
 from ..experiment import DemoConfig
-from ..intervals import excess_sd, mean_interval, welch_interval, wilson_interval
+from ..intervals import wilson_interval
 from ..io import atomic_path, write_json
 from ..pipeline import ensure_data, evaluate_policy, train_variant
+from .runs import across_runs, run_difference
 
 
 def _last_metrics(run: Path) -> dict:
@@ -93,18 +94,8 @@ def pooled_eval(per_seed: dict[int, dict]) -> dict:
                           "success_rate": ev["success_rate"], "ci95": list(ev["ci95"])})
     return {"success_rate": wins / n, "ci95": list(wilson_interval(wins, n)), "episodes": n,
             "mean_length": length / n, "per_seed": per_eval, "per_train_seed": per_train,
-            "across_runs": across_runs(per_train)}
-
-
-def across_runs(per_train: list[dict]) -> dict:
-    """Success over training runs (``per_train``: ``[{"successes", "episodes"}]``, 2+ runs): the mean of the runs'
-    rates with its Student t 95% interval (clipped to [0, 1]), their standard deviation, and ``excess_sd``, the
-    part of it the runs' episode noise does not explain (:func:`sawam.intervals.excess_sd`)."""
-    rates = [r["successes"] / r["episodes"] for r in per_train]
-    m, lo, hi = mean_interval(rates)
-    sd = (sum((x - m) ** 2 for x in rates) / (len(rates) - 1)) ** 0.5
-    return {"runs": len(rates), "mean": m, "ci95": [max(0.0, lo), min(1.0, hi)], "sd": sd,
-            "excess_sd": excess_sd([r["successes"] for r in per_train], [r["episodes"] for r in per_train])}
+            "across_runs": across_runs([(r["successes"], r["episodes"]) for r in per_train])
+            if len(per_train) > 1 else None}
 
 
 def run_differences(rows: dict[str, dict], reference: str = "rgb_only") -> list[dict]:
@@ -121,9 +112,7 @@ def run_differences(rows: dict[str, dict], reference: str = "rgb_only") -> list[
         mine = rates(row)
         if v == reference or len(mine) < 2:
             continue
-        d, lo, hi = welch_interval(mine, ref)
-        out.append({"variant": v, "reference": reference, "runs": [len(mine), len(ref)], "difference": d,
-                    "ci95": [max(-1.0, lo), min(1.0, hi)], "separated": lo > 0 or hi < 0})
+        out.append({"variant": v, "reference": reference, **run_difference(mine, ref)})
     return out
 
 
@@ -197,5 +186,5 @@ def write_ablation(cfg: DemoConfig, rows: dict[str, dict]) -> Path:
     return out / "ablation.md"
 
 
-__all__ = ["VARIANTS", "ablation_table", "across_runs", "differences_table", "pooled_eval", "run_ablation",
+__all__ = ["VARIANTS", "ablation_table", "differences_table", "pooled_eval", "run_ablation",
            "run_differences", "write_ablation"]

@@ -27,6 +27,12 @@ matching cell is reused whether or not it has records; with it, a matching cell 
 record files exist, otherwise it is played again with records (the outcomes are the same: records change
 no action) and replaces the cell; record files of the cell's folder that the new cell does not list (an
 earlier run with other settings) are removed before the cell is written.
+
+Groups (``groups``, ``--group NAME=P1,P2,...``): policies that are training runs of one recipe (say three
+training seeds of SA-WAM and three of RGB-only). Per axis, each group's mean success over its runs with a
+Student t 95% interval and its mean drop, and the first group minus each other one, in success and in drop,
+with Welch's interval over runs (:mod:`sawam.analysis.runs`): the comparison that says whether another training
+run would agree, which a paired test of two checkpoints does not.
 """
 from __future__ import annotations
 
@@ -44,6 +50,7 @@ from ..io import atomic_path
 from ..protocols import Closable, Policy, check_policy
 from ..sim.evaluate import EvalConfig, evaluate, evaluate_perturbations, load_policy, wilson_interval
 from ..sim.perturb import AXES, parse_perturbations
+from .runs import group_comparisons, groups_markdown
 
 FORMAT = "sawam-robustness-v1"
 NOMINAL = "nominal"
@@ -55,7 +62,8 @@ class RobustnessConfig:
     ``axes``: axis names evaluated besides nominal (default: all of :data:`AXES`); ``axis_specs``: name ->
     perturbation string, overriding or adding axes; ``episodes`` per cell, from run seed ``seed``;
     ``horizon``: step budget (None: the task's); ``threads``: torch threads (same value: identical results);
-    ``failure_records``: also write the failure-probe records of every evaluated cell (module docstring)."""
+    ``failure_records``: also write the failure-probe records of every evaluated cell (module docstring);
+    ``groups``: group name -> two or more policy names, training runs of one recipe (module docstring)."""
 
     task: str
     policies: Mapping[str, Any]
@@ -70,10 +78,17 @@ class RobustnessConfig:
     batch: int = 1  # environments in lockstep per process (sawam.sim.lockstep); same results
     progress: bool = True
     failure_records: bool = False
+    groups: Mapping[str, Sequence[str]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.policies:
             raise ValueError("robustness needs at least one policy")
+        for g, members in self.groups.items():
+            unknown = [m for m in members if m not in self.policies]
+            if unknown or len(set(members)) < 2:
+                raise ValueError(f"group {g!r}: expected two or more of the policies {list(self.policies)}, "
+                                 f"got {list(members)}" + (f" ({unknown} unknown)" if unknown else ""))
+        self.groups = {g: list(dict.fromkeys(m)) for g, m in self.groups.items()}
         for name in self.policies:
             if not name or "/" in name or "__" in name or name != name.strip():
                 raise ValueError(f"policy name {name!r}: expected a short name without '/', '__' or spaces")
@@ -311,7 +326,9 @@ def build_table(cfg: RobustnessConfig, axes: Mapping[str, Mapping[str, float]], 
         same[axis] = all(p == plays[0] for p in plays)
     return {"format": FORMAT, "task": cfg.task, "episodes": cfg.episodes, "seed": cfg.seed, "horizon": cfg.horizon,
             "threads": cfg.threads, "policies": dict(policies), "axes": {a: dict(p) for a, p in axes.items()},
-            "identical_episodes": same, "cells": rows, "paired": paired_comparisons(axes, list(policies), rows)}
+            "identical_episodes": same, "cells": rows, "paired": paired_comparisons(axes, list(policies), rows),
+            "group_members": {g: list(m) for g, m in cfg.groups.items()},
+            "groups": group_comparisons(cfg.groups, axes, rows)}
 
 
 def _outcomes(cell: Mapping[str, Any]) -> dict[tuple[int, str], bool]:
@@ -393,6 +410,7 @@ def markdown_table(table: Mapping[str, Any]) -> str:
                   "| axis | A | B | episodes | only A | only B | both | McNemar p |", "|---|---|---|---|---|---|---|---|"]
         lines += [f"| {r['axis']} | {r['a']} | {r['b']} | {r['episodes']} | {r['only_a']} | {r['only_b']} | "
                   f"{r['both']} | {r['mcnemar_p']:.3g} |" for r in paired]
+    lines += groups_markdown(table.get("groups") or [], table.get("group_members") or {})
     lines.append("")
     for n, p in table["policies"].items():
         lines.append(f"- `{n}`: `{p['spec']}`" + ("" if p["conditions_on_text"] else

@@ -11,7 +11,7 @@ Wire into the main parser with ``sawam.sim.cli.register(subparsers)``; each comm
     sawam libero-eval --suite libero_spatial --policy-url http://127.0.0.1:8777 --libero-python .venv-libero/bin/python
     sawam robustness --policy sawam=DIR --policy rgb_only=DIR2 --task Lift --episodes 10 --out results/rob \
                [--axes camera,lighting,appearance,sensor,robot_init,layout,language] [--axis NAME:SPEC] \
-               [--seed 100] [--horizon N] [--threads 1] [--failure-records]
+               [--seed 100] [--horizon N] [--threads 1] [--failure-records] [--group NAME=POLICY,POLICY ...]
 """
 from __future__ import annotations
 
@@ -140,6 +140,17 @@ def _axis_specs(values: list[str]) -> dict[str, str]:
     return out
 
 
+def _groups(values: list[str]) -> dict[str, list[str]]:
+    """``NAME=P1,P2,...`` -> {name: [policy names]}."""
+    out = {}
+    for v in values:
+        name, sep, members = v.partition("=")
+        if not sep or not name.strip() or name.strip() in out:
+            raise ValueError(f"--group expects distinct NAME=POLICY,POLICY[,...], got {v!r}")
+        out[name.strip()] = [m.strip() for m in members.split(",") if m.strip()]
+    return out
+
+
 def cmd_robustness(args) -> int:
     from ..analysis.robustness import RobustnessConfig, markdown_table, run_robustness_seeds
 
@@ -147,7 +158,8 @@ def cmd_robustness(args) -> int:
                            axes=_cams(args.axes), axis_specs=_axis_specs(args.axis), episodes=args.episodes,
                            seed=args.seed, horizon=args.horizon, threads=args.threads, workers=args.workers,
                            batch=args.batch,
-                           progress=not args.quiet, failure_records=args.failure_records)
+                           progress=not args.quiet, failure_records=args.failure_records,
+                           groups=_groups(args.group))
     table = run_robustness_seeds(cfg, _seeds(args.seeds) if args.seeds else (args.seed,))
     print(markdown_table(table))
     print(f"results: {Path(args.out) / 'robustness.json'}, robustness.md, robustness.png "
@@ -233,6 +245,9 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, help="folder for robustness.json/.md/.png and cells/")
     p.add_argument("--failure-records", action="store_true", help="also write each episode's failure record "
                    "into OUT/failure_records/POLICY/AXIS/ (for sawam failure); cells without records are re-run")
+    p.add_argument("--group", action="append", default=[], metavar="NAME=POLICY,POLICY[,...]",
+                   help="policies that are training runs of one recipe: per axis, the group's mean over runs and "
+                        "the first group minus each other one (Welch over runs); repeat for several")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(fn=cmd_robustness)
 
