@@ -142,6 +142,34 @@ def test_robustness_end_to_end(tmp_path, capsys):
     assert "cells reused" in capsys.readouterr().out
 
 
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_a_table_is_rebuilt_from_stored_cells_without_the_checkpoint(tmp_path, capsys):
+    """Once every cell of a policy is stored (with whether it reads its instruction), a rerun rebuilds the table
+    without loading the policy: the checkpoint may be gone. A cell without that field still needs it."""
+    import shutil
+
+    from sawam.cli import main
+
+    ckpt, out = tmp_path / "ckpt", tmp_path / "rob"
+    shutil.copytree(SAWAM, ckpt)
+    args = ["robustness", "--policy", f"sawam={ckpt}", "--task", "Lift", "--episodes", "1", "--axes", "lighting",
+            "--horizon", "16", "--threads", "1", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    first = json.loads((out / "robustness.json").read_text())
+    shutil.rmtree(ckpt)
+    assert main(args) == 0
+    again = json.loads((out / "robustness.json").read_text())
+    assert again["cells_reused"] == 2 and again["cells"] == first["cells"] and again["policies"] == first["policies"]
+    assert all(c["conditions_on_text"] is True for c in again["cells"])
+    cell = out / "cells" / "sawam__lighting.json"
+    old = json.loads(cell.read_text())
+    del old["conditions_on_text"]  # a cell written before the field existed
+    cell.write_text(json.dumps(old))
+    capsys.readouterr()
+    assert main(args) == 2  # it must load the policy to know, and the folder is gone
+    assert str(ckpt) in capsys.readouterr().err
+
+
 def test_seeds_pool_into_one_table(tmp_path):
     """Two run seeds of the expert: each seed's folder holds its own table; the pooled cell is their sum (its
     interval over both seeds' episodes) and the episode rows of both seeds, in seed order."""

@@ -190,31 +190,36 @@ def _records_info(report: Mapping[str, Any], folder: Path, out: Path) -> dict[st
 def _policy_cells(cfg: RobustnessConfig, name: str, axes: Mapping[str, Mapping[str, float]],
                   out: Path) -> tuple[dict[str, Any], dict[str, dict[str, Any]], int]:
     """``(policy info, axis -> cell, cells reused)`` of one policy: stored cells whose settings match are
-    reused, the language cell of a policy that ignores its instruction is skipped, the rest are evaluated with
+    reused (when all are, and they record whether the policy reads its instruction, the policy is not even
+    loaded: a table can be rebuilt from cells whose checkpoints are gone), the language cell of a policy that ignores its instruction is skipped, the rest are evaluated with
     one policy load (:func:`~sawam.sim.evaluate.evaluate_perturbations`; with failure records one
     :func:`~sawam.sim.evaluate.evaluate` per cell) and each is written as it finishes."""
     spec = cfg.policies[name]
+    keys = {axis: _cell_key(cfg, name, axis, perturb) for axis, perturb in axes.items()}
+    path = {axis: out / "cells" / f"{name}__{axis}.json" for axis in axes}
+    stored = {axis: _cached_cell(path[axis], keys[axis]) for axis in axes}
+    if cfg.failure_records:  # results without records: played again, with them
+        stored = {a: c if c is not None and _has_records(c, out) else None for a, c in stored.items()}
+    flags = {c.get("conditions_on_text") for c in stored.values() if c is not None}
+    if None not in stored.values() and len(flags) == 1 and None not in flags:
+        # every cell is stored with what the policy reads: nothing to play, so the checkpoint is not needed
+        return {"spec": _spec_name(spec), "conditions_on_text": flags.pop()}, stored, len(stored)
     policy = load_policy(spec, cfg.task)  # once: what it reads, and (one worker) the object that plays
     text = conditions_on_text(policy)
     info = {"spec": _spec_name(spec), "conditions_on_text": text}
     cells: dict[str, dict[str, Any]] = {}
-    keys = {axis: _cell_key(cfg, name, axis, perturb) for axis, perturb in axes.items()}
-    path = {axis: out / "cells" / f"{name}__{axis}.json" for axis in axes}
     todo, reused = {}, 0
     for axis, perturb in axes.items():
-        cached = _cached_cell(path[axis], keys[axis])
-        if cached is not None and cfg.failure_records and not _has_records(cached, out):
-            cached = None  # results without records: played again, with them
-        if cached is not None:
-            cells[axis], reused = cached, reused + 1
+        if stored[axis] is not None:
+            cells[axis], reused = stored[axis], reused + 1
         elif perturb.get("language", 0) > 0 and not text:
-            cells[axis] = {"key": keys[axis], "skipped": "the policy ignores the instruction"}
+            cells[axis] = {"key": keys[axis], "conditions_on_text": text, "skipped": "the policy ignores the instruction"}
             _write_json(path[axis], cells[axis])
         else:
             todo[axis] = ",".join(f"{k}={v}" for k, v in perturb.items())
 
     def finished(axis: str, report: Mapping[str, Any]) -> None:
-        cells[axis] = {"key": keys[axis], **_cell(report)}
+        cells[axis] = {"key": keys[axis], "conditions_on_text": text, **_cell(report)}
         if cfg.failure_records:
             cells[axis]["failure_records"] = _records_info(report, records_dir(out, name, axis), out)
         _write_json(path[axis], cells[axis])
