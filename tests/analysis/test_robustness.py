@@ -315,6 +315,10 @@ def test_groups_compare_training_runs_per_axis():
                       (d["drop"], run_difference([0.4, 0.2], [0.5, 0.4]))]:
         assert got["difference"] == pytest.approx(want["difference"]) and got["ci95"] == pytest.approx(want["ci95"])
     assert d["drop"]["difference"] == pytest.approx(-0.15) and not d["drop"]["separated"]
+    assert d["paired_success"]["pairs"] == 2 and d["paired_success"]["difference"] == pytest.approx(0.25)  # .2, .3
+    pairs = [(r["axis"], r["a"], r["b"]) for r in table["paired"]]
+    assert pairs == [(a, x, y) for a in ("nominal", "layout") for x, y in
+                     [("s0", "s1"), ("s0", "r0"), ("s0", "r1"), ("s1", "r1")]]  # first vs each, then s1 with r1
     md = markdown_table(table)
     assert "groups: rgbd = s0, s1; rgb = r0, r1" in md and "| layout | rgbd | 2 | 40% [40%, 40%] | 0% (0%) | +30 pp |" in md
     assert "| layout | rgbd - rgb | +25.0 pp [" in md and table["group_members"] == {"rgbd": ["s0", "s1"], "rgb": ["r0", "r1"]}

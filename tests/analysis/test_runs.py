@@ -4,7 +4,8 @@ import math
 
 import pytest
 
-from sawam.analysis.runs import across_runs, group_comparisons, groups_markdown, run_difference
+from sawam.analysis.runs import (across_runs, group_comparisons, groups_markdown, paired_run_difference,
+                                 run_difference)
 from sawam.intervals import mean_interval, t_quantile
 
 
@@ -24,6 +25,19 @@ def test_run_difference_clips_and_flags_separation():
     assert not near["separated"] and near["ci95"] == [-1.0, 1.0]  # 2 + 2 runs this far apart: anything goes
     half = t_quantile(0.975, 1) * math.sqrt(0.02 / 2 + 0.08 / 2)  # Welch df = 1.47 > 1, so a bit narrower
     assert near["difference"] == pytest.approx(0.0) and half > 1
+
+
+def test_paired_runs_remove_the_spread_the_pairs_share():
+    """The three pairs of the demo recipe on seeds 203-208 (SA-WAM vs RGB-only, 300 episodes each): the runs
+    spread by 20 points, the pairs' differences (+3.7, +12.7, +11.7) by 5, so pairing narrows the interval."""
+    a, b = [236 / 300, 225 / 300, 150 / 300], [225 / 300, 187 / 300, 115 / 300]
+    paired, welch = paired_run_difference(a, b), run_difference(a, b)
+    m, lo, hi = mean_interval([x - y for x, y in zip(a, b)])
+    assert paired["difference"] == pytest.approx(welch["difference"]) == pytest.approx(m)
+    assert paired["ci95"] == pytest.approx([lo, hi]) and paired["pairs"] == 3
+    assert hi - lo < (welch["ci95"][1] - welch["ci95"][0]) / 3
+    with pytest.raises(ValueError, match="as many runs"):
+        paired_run_difference([0.1, 0.2], [0.1, 0.2, 0.3])
 
 
 def test_group_comparisons_skip_axes_a_group_lacks_and_render():

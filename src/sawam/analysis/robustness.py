@@ -331,9 +331,24 @@ def build_table(cfg: RobustnessConfig, axes: Mapping[str, Mapping[str, float]], 
         same[axis] = all(p == plays[0] for p in plays)
     return {"format": FORMAT, "task": cfg.task, "episodes": cfg.episodes, "seed": cfg.seed, "horizon": cfg.horizon,
             "threads": cfg.threads, "policies": dict(policies), "axes": {a: dict(p) for a, p in axes.items()},
-            "identical_episodes": same, "cells": rows, "paired": paired_comparisons(axes, list(policies), rows),
+            "identical_episodes": same, "cells": rows, "paired": _paired_rows(cfg, axes, list(policies), rows),
             "group_members": {g: list(m) for g, m in cfg.groups.items()},
             "groups": group_comparisons(cfg.groups, axes, rows)}
+
+
+def _paired_rows(cfg: RobustnessConfig, axes: Iterable[str], names: Sequence[str],
+                 rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """The first policy against each other one, then (groups of as many runs) the first group's member ``i``
+    against each other group's member ``i``, each pair once."""
+    pairs = [(names[0], n) for n in names[1:]] if names else []
+    groups = list(cfg.groups.values())
+    for other in groups[1:]:
+        if len(other) == len(groups[0]):
+            pairs += [p for p in zip(groups[0], other) if p not in pairs]
+    out = []
+    for a, b in pairs:
+        out += paired_comparisons(axes, [a, b], rows)
+    return sorted(out, key=lambda r: list(axes).index(r["axis"]))
 
 
 def _outcomes(cell: Mapping[str, Any]) -> dict[tuple[int, str], bool]:

@@ -35,13 +35,23 @@ def run_difference(a: Sequence[float], b: Sequence[float]) -> dict:
             "separated": lo > 0 or hi < 0}
 
 
+def paired_run_difference(a: Sequence[float], b: Sequence[float]) -> dict:
+    """Runs matched in pairs (``a[i]`` and ``b[i]`` trained with the same seed on the same data): the mean of the
+    per-pair differences with a Student t 95% interval over pairs (clipped to [-1, 1]); two or more pairs."""
+    if len(a) != len(b):
+        raise ValueError(f"paired_run_difference: expected as many runs in each group, got {len(a)} and {len(b)}")
+    d, lo, hi = mean_interval([x - y for x, y in zip(a, b)])
+    return {"pairs": len(a), "difference": d, "ci95": [max(-1.0, lo), min(1.0, hi)], "separated": lo > 0 or hi < 0}
+
+
 def group_comparisons(groups: Mapping[str, Sequence[str]], axes: Iterable[str],
                       cells: Sequence[Mapping[str, Any]], nominal: str = "nominal") -> list[dict[str, Any]]:
     """``sawam robustness --group``. ``cells``: ``{"axis", "policy", "successes", "episodes"}`` rows (others
     ignored); ``nominal``: the unperturbed axis. Per axis (when groups are given): each group's success over its
     policies (:func:`across_runs`) with ``mean_drop`` (nominal minus the axis, rate units), and the first group
-    minus each other one in ``success`` and (perturbed axes) ``drop``, Welch over runs. Axes a group lacks a
-    cell of are left out."""
+    minus each other one in ``success`` and (perturbed axes) ``drop``, Welch over runs, and, when the two
+    groups have as many runs, ``paired_success``: member ``i`` of one matched with member ``i`` of the other
+    (list them in training-seed order), :func:`paired_run_difference`. Axes a group lacks a cell of are left out."""
     by = {(c["axis"], c["policy"]): c for c in cells if "successes" in c}
     rate = {k: c["successes"] / c["episodes"] for k, c in by.items()}
     names, out = list(groups), []
@@ -61,6 +71,8 @@ def group_comparisons(groups: Mapping[str, Sequence[str]], axes: Iterable[str],
                 d = {"a": names[0], "b": other, "success": run_difference(rates[names[0]], rates[other])}
                 if names[0] in drops and other in drops:
                     d["drop"] = run_difference(drops[names[0]], drops[other])
+                if len(rates[names[0]]) == len(rates[other]):
+                    d["paired_success"] = paired_run_difference(rates[names[0]], rates[other])
                 diffs.append(d)
         if summary:
             out.append({"axis": axis, "groups": summary, "differences": diffs})
@@ -84,14 +96,15 @@ def groups_markdown(rows: Sequence[Mapping[str, Any]], members: Mapping[str, Seq
             drop = "-" if "mean_drop" not in s else f"{100 * s['mean_drop']:+.0f} pp"
             lines.append(f"| {r['axis']} | {g} | {s['runs']} | {_pct(s['mean'])} [{_pct(s['ci95'][0])}, "
                          f"{_pct(s['ci95'][1])}] | {_pct(s['sd'])} ({_pct(s['excess_sd'])}) | {drop} |")
-    lines += ["", "| axis | A minus B | success difference [Welch 95%] | drop difference [Welch 95%] |", "|---|---|---|---|"]
+    lines += ["", "| axis | A minus B | success difference [Welch 95%] | drop difference [Welch 95%] | "
+              "success difference, runs paired in listed order [t 95%] |", "|---|---|---|---|---|"]
     for r in rows:
         for d in r["differences"]:
             parts = [f"{100 * x['difference']:+.1f} pp [{100 * x['ci95'][0]:+.0f}, {100 * x['ci95'][1]:+.0f}]"
                      + (" separated" if x["separated"] else "") if x else "-"
-                     for x in (d["success"], d.get("drop"))]
-            lines.append(f"| {r['axis']} | {d['a']} - {d['b']} | {parts[0]} | {parts[1]} |")
+                     for x in (d["success"], d.get("drop"), d.get("paired_success"))]
+            lines.append(f"| {r['axis']} | {d['a']} - {d['b']} | {parts[0]} | {parts[1]} | {parts[2]} |")
     return lines
 
 
-__all__ = ["across_runs", "group_comparisons", "groups_markdown", "run_difference"]
+__all__ = ["across_runs", "group_comparisons", "groups_markdown", "paired_run_difference", "run_difference"]
