@@ -4,8 +4,7 @@ import math
 
 import pytest
 
-from sawam.analysis.runs import (across_runs, group_comparisons, groups_markdown, paired_run_difference,
-                                 run_difference)
+from sawam.analysis.runs import across_runs, group_comparisons, groups_markdown, paired_run_difference, run_difference
 from sawam.intervals import mean_interval, t_quantile
 
 
