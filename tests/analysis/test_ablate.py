@@ -70,8 +70,14 @@ def test_differences_from_rgb_only_use_welch_over_training_runs(tmp_path):
     assert diff["variant"] == "log" and diff["runs"] == [2, 3]
     assert diff["difference"] == pytest.approx(d) == pytest.approx(0.25) and diff["ci95"] == pytest.approx([lo, hi])
     assert diff["separated"] == (lo > 0)
+    assert "paired" not in diff  # seeds 0, 1 against 0, 1, 2: nothing to match seed 2 with
+    rows["log"] = row([[30, 31, 29], [35, 34, 36], [20, 21, 22]])
+    (diff,) = run_differences(rows)
+    m, plo, phi = mean_interval([90 / 150 - 60 / 150, 105 / 150 - 75 / 150, 63 / 150 - 45 / 150])
+    assert diff["paired"]["pairs"] == 3 and diff["paired"]["difference"] == pytest.approx(m)
+    assert diff["paired"]["ci95"] == pytest.approx([plo, phi]) and diff["paired"]["separated"]  # +20, +20, +12
     assert run_differences({"log": rows["log"]}) == []
     cfg = DemoConfig(out=str(tmp_path), eval_episodes=50, eval_seeds=(100, 101, 102))
     md = write_ablation(cfg, rows).read_text()
-    assert "| log | rgb_only | 2 vs 3 | +25.0% |" in md
-    assert json.loads((tmp_path / "ablation.json").read_text())["_differences"][0]["difference"] == pytest.approx(0.25)
+    assert "| log | rgb_only | 3 vs 3 | +17.3% |" in md
+    assert json.loads((tmp_path / "ablation.json").read_text())["_differences"][0]["paired"]["difference"] == pytest.approx(0.52 / 3)

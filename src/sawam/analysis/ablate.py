@@ -28,7 +28,7 @@ from ..experiment import DemoConfig
 from ..intervals import wilson_interval
 from ..io import atomic_path, write_json
 from ..pipeline import ensure_data, evaluate_policy, train_variant
-from .runs import across_runs, run_difference
+from .runs import across_runs, paired_run_difference, run_difference
 
 
 def _last_metrics(run: Path) -> dict:
@@ -100,11 +100,13 @@ def pooled_eval(per_seed: dict[int, dict]) -> dict:
 
 def run_differences(rows: dict[str, dict], reference: str = "rgb_only") -> list[dict]:
     """Each variant's mean success over training runs minus ``reference``'s, with Welch's 95% interval, for the
-    variants that (like the reference) have two or more evaluated training runs; ``[]`` otherwise."""
-    def rates(row: dict) -> list[float]:
+    variants that (like the reference) have two or more evaluated training runs; ``[]`` otherwise. When both have
+    the same training seeds, ``paired`` matches the runs by seed (:func:`~sawam.analysis.runs.paired_run_difference`:
+    the same data split, initialisation seed and draws)."""
+    def rates(row: dict) -> dict[int, float]:
         ev = row.get("eval") or {}
-        return [r["successes"] / r["episodes"] for r in ev.get("per_train_seed", [])]
-    ref = rates(rows[reference]) if reference in rows else []
+        return {r["train_seed"]: r["successes"] / r["episodes"] for r in ev.get("per_train_seed", [])}
+    ref = rates(rows[reference]) if reference in rows else {}
     if len(ref) < 2:
         return []
     out = []
@@ -112,18 +114,23 @@ def run_differences(rows: dict[str, dict], reference: str = "rgb_only") -> list[
         mine = rates(row)
         if v == reference or len(mine) < 2:
             continue
-        out.append({"variant": v, "reference": reference, **run_difference(mine, ref)})
+        d = {"variant": v, "reference": reference, **run_difference(list(mine.values()), list(ref.values()))}
+        if sorted(mine) == sorted(ref):
+            d["paired"] = paired_run_difference([mine[s] for s in sorted(ref)], [ref[s] for s in sorted(ref)])
+        out.append(d)
     return out
 
 
 def differences_table(diffs: list[dict]) -> str:
     """Markdown of :func:`run_differences`."""
-    lines = ["| variant | minus | training runs | difference of mean success | 95% interval (Welch, over runs) |",
-             "|---|---|---|---|---|"]
+    lines = ["| variant | minus | training runs | difference of mean success | 95% interval (Welch, over runs) | "
+             "95% interval, runs paired by training seed (t) |", "|---|---|---|---|---|---|"]
     for d in diffs:
         lo, hi = d["ci95"]
+        paired = d.get("paired")
+        pair = "-" if not paired else f"{paired['ci95'][0]:+.0%} to {paired['ci95'][1]:+.0%}"
         lines.append(f"| {d['variant']} | {d['reference']} | {d['runs'][0]} vs {d['runs'][1]} | "
-                     f"{d['difference']:+.1%} | {lo:+.0%} to {hi:+.0%} |")
+                     f"{d['difference']:+.1%} | {lo:+.0%} to {hi:+.0%} | {pair} |")
     return "\n".join(lines)
 
 
