@@ -32,7 +32,9 @@ Groups (``groups``, ``--group NAME=P1,P2,...``): policies that are training runs
 training seeds of SA-WAM and three of RGB-only). Per axis, each group's mean success over its runs with a
 Student t 95% interval and its mean drop, and the first group minus each other one, in success and in drop,
 with Welch's interval over runs (:mod:`sawam.analysis.runs`): the comparison that says whether another training
-run would agree, which a paired test of two checkpoints does not.
+run would agree, which a paired test of two checkpoints does not. Groups of as many runs, listed in training-seed
+order, are also compared run by run: the mean per-pair difference with a t interval over pairs, and a McNemar row
+for each matched pair in ``paired``.
 """
 from __future__ import annotations
 
@@ -191,8 +193,8 @@ def _policy_cells(cfg: RobustnessConfig, name: str, axes: Mapping[str, Mapping[s
                   out: Path) -> tuple[dict[str, Any], dict[str, dict[str, Any]], int]:
     """``(policy info, axis -> cell, cells reused)`` of one policy: stored cells whose settings match are
     reused (when all are, and they record whether the policy reads its instruction, the policy is not even
-    loaded: a table can be rebuilt from cells whose checkpoints are gone), the language cell of a policy that ignores its instruction is skipped, the rest are evaluated with
-    one policy load (:func:`~sawam.sim.evaluate.evaluate_perturbations`; with failure records one
+    loaded: a table can be rebuilt from cells whose checkpoints are gone), the language cell of a policy that
+    ignores its instruction is skipped, the rest are evaluated with one policy load (:func:`~sawam.sim.evaluate.evaluate_perturbations`; with failure records one
     :func:`~sawam.sim.evaluate.evaluate` per cell) and each is written as it finishes."""
     spec = cfg.policies[name]
     keys = {axis: _cell_key(cfg, name, axis, perturb) for axis, perturb in axes.items()}
