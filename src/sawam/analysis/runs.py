@@ -10,6 +10,7 @@ scale the second dominates (RESULTS.md: three runs of one recipe reach 75%, 63% 
 """
 from __future__ import annotations
 
+import statistics
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
@@ -22,8 +23,7 @@ def across_runs(runs: Sequence[tuple[int, int]]) -> dict:
     part of it the runs' own episode noise does not explain (:func:`sawam.intervals.excess_sd`)."""
     rates = [k / n for k, n in runs]
     m, lo, hi = mean_interval(rates)
-    sd = (sum((x - m) ** 2 for x in rates) / (len(rates) - 1)) ** 0.5
-    return {"runs": len(rates), "mean": m, "ci95": [max(0.0, lo), min(1.0, hi)], "sd": sd,
+    return {"runs": len(rates), "mean": m, "ci95": [max(0.0, lo), min(1.0, hi)], "sd": statistics.stdev(rates),
             "excess_sd": excess_sd([k for k, _ in runs], [n for _, n in runs])}
 
 
