@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from sawam.sim.evaluate import EvalConfig, evaluate, wilson_interval
+from sawam.sim.video import layout
 from tests.sim.policies import ScriptedPolicy
 
 
@@ -88,8 +89,10 @@ def test_chunk_queue_renders_only_when_observing_and_writes_videos(tmp_path):
     with av.open(with_video["video"]) as f:
         frames = [fr.to_ndarray(format="rgb24") for fr in f.decode(video=0)]
     assert len(frames) == 10
-    assert frames[0].shape == (64, 128, 3)  # 2 cameras x [rgb | depth | future rgb | future depth]
-    assert frames[0][:32, 64:].max() < 30 and frames[-1][:32, 64:].max() > 30  # future shown once it is due
+    lay = layout({"wrist": (32, 32), "agentview": (32, 32)}, with_future=True)  # 2 cameras x 4 tiles of 256 px
+    assert frames[0].shape == (*lay.size, 3) and lay.tiles[("wrist", 0)][2:] == (256, 256)
+    y, x, h, w = lay.tiles[("wrist", 2)]  # the predicted RGB: black (and grey text) until due, then the frame
+    assert frames[0][y:y + h, x:x + w].mean() < 15 and frames[-1][y:y + h, x:x + w].mean() > 30
 
 
 def test_sawam_policy_in_the_loop(tmp_path):
@@ -101,6 +104,12 @@ def test_sawam_policy_in_the_loop(tmp_path):
                                            video_dir=str(tmp_path / "v"), progress=False))
     ep = rep["episodes_detail"][0]
     assert ep["length"] == 6 and ep["video"] and rep["config"]["image_size"] is None
+    from sawam.policy import SAWAMPolicy
+    from sawam.sim.episode import video_depth_ranges
+
+    policy = SAWAMPolicy.from_pretrained(folder)  # the video's depth colours span the codec's bounds
+    assert policy.codec.bounds and video_depth_ranges(policy) == dict(policy.codec.bounds)
+    assert video_depth_ranges(ChunkPolicy()) == {}  # no codec: the video's stated default range
 
 
 class StepPolicy(ScriptedPolicy):

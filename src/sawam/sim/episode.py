@@ -90,6 +90,17 @@ def policy_env(task: str, info: dict[str, Any], cameras: Sequence[str] | None = 
                   image_size=tuple(image_size or info["image_size"] or (128, 128)), horizon=horizon)
 
 
+def video_depth_ranges(policy: Policy) -> dict[str, tuple[float, float]]:
+    """``{camera: (lo, hi)}`` metres: the fixed depth colour range of a rollout video, the policy's depth-codec
+    bounds (a :class:`~sawam.policy.SAWAMPolicy`'s ``codec``, a policy server's ``depth_bounds_m``); empty for a
+    policy without them (the video then uses :data:`sawam.sim.video.DEFAULT_DEPTH_RANGE_M`)."""
+    codec = getattr(policy, "codec", None)
+    if codec is not None and getattr(codec, "bounds", None):
+        return dict(codec.bounds)
+    server = getattr(policy, "server_metadata", None)
+    return dict(server().depth_bounds_m) if callable(server) else {}
+
+
 def _hwc(img: np.ndarray) -> np.ndarray:
     return np.transpose(img, (1, 2, 0)) if img.ndim == 3 and img.shape[0] == 3 and img.shape[-1] != 3 else img
 
@@ -126,6 +137,7 @@ class EpisodeRunner:
         self.n_exec = cfg.n_exec or info["n_exec"]
         self.needs_obs = self.policy.needs_observation
         self.env = policy_env(cfg.task, info, cfg.cameras, cfg.image_size, cfg.horizon)
+        self.depth_ranges = video_depth_ranges(self.policy) if cfg.video_dir and cfg.videos else {}
         self.probe = None
         if cfg.failure_records or cfg.monitor is not None:
             from .probe import FailureProbe
@@ -175,7 +187,8 @@ class EpisodeRunner:
         video = None
         if cfg.video_dir and index < cfg.videos:
             video = RolloutVideo(Path(cfg.video_dir) / f"{cfg.task}_seed{seed}_ep{index:03d}.mp4",
-                                 with_future=chunked)
+                                 with_future=chunked, task=cfg.task, seed=seed, episode=index,
+                                 depth_ranges=self.depth_ranges)
         queue: list[np.ndarray] = []
         futures: dict[int, tuple[dict, dict]] = {}
         shown: tuple[dict, dict] = ({}, {})
@@ -216,14 +229,14 @@ class EpisodeRunner:
                     shown = futures.pop(max(due))
                     for k in due:
                         futures.pop(k, None)
-                video.add(frame.rgb, frame.depth, *shown)
+                video.add(frame.rgb, frame.depth, *shown, step=t)
             _, _, ok = env.step(action)
             if live and (ok or t + 1 >= env.horizon):
                 success, length = bool(ok), t + 1
                 final = hashlib.sha1(np.ascontiguousarray(env.get_state()).tobytes()).hexdigest()[:12]
                 if probe is not None:
                     probe.ended = True
-        path = video.write() if video is not None else None
+        path = video.write(success, length) if video is not None else None
         rec = {"seed": int(seed), "index": int(index), "episode_seed": s, "success": bool(success),
                "length": length, "renders": renders, "final_state": final, "wall_s": time.perf_counter() - t0,
                "video": str(path) if path else None}
