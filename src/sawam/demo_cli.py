@@ -5,15 +5,19 @@
 """
 from __future__ import annotations
 
-from .experiment import DemoConfig, add_protocol_arguments, protocol_config
+from .experiment import DEFAULT, DemoConfig, add_protocol_arguments, count, protocol_config
+
+HELP = "collect Lift demos, evaluate the shipped tiny SA-WAM (or train it: --from-scratch), write a report"
 
 
 def register(sub) -> None:
-    p = sub.add_parser("demo", help="collect Lift demos, evaluate the shipped tiny SA-WAM (or train it: --from-scratch), write a report")
+    p = sub.add_parser("demo", help=HELP, description=HELP[0].upper() + HELP[1:] + " (OUT/report.md).")
     d = DemoConfig()
-    p.add_argument("--out", default=str(d.out))
+    p.add_argument("--out", default=str(d.out), help="folder of the data, runs, videos and report.md" + DEFAULT)
     add_protocol_arguments(p)
-    p.add_argument("--videos", type=int, default=d.videos)
+    p.add_argument("--videos", type=count, default=d.videos,
+                   help="rollout videos of the first N evaluation episodes of each policy and seed (OUT/videos/RUN/)"
+                        + DEFAULT)
     p.add_argument("--baseline", action="store_true", help="also evaluate (or train) the RGB-only model")
     p.add_argument("--from-scratch", action="store_true",
                    help="train the policies on the collected demonstrations instead of using the shipped checkpoints")

@@ -95,25 +95,56 @@ PROTOCOL_FIELDS = ("task", "episodes", "collect_seed", "image_size", "steps", "b
                    "eval_seed", "workers", "eval_batch")
 
 
+DEFAULT = " (default: %(default)s)"  # appended to a flag's help: argparse fills in the default
+
+
 def add_protocol_arguments(p, steps: int | None = None) -> None:
     """The data / training / evaluation protocol options shared by ``sawam demo`` and ``sawam ablate``."""
     d = DemoConfig()
-    p.add_argument("--task", default=d.task)
-    p.add_argument("--episodes", type=int, default=d.episodes, help="scripted demonstrations to collect")
-    p.add_argument("--collect-seed", type=int, default=d.collect_seed, help="run seed of the collected demonstrations")
+    p.add_argument("--task", default=d.task, help="robosuite task collected, trained on and evaluated" + DEFAULT)
+    p.add_argument("--episodes", type=positive_int, default=d.episodes,
+                   help="scripted demonstrations to collect" + DEFAULT)
+    p.add_argument("--collect-seed", type=int, default=d.collect_seed,
+                   help="run seed of the collected demonstrations" + DEFAULT)
     p.add_argument("--image-size", type=int, default=d.image_size,
-                   help="pixels per side of every camera, collected and trained (a multiple of 16: 64, 96, 128)")
-    p.add_argument("--steps", type=int, default=d.steps if steps is None else steps)
-    p.add_argument("--batch-size", type=int, default=d.batch_size)
-    p.add_argument("--draws", type=int, default=d.draws)
-    p.add_argument("--eval-episodes", type=int, default=d.eval_episodes)
-    p.add_argument("--eval-seed", type=int, default=d.eval_seed)
+                   help="pixels per side of every camera, collected and trained (a multiple of 16: 64, 96, 128)"
+                        + DEFAULT)
+    p.add_argument("--steps", type=positive_int, default=d.steps if steps is None else steps,
+                   help="training steps of each policy trained (sawam demo: only with --from-scratch)" + DEFAULT)
+    p.add_argument("--batch-size", type=positive_int, default=d.batch_size, help="training batch size" + DEFAULT)
+    p.add_argument("--draws", type=positive_int, default=d.draws,
+                   help="augmented draws per frame in the latent cache" + DEFAULT)
+    p.add_argument("--eval-episodes", type=positive_int, default=d.eval_episodes,
+                   help="closed-loop evaluation episodes per evaluation seed" + DEFAULT)
+    p.add_argument("--eval-seed", type=int, default=d.eval_seed,
+                   help="evaluation run seed, disjoint from --collect-seed's episodes" + DEFAULT)
     p.add_argument("--eval-seeds", type=seed_list, default=(),
                    help="comma list of evaluation seeds, --eval-episodes each (overrides --eval-seed)")
-    p.add_argument("--workers", type=int, default=d.workers)
-    p.add_argument("--eval-batch", type=int, default=d.eval_batch,
-                   help="environments per evaluation worker stepped in lockstep, chunks predicted as one batch")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--workers", type=positive_int, default=d.workers, help="evaluation worker processes" + DEFAULT)
+    p.add_argument("--eval-batch", type=positive_int, default=d.eval_batch,
+                   help="environments per evaluation worker stepped in lockstep, chunks predicted as one batch"
+                        + DEFAULT)
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def positive_int(text: str) -> int:
+    """A whole number >= 1 (an ``argparse`` type)."""
+    return _int_at_least(text, 1)
+
+
+def count(text: str) -> int:
+    """A whole number >= 0 (an ``argparse`` type)."""
+    return _int_at_least(text, 0)
+
+
+def _int_at_least(text: str, low: int) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= {low}, got {text!r}") from None
+    if value < low:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= {low}, got {text!r}")
+    return value
 
 
 def seed_list(text: str) -> tuple[int, ...]:
@@ -133,5 +164,6 @@ def protocol_config(a, **kw) -> DemoConfig:
                       **{f: getattr(a, f) for f in PROTOCOL_FIELDS}, **kw)
 
 
-__all__ = ["ABLATION_VARIANTS", "CHECKPOINT_ASSET", "PROTOCOL_FIELDS", "SHIPPED_PROTOCOL", "TOKENIZER_ASSET", "DemoConfig", "add_protocol_arguments",
-           "protocol_config", "seed_list", "variant_name"]
+__all__ = ["ABLATION_VARIANTS", "CHECKPOINT_ASSET", "DEFAULT", "PROTOCOL_FIELDS", "SHIPPED_PROTOCOL", "TOKENIZER_ASSET",
+           "DemoConfig", "add_protocol_arguments", "count", "positive_int", "protocol_config", "seed_list",
+           "variant_name"]

@@ -14,26 +14,72 @@ reading options of ``sawam stats`` (--mapping, --camera, ...). Heavy imports hap
 """
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
 
 from ..data.cli import add_read_options, open_from_args
-from ..experiment import ABLATION_VARIANTS, add_protocol_arguments, protocol_config, seed_list
+from ..experiment import (
+    ABLATION_VARIANTS,
+    DEFAULT,
+    add_protocol_arguments,
+    count,
+    positive_int,
+    protocol_config,
+    seed_list,
+)
+
+DEPTH_MODES = ("linear", "inverse", "log")
 
 
-def _size(text: str | None) -> tuple[int, int] | None:
-    if not text:
-        return None
+def _size_arg(text: str) -> tuple[int, int]:
+    """``"224x224"`` or ``"224"`` -> ``(224, 224)`` (an ``argparse`` type)."""
     h, sep, w = text.lower().partition("x")
     try:
-        return (int(h), int(w)) if sep else (int(h), int(h))
+        size = (int(h), int(w)) if sep else (int(h), int(h))
     except ValueError:
-        raise ValueError(f"--size expects HxW (e.g. 224x224), got {text!r}") from None
+        size = (0, 0)
+    if min(size) < 1:
+        raise argparse.ArgumentTypeError(f"expected HxW positive pixels (e.g. 224x224), got {text!r}")
+    return size
 
 
-def _ints(text: str | None) -> list[int] | None:
-    return None if not text else [int(x) for x in text.split(",") if x.strip()]
+def _int_list(text: str) -> list[int]:
+    """``"3,7"`` -> ``[3, 7]``: one or more non-negative integers (an ``argparse`` type)."""
+    try:
+        values = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        values = []
+    if not values or min(values) < 0:
+        raise argparse.ArgumentTypeError(f"expected comma-separated non-negative integers (e.g. 3,7), got {text!r}")
+    return values
+
+
+def _modes(text: str) -> tuple[str, ...]:
+    """``"linear,log"`` -> ``("linear", "log")``, each one of :data:`DEPTH_MODES` (an ``argparse`` type)."""
+    modes = tuple(dict.fromkeys(m.strip() for m in text.split(",") if m.strip()))
+    if not modes or any(m not in DEPTH_MODES for m in modes):
+        raise argparse.ArgumentTypeError(f"expected a comma list of {', '.join(DEPTH_MODES)}, got {text!r}")
+    return modes
+
+
+def _fraction(text: str) -> float:
+    """A number strictly between 0 and 1 (an ``argparse`` type)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a rate strictly between 0 and 1, got {text!r}")
+    return value
+
+
+def _at_least_two(text: str) -> int:
+    value = positive_int(text)
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"expected 2 or more (inputs are swapped between episodes), got {text!r}")
+    return value
 
 
 # ---------------------------------------------------------------------------------------------- roundtrip
@@ -54,13 +100,13 @@ def cmd_roundtrip(args) -> int:
         sample_rgb_frames,
     )
 
-    modes = tuple(m for m in args.modes.split(",") if m)
+    modes = args.modes
     tok, info = load_tokenizer(args.tokenizer, args.vae_config)
     if hasattr(tok, "to"):
         tok = tok.to(args.device)
     source = open_from_args(args, args.data)
     codec = fit_codec(load_or_compute_stats(source))  # the dataset's P2/P98 bounds (each mode re-derived below)
-    size = _size(args.size) or info.get("image_size")
+    size = args.size or info.get("image_size")
     depths, picks = sample_depth_frames(source, args.frames, seed=args.seed, size=size)
     dtype = torch.float64 if args.dtype == "float64" else torch.float32
     res = depth_roundtrip(depths, tok, modes, codec, reference=args.reference, dtype=dtype, batch_size=args.batch_size)
@@ -110,7 +156,7 @@ def cmd_worldmodel(args) -> int:
     for i, path in enumerate(args.policy):
         policy = SAWAMPolicy.from_pretrained(path, device=args.device)
         if steps is None:  # one set of samples for every policy: the first policy's held-out episodes
-            episodes = _ints(args.episodes) or held_out_episodes(source, policy.cfg)
+            episodes = args.episodes or held_out_episodes(source, policy.cfg)
             steps = sample_steps(source, episodes, args.samples, args.seed)
         name = names[i] if names else f"{policy.cfg.name}{'-rgbd' if policy.cfg.policy.with_depth else '-rgb'}:{path}"
         res = evaluate_world_model(policy, source, steps=steps, seed=args.seed, batch_size=args.batch_size,
@@ -194,7 +240,10 @@ def cmd_attribution(args) -> int:
     from .attribution import attribute, markdown_table, record_observations
     from .report import Report
 
-    steps = _ints(args.steps)
+    try:
+        steps = _int_list(args.steps)
+    except argparse.ArgumentTypeError:
+        steps = None
     if not steps:
         raise ValueError(f"--steps expects comma-separated steps (e.g. 0,8,16), got {args.steps!r}")
     policy = load_policy(args.policy, args.task)
@@ -225,81 +274,103 @@ def cmd_attribution(args) -> int:
 def cmd_ablate(args) -> int:
     from .ablate import run_ablation, write_ablation
 
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in variants if v not in ABLATION_VARIANTS]
+    if not variants or unknown:
+        raise ValueError(f"--variants {args.variants!r}: expected a comma list of {', '.join(ABLATION_VARIANTS)}")
     cfg = protocol_config(args, videos=0)
     cfg.out.mkdir(parents=True, exist_ok=True)
-    rows = run_ablation(cfg, [v for v in args.variants.split(",") if v], args.data, evaluate=not args.no_eval,
+    rows = run_ablation(cfg, variants, args.data, evaluate=not args.no_eval,
                         train_seeds=args.train_seeds)
     print(write_ablation(cfg, rows).read_text())
     return 0
 
 
+def _command(subparsers, name: str, help: str):
+    """A subcommand whose ``--help`` starts with ``help`` (its description)."""
+    return subparsers.add_parser(name, help=help, description=help[0].upper() + help[1:] + ".")
+
+
 def register(subparsers) -> None:
     """Add ``roundtrip``, ``worldmodel``, ``failure``, ``attribution`` and ``ablate`` to an ``argparse``
     subparsers object."""
-    p = subparsers.add_parser("roundtrip", help="depth -> codec -> frozen tokenizer -> codec inverse (Table I a)")
+    p = _command(subparsers, "roundtrip", "depth -> codec -> frozen tokenizer -> codec inverse (Table I a)")
     p.add_argument("--data", required=True, help="LeRobot v3 folder or .hdf5/.h5 file with depth")
     p.add_argument("--tokenizer", required=True,
                    help="a policy folder, a diffusers Wan VAE (or pipeline) folder, a Wan2.1 .pth, or 'identity'")
     p.add_argument("--vae-config", help="diffusers AutoencoderKLWan kwargs JSON for a .pth (default: Wan2.1 release)")
     p.add_argument("--out", required=True, help="report folder")
-    p.add_argument("--frames", type=int, default=64, help="frames per camera, drawn uniformly over all steps")
-    p.add_argument("--modes", default="linear,inverse,log")
-    p.add_argument("--size", help="resize depth to HxW (nearest) first; default the policy's size, else native")
+    p.add_argument("--frames", type=positive_int, default=64,
+                   help="frames per camera, drawn uniformly over all steps" + DEFAULT)
+    p.add_argument("--modes", type=_modes, default="linear,inverse,log",
+                   help="comma list of depth normalisations compared (linear, inverse, log)" + DEFAULT)
+    p.add_argument("--size", type=_size_arg, metavar="HxW",
+                   help="resize depth to HxW (nearest) first (default: the policy's size, else native)")
     p.add_argument("--reference", choices=("clipped", "input"), default="clipped",
-                   help="compare with the depth clipped to the codec bounds (default) or with the raw input")
-    p.add_argument("--dtype", choices=("float32", "float64"), default="float32", help="codec image dtype")
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu")
+                   help="compare with the depth clipped to the codec bounds or with the raw input" + DEFAULT)
+    p.add_argument("--dtype", choices=("float32", "float64"), default="float32", help="codec image dtype" + DEFAULT)
+    p.add_argument("--batch-size", type=positive_int, default=8, help="frames per tokenizer call" + DEFAULT)
+    p.add_argument("--seed", type=int, default=0, help="seed of the frame sample" + DEFAULT)
+    p.add_argument("--device", default="cpu", help="torch device of the tokenizer (cpu, cuda, cuda:1)" + DEFAULT)
     add_read_options(p)
     p.set_defaults(fn=cmd_roundtrip)
 
-    p = subparsers.add_parser("worldmodel", help="predicted future RGB-D vs the true frame at t+H (Table II)")
+    p = _command(subparsers, "worldmodel", "predicted future RGB-D vs the true frame at t+H (Table II)")
     p.add_argument("--policy", action="append", required=True, help="policy folder (repeat to compare)")
-    p.add_argument("--name", action="append", help="display name per --policy (same order)")
-    p.add_argument("--data", required=True)
+    p.add_argument("--name", action="append", help="display name per --policy (same order; default: preset, "
+                                                   "RGB / RGB-D and folder)")
+    p.add_argument("--data", required=True, help="LeRobot v3 folder or .hdf5/.h5 file the policies were trained on")
     p.add_argument("--out", required=True, help="report folder")
-    p.add_argument("--samples", type=int, default=64, help="held-out steps to evaluate")
-    p.add_argument("--episodes", help="comma-separated episodes (default: the first policy's held-out split)")
-    p.add_argument("--lpips-backbone", help="torchvision AlexNet weights (alexnet-owt-*.pth)")
-    p.add_argument("--lpips-linear", help="LPIPS v0.1 linear weights (alex.pth)")
-    p.add_argument("--num-steps", type=int, help="sampler steps (default: the policy's)")
-    p.add_argument("--batch-size", type=int, default=4)
-    p.add_argument("--examples", type=int, default=4, help="samples shown in the example figures")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--samples", type=positive_int, default=64, help="held-out steps to evaluate" + DEFAULT)
+    p.add_argument("--episodes", type=_int_list,
+                   help="comma-separated episodes (default: the first policy's held-out split)")
+    p.add_argument("--lpips-backbone", help="torchvision AlexNet weights (alexnet-owt-*.pth; default: no LPIPS)")
+    p.add_argument("--lpips-linear", help="LPIPS v0.1 linear weights (alex.pth; default: no LPIPS)")
+    p.add_argument("--num-steps", type=positive_int, help="sampler steps (default: the policy's)")
+    p.add_argument("--batch-size", type=positive_int, default=4, help="samples per policy call" + DEFAULT)
+    p.add_argument("--examples", type=count, default=4, help="samples shown in the example figures" + DEFAULT)
+    p.add_argument("--seed", type=int, default=0, help="seed of the step sample and of the sampler" + DEFAULT)
+    p.add_argument("--device", default="cpu", help="torch device of the policies (cpu, cuda, cuda:1)" + DEFAULT)
     add_read_options(p)
     p.set_defaults(fn=cmd_worldmodel)
 
-    p = subparsers.add_parser("failure", help="object-region 3D error vs rollout success: ROC, AUC (Fig. 5)")
+    p = _command(subparsers, "failure", "object-region 3D error vs rollout success: ROC, AUC (Fig. 5)")
     p.add_argument("--rollouts", action="extend", nargs="+", required=True,
-                   help="folders of rollout records (*.npz / *.json, format sawam-rollout-v1) or files; one or more, repeatable")
+                   help="folders of rollout records (*.npz / *.json, format sawam-rollout-v1) or files; one or "
+                        "more, repeatable")
     p.add_argument("--out", required=True, help="report folder")
-    p.add_argument("--fpr", type=float, default=0.13, help="false-positive rate of the operating point")
-    p.add_argument("--method", choices=("pixel", "chamfer", "centroid"), default="pixel")
-    p.add_argument("--reduce", choices=("mean", "max"), default="mean", help="over a record's frames")
-    p.add_argument("--min-pixels", type=int, default=1, help="fewer valid object pixels: NaN error, left out")
-    p.add_argument("--examples", type=int, default=4)
+    p.add_argument("--fpr", type=_fraction, default=0.13,
+                   help="false-positive rate of the operating point, in (0, 1)" + DEFAULT)
+    p.add_argument("--method", choices=("pixel", "chamfer", "centroid"), default="pixel",
+                   help="object-region error: per-pixel 3D distance, Chamfer distance of the point sets, or "
+                        "distance of their centroids (metres)" + DEFAULT)
+    p.add_argument("--reduce", choices=("mean", "max"), default="mean", help="over a record's frames" + DEFAULT)
+    p.add_argument("--min-pixels", type=positive_int, default=1,
+                   help="fewer valid object pixels: NaN error, left out" + DEFAULT)
+    p.add_argument("--examples", type=count, default=4,
+                   help="lowest / highest error rollouts shown in the example figure" + DEFAULT)
     p.set_defaults(fn=cmd_failure)
-    p = subparsers.add_parser("attribution", help="which inputs (cameras, depth, proprio) move the predicted actions")
+
+    p = _command(subparsers, "attribution", "which inputs (cameras, depth, proprio) move the predicted actions")
     p.add_argument("--policy", required=True, help="policy folder, http(s)://server (anything with predict_chunk)")
-    p.add_argument("--task", required=True)
+    p.add_argument("--task", required=True, help="robosuite task the observations are recorded in (e.g. Lift)")
     p.add_argument("--out", required=True, help="report folder")
-    p.add_argument("--episodes", type=int, default=8, help="closed-loop episodes (2 or more)")
-    p.add_argument("--seed", type=int, default=100, help="episode seed, as sawam eval --seeds SEED,")
-    p.add_argument("--steps", default="0,8,16", help="steps whose observations are compared")
-    p.add_argument("--n-exec", type=int, help="actions executed and compared per chunk (default: the policy's)")
-    p.add_argument("--sampler-seed", type=int, default=0, help="sampler seed of the compared predictions")
+    p.add_argument("--episodes", type=_at_least_two, default=8, help="closed-loop episodes (2 or more)" + DEFAULT)
+    p.add_argument("--seed", type=int, default=100, help="episode seed, as sawam eval --seeds SEED," + DEFAULT)
+    p.add_argument("--steps", default="0,8,16", help="steps whose observations are compared" + DEFAULT)
+    p.add_argument("--n-exec", type=positive_int,
+                   help="actions executed and compared per chunk (default: the policy's)")
+    p.add_argument("--sampler-seed", type=int, default=0, help="sampler seed of the compared predictions" + DEFAULT)
     p.set_defaults(fn=cmd_attribution)
 
-    p = subparsers.add_parser("ablate", help="train and evaluate RGB-only and RGB-D with each depth normalisation")
-    p.add_argument("--out", default="runs/ablate")
+    p = _command(subparsers, "ablate", "train and evaluate RGB-only and RGB-D with each depth normalisation")
+    p.add_argument("--out", default="runs/ablate", help="ablation folder: one run per variant and seed" + DEFAULT)
     p.add_argument("--data", default=None, help="a collected dataset (default: collect like sawam demo)")
     p.add_argument("--variants", default=",".join(ABLATION_VARIANTS),
-                   help=f"comma list of {', '.join(ABLATION_VARIANTS)}")
+                   help=f"comma list of {', '.join(ABLATION_VARIANTS)}" + DEFAULT)
     add_protocol_arguments(p, steps=1000)
     p.add_argument("--train-seeds", type=seed_list, default=(0,),
                    help="comma list of training seeds: one run per variant and seed (seed N in <variant>_seed<N>), "
-                        "pooled in the table")
+                        "pooled in the table" + DEFAULT)
     p.add_argument("--no-eval", action="store_true", help="train only (tabulate later)")
     p.set_defaults(fn=cmd_ablate)
