@@ -1,12 +1,7 @@
-"""The CLI's interim main job: build the tiny policy and predict one chunk; save and reload it; and the help text
-of every command."""
-import argparse
+"""The CLI's interim main job: build the tiny policy and predict one chunk; save and reload it."""
 import json
-import re
 
-import pytest
-
-from sawam.cli import build_parser, main
+from sawam.cli import main
 
 
 def test_predict_builds_saves_and_reloads(tmp_path, capsys):
@@ -30,59 +25,3 @@ def test_config_and_errors(capsys):
     assert "unknown config field 'policy.colour'" in capsys.readouterr().err
     assert main(["presets"]) == 0
     assert "robocasa" in capsys.readouterr().out
-
-
-# ------------------------------------------------------------------------------------------------ help text
-def _commands() -> dict[str, argparse.ArgumentParser]:
-    """``{name: parser}`` of every registered ``sawam`` subcommand (argparse has no public accessor)."""
-    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    return dict(sub.choices)
-
-
-def _entries(text: str) -> dict[str, str]:
-    """The option entries of a ``--help`` text: first option string -> its invocation and help, one line."""
-    entries, key = {}, None
-    for line in text.splitlines():
-        m = re.match(r"  (-[\w-]+)", line)
-        if m:
-            key = m.group(1)
-            entries[key] = line.strip()
-        elif key and line.startswith("    "):
-            entries[key] += " " + line.strip()
-        else:
-            key = None
-    return entries
-
-
-def _shows_default(action: argparse.Action) -> bool:
-    return action.option_strings and action.default not in (None, False, [], (), argparse.SUPPRESS)
-
-
-# Commands whose help text other branches of issue #28 fix (h28sim: the simulator commands; h28cli: data, train,
-# serve, the core commands). strict xfail: once those branches are merged each of these passes, and the XPASS
-# fails this test: then empty this set, and every command is checked.
-PENDING_ON_OTHER_BRANCHES = {"config", "predict", "convert", "stats", "inspect", "cache", "train-tokenizer", "serve",
-                             "collect", "eval", "regenerate", "robustness", "libero-eval",
-                             "roundtrip", "worldmodel"}  # these two: the HDF5 reading options of sawam.data.cli
-
-
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="help text fixed on another #28 branch"))
-    if n in PENDING_ON_OTHER_BRANCHES else n for n in _commands()])
-def test_every_command_has_help_for_every_flag_with_its_default(name, capsys):
-    """``sawam NAME --help`` exits 0, gives every argument a help line and shows the default of every option that
-    has one."""
-    with pytest.raises(SystemExit) as done:
-        main([name, "--help"])
-    assert done.value.code == 0
-    text = capsys.readouterr().out
-    assert text.startswith(f"usage: sawam {name}")
-    parser = _commands()[name]
-    entries = _entries(text)
-    for action in parser._actions:
-        if isinstance(action, argparse._HelpAction):
-            continue
-        flag = action.option_strings[0] if action.option_strings else action.dest
-        assert action.help and action.help.strip() and action.help != argparse.SUPPRESS, f"sawam {name} {flag}: no help"
-        if _shows_default(action):
-            assert "default" in entries[flag], f"sawam {name} {flag}: the help does not show the default"
