@@ -142,3 +142,45 @@ def test_the_run_spec_refuses_init_with_resume(saved, tmp_path):
         RunSpec(cfg, "data", tmp_path, init=folder, resume=ResumePoint((tmp_path, {"step": 1}), ()))
     with pytest.raises(ValueError, match="without a verified checkpoint"):
         RunSpec(cfg, "data", tmp_path, resume=ResumePoint(None, ()))
+
+
+def test_under_torchrun_missing_statistics_are_refused_on_every_rank_and_saved_ones_used(tmp_path, monkeypatch):
+    """Before: rank 0 computed the statistics (a pass over every depth frame) while the other ranks waited in a
+    barrier under the process group's watchdog. Now no rank computes them under torchrun: each refuses at
+    once, naming `sawam stats`, and after it every rank reads the one-process statistics unchanged."""
+    from sawam.data import stats as S
+    from sawam.formats.lerobot import LeRobotWriter
+    from sawam.train.distributed import DistInfo
+    from tests.formats.rgbd_episodes import make_episodes
+
+    data = tmp_path / "lift"
+    with LeRobotWriter(data, fps=20, rgb_storage="image") as w:
+        for ep in make_episodes(2, steps=6, size=32):
+            w.add_episode(ep)
+    S.stats_path(data).unlink(missing_ok=True)
+    cfg = micro_config(**TRAIN)
+    for rank in (0, 1):
+        with pytest.raises(RuntimeError, match=rf"{data}: no up-to-date dataset statistics .*run `sawam stats "
+                                               rf"{data}` first"):
+            builder.load_data(data, cfg, DistInfo(rank=rank, world=2))
+    assert main(["stats", str(data)]) == 0
+    one = S.load_or_compute_stats(builder.open_dataset(data))  # what `sawam stats` saved, as one process reads it
+    monkeypatch.setattr(S, "compute_stats", lambda *a, **k: pytest.fail("computed under torchrun"))
+    for rank in (0, 1):
+        _, st = builder.load_data(data, cfg, DistInfo(rank=rank, world=2))
+        assert st.to_dict() == one.to_dict()
+
+
+def test_training_refuses_a_latent_cache_encoded_in_another_precision(dataset, tmp_path):
+    """The trainer encodes pixels in float32 on the CPU (bf16 autocast on CUDA with train.bf16): a cache
+    encoded under bf16 autocast is refused there, naming --encode-dtype."""
+    from sawam.data.latent_cache import LatentCache
+
+    cfg = micro_config(**TRAIN)
+    source, stats = builder.load_data(dataset, cfg)
+    policy = builder.new_policy(cfg, stats)
+    LatentCache.build(source, policy, cfg, tmp_path / "bf", augment=False, encode_dtype="bfloat16", progress=False)
+    with pytest.raises(ValueError, match=r"encoded in bfloat16, this run encodes in float32 .*--encode-dtype float32"):
+        builder.open_cache(tmp_path / "bf", source, policy, device="cpu")
+    assert builder.open_cache(tmp_path / "bf", source, policy, device="cuda").encode_dtype == "bfloat16"
+    assert builder.training_encode_dtype(cfg.replace(**{"train.bf16": False}), "cuda") == "float32"

@@ -17,8 +17,8 @@ time (images are not decoded where the source allows it) and keeps constant memo
 
 Statistics are saved as JSON next to the dataset (``<root>/meta/sawam_stats.json`` for LeRobot,
 ``<file>.sawam_stats.json`` for HDF5) with a fingerprint of the dataset files (sizes and mtimes);
-``load_or_compute_stats`` recomputes them when the dataset changed. ``DatasetStats.to_dict`` is what a
-checkpoint carries.
+``load_or_compute_stats`` recomputes them when the dataset changed (``cached_stats``: the saved ones when
+still up to date, else None). ``DatasetStats.to_dict`` is what a checkpoint carries.
 """
 from __future__ import annotations
 
@@ -236,20 +236,31 @@ def dataset_fingerprint(dataset_path) -> str:
     return h.hexdigest()[:20]
 
 
+def cached_stats(source: EpisodeSource, *, depth_mode: str = "log") -> DatasetStats | None:
+    """The saved statistics of ``source`` when they are up to date (fingerprint, every depth camera), else
+    None. Cheap: reads the JSON and stats the dataset's files."""
+    path, fp = stats_path(source.path), dataset_fingerprint(source.path)
+    if not path.is_file():
+        return None
+    try:
+        st = DatasetStats.load(path)
+    except ValueError as e:
+        warnings.warn(f"{e}; recomputing", stacklevel=3)
+        return None
+    need = set(getattr(source, "depth_cameras", ()))
+    if st.fingerprint != fp or not need <= set(st.depth):
+        return None
+    st.depth_mode = depth_mode
+    return st
+
+
 def load_or_compute_stats(source: EpisodeSource, *, depth_mode: str = "log", recompute: bool = False,
                           save: bool = True) -> DatasetStats:
     """Cached statistics of ``source``, recomputed if missing, stale (fingerprint) or lacking a camera."""
+    st = None if recompute else cached_stats(source, depth_mode=depth_mode)
+    if st is not None:
+        return st
     path, fp = stats_path(source.path), dataset_fingerprint(source.path)
-    if not recompute and path.is_file():
-        try:
-            st = DatasetStats.load(path)
-        except ValueError as e:
-            warnings.warn(f"{e}; recomputing", stacklevel=2)
-            st = None
-        need = set(getattr(source, "depth_cameras", ()))
-        if st is not None and st.fingerprint == fp and need <= set(st.depth):
-            st.depth_mode = depth_mode
-            return st
     st = compute_stats(source, depth_mode)
     st.fingerprint = fp
     if save:

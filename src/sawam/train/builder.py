@@ -26,10 +26,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from ..config import SAWAMConfig
 from ..data.latent_cache import LatentCache
 from ..data.samples import TrainingDataset, collate
-from ..data.stats import DatasetStats, load_or_compute_stats
+from ..data.stats import DatasetStats, cached_stats, load_or_compute_stats, stats_path
 from ..depth_fit import depth_codec_for
 from ..formats.dataset import open_dataset
 from ..formats.episode import EpisodeSource
@@ -157,14 +159,20 @@ def with_config(policy: SAWAMPolicy, cfg: SAWAMConfig, where: str = "policy") ->
 
 # ---------------------------------------------------------------- data and policy
 def load_data(data: str | Path, cfg: SAWAMConfig, info: DistInfo | None = None) -> tuple[EpisodeSource, DatasetStats]:
-    """The dataset and its statistics. Under torchrun rank 0 computes (or validates) the cached statistics
-    first and the other ranks then read them."""
+    """The dataset and its statistics: computed (one pass over every depth frame) and saved next to the
+    dataset on a first single-process run. Under torchrun every rank reads the saved ones, and when they are
+    missing or stale all ranks refuse at once (RuntimeError: run ``sawam stats DATA`` first), rather than
+    wait in a barrier, under the process group's watchdog, while rank 0 computes them."""
     info = info or DistInfo()
     source = open_dataset(data)
-    if info.is_main:
-        load_or_compute_stats(source, depth_mode=cfg.policy.depth_mode)
-    barrier(info)
-    return source, load_or_compute_stats(source, depth_mode=cfg.policy.depth_mode)
+    if not info.enabled:
+        return source, load_or_compute_stats(source, depth_mode=cfg.policy.depth_mode)
+    stats = cached_stats(source, depth_mode=cfg.policy.depth_mode)
+    if stats is None:
+        raise RuntimeError(f"{data}: no up-to-date dataset statistics at {stats_path(data)} (missing, or the "
+                           f"dataset changed since). Under torchrun they are not computed (one pass over every "
+                           f"depth frame, while the other ranks would wait): run `sawam stats {data}` first, once")
+    return source, stats
 
 
 def new_policy(cfg: SAWAMConfig, stats: DatasetStats) -> SAWAMPolicy:
@@ -210,21 +218,31 @@ def _write_run_files(spec: RunSpec, policy: SAWAMPolicy, stats: DatasetStats, sa
 
 
 # ---------------------------------------------------------------- cache and datasets
+def training_encode_dtype(cfg: SAWAMConfig, device: torch.device | str) -> str:
+    """The precision the trainer's tokenizer encodes pixels in on ``device`` (the step's bf16 autocast on CUDA
+    with ``train.bf16``, else float32): what a latent cache it trains from must have been encoded in."""
+    return "bfloat16" if torch.device(device).type == "cuda" and cfg.train.bf16 else "float32"
+
+
 def open_cache(path: str | Path | None, source: EpisodeSource, policy: SAWAMPolicy, *, draws: int | None = None,
-               progress: bool = True, log: Callable[[str], None] = _stderr) -> LatentCache | None:
-    """The latent cache at ``path`` for ``policy`` (None without a path). Absent or stale: refused
-    (FileNotFoundError / ValueError naming the difference), or with ``draws`` rebuilt there with that many
-    augmented draws per frame (seeded by ``policy.cfg.seed``)."""
+               device: torch.device | str = "cpu", progress: bool = True, log: Callable[[str], None] = _stderr
+               ) -> LatentCache | None:
+    """The latent cache at ``path`` for ``policy`` trained on ``device`` (None without a path). Absent, stale
+    or encoded in another precision (``training_encode_dtype``): refused (FileNotFoundError / ValueError naming
+    the difference), or with ``draws`` rebuilt there with that many augmented draws per frame (seeded by
+    ``policy.cfg.seed``, stored float32)."""
     if path is None:
         return None
-    cfg = policy.cfg
+    cfg, encode = policy.cfg, training_encode_dtype(policy.cfg, device)
     try:
-        return LatentCache.open(path, source=source, tokenizer=policy.tokenizer, codec=policy.codec, cfg=cfg)
+        return LatentCache.open(path, source=source, tokenizer=policy.tokenizer, codec=policy.codec, cfg=cfg,
+                                encode_dtype=encode)
     except (FileNotFoundError, ValueError):
         if draws is None:
             raise
     log(f"encoding the dataset into a latent cache ({draws} augmented draws per frame)")
-    return LatentCache.build(source, policy, cfg, path, n_draws=draws, seed=cfg.seed, progress=progress)
+    return LatentCache.build(source, policy, cfg, path, n_draws=draws, seed=cfg.seed, encode_dtype=encode,
+                             progress=progress)
 
 
 def training_sets(cfg: SAWAMConfig, source: EpisodeSource, cache: LatentCache | None = None
@@ -255,7 +273,8 @@ def build_run(spec: RunSpec, info: DistInfo | None = None, *, before_write: Call
             before_write()
         _write_run_files(spec, policy, stats, same, log)
     barrier(info)
-    cache = open_cache(spec.latent_cache, source, policy, draws=spec.cache_draws, progress=spec.progress, log=log)
+    cache = open_cache(spec.latent_cache, source, policy, draws=spec.cache_draws, device=info.device,
+                       progress=spec.progress, log=log)
     policy.use_text_embeddings(spec.text_cache or (cache.text_embeddings_path if cache else None),
                                require=sorted(set(cache.instructions)) if cache else ())
     train_set, val_set = training_sets(policy.cfg, source, cache)
