@@ -220,3 +220,19 @@ def test_the_command_takes_the_depth_codec_from_the_saved_statistics(tmp_path, c
     cache = LatentCache.open(tmp_path / "c", source=source, tokenizer=build_tokenizer(cfg.tokenizer), codec=codec,
                              cfg=cfg)
     assert cache.depth_codec().fingerprint() == codec.fingerprint() and cache.storage_dtype == "float16"
+
+
+def test_a_new_build_replaces_the_old_cache_only_once_complete(setup, tmp_path):
+    cfg, source, policy, root, one = setup
+    out = tmp_path / "c"
+    old = LatentCache.build(source, policy, cfg, out, augment=False, progress=False)
+    assert LatentCache.build(source, policy, cfg, out, n_draws=2, batch_size=16, shard=(0, 2), progress=False) is None
+    kw = dict(source=source, tokenizer=policy.tokenizer, codec=policy.codec, cfg=cfg)
+    assert not LatentCache.open(out, **kw).augmented and (out / old.shards[0]).is_dir()  # the old one still serves
+    new = LatentCache.build(source, policy, cfg, out, n_draws=2, batch_size=16, shard=(1, 2), progress=False)
+    assert LatentCache.open(out, **kw).n_draws == 2 and not (out / old.shards[0]).exists()  # then is deleted
+    assert sorted(p.name for p in (out / "shards").iterdir()) == sorted(s.split("/")[1] for s in new.shards)
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    with pytest.raises(ValueError, match="exists and is not a latent cache folder"):
+        LatentCache.build(source, policy, cfg, tmp_path / "mine", augment=False, progress=False)

@@ -156,6 +156,8 @@ def test_cache_command_builds_latents_codec_and_text(tmp_path, monkeypatch, caps
     summary = json.loads(out.out[out.out.index("{"):])
     assert summary["draws"] == 2 and summary["steps"] == 28 and summary["kind"] == "frame"
     assert "fitting the depth codec" in out.out and "[sawam cache] episode 3/3" in out.err
+    plan = "[sawam cache] the cache: 28 samples x 2 draws x 2,048 B per sample (float16"  # printed first
+    assert out.err.index(plan) < out.err.index("episode 1/3") and summary["storage_dtype"] == "float16"
     cfg = preset("tiny").replace(**sets)
     codec = DepthCodec.from_dict(json.loads((tmp_path / "c" / "manifest.json").read_text())["codec"])
     assert (codec.mode, codec.fill) == ("log", "near")  # the config's (sawam.depth_fit), fill rule included

@@ -67,19 +67,20 @@ def pending_note(folder: Path) -> str:
 class ShardJob:
     """Encode episodes ``episodes = (e0, e1)`` of ``source`` into ``folder`` (module docstring).
 
-    ``enc``: the slot encoder; ``steps_per_call``: time steps (cache rows) per tokenizer call; ``frame_chunk``:
+    ``enc``: the slot encoder; ``label``: what progress lines start with; ``steps_per_call``: time steps (cache rows) per tokenizer call; ``frame_chunk``:
     frames per image conversion; ``draws``: ``(n_draws, augment, seed, crop_area)``."""
 
     def __init__(self, source, enc, cfg, codec, folder: Path, *, plan_id: str, episodes: tuple[int, int],
                  draws: tuple[int, bool, int, float], steps_per_call: int, frame_chunk: int, storage_dtype: str,
-                 encode_dtype: str, progress: bool = True, log: Callable[[str], None] = _stderr) -> None:
+                 encode_dtype: str, progress: bool = True, log: Callable[[str], None] = _stderr,
+                 label: str = "") -> None:
         self.source, self.enc, self.cfg, self.codec, self.final = source, enc, cfg, codec, Path(folder)
         self.partial = self.final.with_name(self.final.name + ".partial")
         self.plan_id, (self.e0, self.e1) = plan_id, episodes
         self.n_draws, self.augment, self.seed, self.crop_area = draws
         self.step, self.frame_chunk = max(1, int(steps_per_call)), max(1, int(frame_chunk))
         self.storage_dtype, self.encode_dtype = storage_dtype, encode_dtype
-        self.progress, self.log = progress, log
+        self.progress, self.log, self.label = progress, log, label  # label: "shard i/n: " in progress lines
         lengths = [int(n) for n in source.lengths()]
         self.lengths = lengths[self.e0:self.e1]
         self.offsets = np.concatenate([[0], np.cumsum(self.lengths)]).astype(np.int64)
@@ -158,7 +159,7 @@ class ShardJob:
             encoded += ep.length * self.n_draws
             if self.progress and (time.perf_counter() - shown > 2.0 or k + 1 == self.e1 - self.e0):
                 shown = time.perf_counter()
-                print(f"[sawam cache] {self.final.name}: episode {k + 1}/{self.e1 - self.e0}: "
+                print(f"[sawam cache] {self.label}episode {k + 1}/{self.e1 - self.e0}: "
                       f"{off + ep.length}/{self.offsets[-1]} steps x {self.n_draws} draws "
                       f"({encoded / max(shown - t0, 1e-9):.1f} steps/s)", file=sys.stderr, flush=True)
         del lat, acts, prop

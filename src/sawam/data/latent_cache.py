@@ -285,7 +285,8 @@ class LatentCache:
                          episodes=ranges[j], draws=(n_draws, bool(augment), seed, crop_area),
                          steps_per_call=clips_per_call or enc.cache_steps(batch_size),
                          frame_chunk=max(1, batch_size // len(plan["frame_slots"])), storage_dtype=storage_dtype,
-                         encode_dtype=plan["encode_dtype"], progress=progress, log=log) for j in range(n)]
+                         encode_dtype=plan["encode_dtype"], progress=progress, log=log,
+                         label="" if n == 1 else f"shard {j}/{n}: ") for j in range(n)]
         mine = storage_plan(cfg, sum(lengths[slice(*ranges[i])]), n_draws, storage_dtype)
         if progress:
             log(f"[sawam cache] the cache: {whole.describe()}; shard {i}/{n} (episodes {ranges[i][0]}-"
