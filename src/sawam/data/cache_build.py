@@ -67,8 +67,9 @@ def pending_note(folder: Path) -> str:
 class ShardJob:
     """Encode episodes ``episodes = (e0, e1)`` of ``source`` into ``folder`` (module docstring).
 
-    ``enc``: the slot encoder; ``label``: what progress lines start with; ``steps_per_call``: time steps (cache rows) per tokenizer call; ``frame_chunk``:
-    frames per image conversion; ``draws``: ``(n_draws, augment, seed, crop_area)``."""
+    ``enc``: the slot encoder; ``steps_per_call``: time steps (cache rows) per tokenizer call; ``frame_chunk``:
+    frames per image conversion; ``draws``: ``(n_draws, augment, seed, crop_area)``; ``label``: what the
+    progress lines start with."""
 
     def __init__(self, source, enc, cfg, codec, folder: Path, *, plan_id: str, episodes: tuple[int, int],
                  draws: tuple[int, bool, int, float], steps_per_call: int, frame_chunk: int, storage_dtype: str,
@@ -114,8 +115,8 @@ class ShardJob:
         if self.partial.exists():
             shutil.rmtree(self.partial)
         self.partial.mkdir(parents=True)
-        np.lib.format.open_memmap(self.partial / "latents.npy", mode="w+", dtype=storage_numpy_dtype(self.storage_dtype),
-                                  shape=self.shape).flush()
+        np.lib.format.open_memmap(self.partial / "latents.npy", mode="w+",
+                                  dtype=storage_numpy_dtype(self.storage_dtype), shape=self.shape).flush()
         st = {"plan": self.plan_id, "episodes": [self.e0, self.e1], "done": 0, "success": [], "instruction": [],
               "max_abs": 0.0}
         write_json(self.partial / "progress.json", st)
@@ -144,7 +145,8 @@ class ShardJob:
         for k in range(st["done"], self.e1 - self.e0):
             e, ep = self.e0 + k, self.source.episode(self.e0 + k)
             if ep.length != self.lengths[k]:
-                raise ValueError(f"{self.source.path}: episode {e} has {ep.length} steps, lengths() said {self.lengths[k]}")
+                raise ValueError(f"{self.source.path}: episode {e} has {ep.length} steps, lengths() said "
+                                 f"{self.lengths[k]}")
             if acts is None:
                 acts, prop = self._vectors(ep)
             off = int(self.offsets[k])
@@ -186,8 +188,8 @@ class ShardJob:
             blank = self.enc.cache_blank()
         if blank is not None:
             np.save(self.partial / "blank.npy", to_storage(blank, self.storage_dtype, f"{self.final.name}: blank")[0])
-        meta = {**{k: v for k, v in st.items() if k != "done"}, "steps": int(self.offsets[-1]), "shape": list(self.shape),
-                "blank": blank is not None}
+        meta = {**{k: v for k, v in st.items() if k != "done"}, "steps": int(self.offsets[-1]),
+                "shape": list(self.shape), "blank": blank is not None}
         write_json(self.partial / "shard.json", meta)
         (self.partial / "progress.json").unlink()
         fsync_dir(self.partial)

@@ -13,8 +13,9 @@
 statistics (``sawam stats``) when up to date, else is fitted on ``--data`` (streamed percentiles, the
 preset's depth mode; every shard fits the same one); it is recorded in the cache manifest
 (``LatentCache.depth_codec()``) so training can use exactly it. The text embeddings land in
-``DIR/text_embeddings.safetensors`` (written with the manifest, by the process finishing the last shard). ``--dry-run`` prints the storage plan (samples x draws x bytes per
-sample, ``sawam.data.latent_cache.storage_plan``) and exits; with ``--steps N`` it needs no ``--data``.
+``DIR/text_embeddings.safetensors`` (written with the manifest, by the process finishing the last shard).
+``--dry-run`` prints the storage plan (samples x draws x bytes per sample,
+``sawam.data.latent_cache.storage_plan``) and exits; with ``--steps N`` it needs no ``--data``.
 Register with ``register(subparsers)``; heavy imports happen inside.
 """
 from __future__ import annotations
