@@ -236,3 +236,40 @@ def test_a_new_build_replaces_the_old_cache_only_once_complete(setup, tmp_path):
     (tmp_path / "mine" / "notes.txt").write_text("keep")
     with pytest.raises(ValueError, match="exists and is not a latent cache folder"):
         LatentCache.build(source, policy, cfg, tmp_path / "mine", augment=False, progress=False)
+
+
+def test_torchrun_two_processes_write_one_cache_equal_to_one_process(tmp_path):
+    """`torchrun --nproc-per-node 2 -m sawam.cli cache` on CPU: both ranks run at once (no process group is
+    needed: each writes its shard, the one finishing last writes the manifest); the cache equals a one-process
+    build of the same dataset within float tolerance."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from sawam.formats.dataset import open_dataset
+    from sawam.formats.lerobot import LeRobotWriter
+    from tests.formats.rgbd_episodes import make_episodes
+
+    data = tmp_path / "lift"
+    with LeRobotWriter(data, fps=20, rgb_storage="image") as w:
+        for ep in make_episodes(3, steps=5, size=32):
+            w.add_episode(ep)
+    source, cfg = open_dataset(data), micro_config()
+    codec = fit_codec(source)
+    policy = SAWAMPolicy.build(cfg, codec=codec)
+    policy.save_pretrained(tmp_path / "policy")
+    policy = SAWAMPolicy.from_pretrained(tmp_path / "policy")
+    repo = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1",
+           "PYTHONPATH": os.pathsep.join([str(repo / "src"), str(repo)])}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "sawam.cli",
+           "cache", "--policy", str(tmp_path / "policy"), "--data", str(data), "--out", str(tmp_path / "c"),
+           "--draws", "2", "--device", "cpu", "--no-text", "--quiet", "--storage-dtype", "float32"]
+    out = subprocess.run(cmd, env=env, cwd=repo, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    kw = dict(source=source, tokenizer=policy.tokenizer, codec=policy.codec, cfg=cfg)
+    two = LatentCache.open(tmp_path / "c", **kw)
+    one = LatentCache.build(source, policy, cfg, tmp_path / "one", n_draws=2, progress=False)
+    assert len(two.shards) == 2 and two.manifest["shards"][1]["episodes"] == [1, 3]
+    assert torch.allclose(_all(two), _all(one), atol=1e-6, rtol=0)

@@ -265,7 +265,8 @@ def build_run(spec: RunSpec, info: DistInfo | None = None, *, before_write: Call
     same policy and datasets; only rank 0 writes."""
     info = info or DistInfo()
     if spec.cache_draws is not None and info.world > 1:
-        raise ValueError("building a latent cache under torchrun is not supported: build it first with sawam cache")
+        raise ValueError("training does not build its latent cache under torchrun: build it first with sawam cache "
+                         "(sharded over the GPUs: torchrun --nproc_per_node N -m sawam.cli cache ...)")
     source, stats = load_data(spec.data, spec.cfg, info)
     policy, same = _policy(spec, stats)
     if info.is_main:
