@@ -55,9 +55,9 @@ def test_validation_errors_are_specific():
         tiny.replace(**{"policy.action_horizon": 200, "policy.n_exec": 1})
     with pytest.raises(ValueError, match="text.dim"):
         tiny.replace(**{"text.dim": 512})
-    with pytest.raises(TypeError, match=r"config.policy.cameras: expected a list, got 'wrist,agentview'"):
+    with pytest.raises(TypeError, match=r"config.policy.cameras: expected a list of strings, got 'wrist,agentview'"):
         tiny.replace(**{"policy.cameras": "wrist,agentview"})  # not the characters of the string
-    with pytest.raises(TypeError, match="config.policy.image_size: expected a list, got 64"):
+    with pytest.raises(TypeError, match="config.policy.image_size: expected a list of 2 integers, got 64"):
         tiny.replace(**{"policy.image_size": 64})
     with pytest.raises(KeyError, match="unknown fields"):
         SAWAMConfig.from_dict({**tiny.to_dict(), "extra": 1})

@@ -20,7 +20,7 @@ from .analysis import cli as analysis_cli
 from .config import PRESETS, preset
 from .data import cache_cli
 from .data import cli as data_cli
-from .overrides import parse_overrides
+from .overrides import add_set_flag, apply_overrides
 from .serve import cli as serve_cli
 from .sim import cli as sim_cli
 from .synthetic import synthetic_observation
@@ -32,9 +32,39 @@ QUIET_COMMANDS = ("presets", "config")  # no torch work: no thread choice to pri
 COMMAND_MODULES = (demo_cli, data_cli, cache_cli, train_cli, sim_cli, serve_cli, analysis_cli)
 
 
+# what a command raises for bad input (a file, key, camera or value it names): exit 2 with the command's prefix
+USAGE_ERRORS = (KeyError, ValueError, OSError, TypeError, RuntimeError)
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Every flag's help line ends with its default (unless the line names it already, or there is none)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (not action.option_strings or default in (None, False, [], argparse.SUPPRESS) or "default" in text
+                or isinstance(action, argparse._HelpAction)):
+            return text
+        return f"{text} (default: %(default)s)" if text else "(default: %(default)s)"
+
+
+class Parser(argparse.ArgumentParser):
+    """The parser of ``sawam`` and of each of its commands: help lines show defaults."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def error_message(e: BaseException) -> str:
+    """``e`` as a person reads it: a KeyError's message without the quotes of its repr."""
+    if isinstance(e, KeyError) and len(e.args) == 1 and isinstance(e.args[0], str):
+        return e.args[0]
+    return str(e) or type(e).__name__
+
+
 def _config(args):
-    cfg = preset(args.preset)
-    return cfg.replace(**parse_overrides(args.set)) if args.set else cfg
+    return apply_overrides(preset(args.preset), args.set)
 
 
 def cmd_presets(args) -> int:
@@ -92,23 +122,29 @@ def cmd_predict(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sawam", description="Spatially Aware World Action Models")
+    parser = Parser(prog="sawam", description="Spatially Aware World Action Models")
     parser.add_argument("--threads", dest="torch_threads", type=int, default=None, metavar="N",
                         help="torch threads for this command (default: the free cores, never more; "
                              "also SAWAM_THREADS, OMP_NUM_THREADS)")
-    sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser("presets", help="list the named presets").set_defaults(fn=cmd_presets)
-    p = sub.add_parser("config", help="print a resolved config")
-    p.add_argument("preset")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dotted override (JSON value)")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
+    sub.add_parser("presets", help="list the named presets",
+                   description="List the named presets (sawam.config.PRESETS), one line each: cameras, depth codec, "
+                               "image size, action chunk (horizon/executed), slots and DiT size. "
+                               "sawam config PRESET prints one in full.").set_defaults(fn=cmd_presets)
+    p = sub.add_parser("config", help="print a resolved config",
+                       description="Print a preset's config, with the --set overrides applied, as validated JSON.")
+    p.add_argument("preset", help=f"one of {', '.join(PRESETS)}")
+    add_set_flag(p)
     p.set_defaults(fn=cmd_config)
-    p = sub.add_parser("predict", help="predict one chunk on a synthetic RGB-D observation")
-    p.add_argument("--preset", default="tiny")
-    p.add_argument("--policy", help="a saved policy folder instead of a fresh preset")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--seed", type=int, default=0)
+    p = sub.add_parser("predict", help="predict one chunk on a synthetic RGB-D observation",
+                       description="Build a preset (random weights) or load a saved policy, predict one action "
+                                   "chunk on a synthetic RGB-D observation, print the actions and timings.")
+    p.add_argument("--preset", default="tiny", help=f"the config of a fresh policy: {', '.join(PRESETS)}")
+    p.add_argument("--policy", help="a saved policy folder (RUN/policy) instead of a fresh preset")
+    add_set_flag(p, "dotted override of the --preset config")
+    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic observation and of the sampler")
     p.add_argument("--future", action="store_true", help="also decode the predicted future RGB-D")
-    p.add_argument("--save", help="save the policy folder here")
+    p.add_argument("--save", metavar="DIR", help="save the policy folder here")
     p.set_defaults(fn=cmd_predict)
     for module in COMMAND_MODULES:
         module.register(sub)
@@ -121,10 +157,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command not in QUIET_COMMANDS:
             apply_threads(args.torch_threads, announce=lambda msg: print(msg, file=sys.stderr))
         return args.fn(args)
-    except (KeyError, ValueError, FileNotFoundError, TypeError, RuntimeError) as e:
+    except USAGE_ERRORS as e:
         if os.environ.get("SAWAM_DEBUG"):
             raise
-        print(f"sawam {args.command}: error: {e}  (SAWAM_DEBUG=1 shows the traceback)", file=sys.stderr)
+        print(f"sawam {args.command}: error: {error_message(e)}  (SAWAM_DEBUG=1 shows the traceback)",
+              file=sys.stderr)
         return 2
 
 

@@ -24,6 +24,7 @@ from typing import Any, Literal
 
 from .depth import FILLS, MODES
 from .layout import LatentLayout
+from .names import close_match_hint
 
 WAN21_LATENTS_MEAN = (-0.7571, -0.7089, -0.9113, 0.1075, -0.1745, 0.9653, -0.1517, 1.5508,
                       0.4134, -0.0715, 0.5517, -0.3632, -0.1922, -0.9497, 0.2503, -0.2921)
@@ -424,16 +425,24 @@ class SAWAMConfig:
         """Dotted overrides, e.g. ``replace(**{"policy.with_depth": False, "diffusion.num_steps": 10})``."""
         d = self.to_dict()
         for key, value in overrides.items():
-            node, *path = key.split(".")
+            field_type(key)  # KeyError naming an unknown key (and a close match)
+            *sections, last = key.split(".")
             target = d
-            for part in [node, *path][:-1]:
-                if not isinstance(target.get(part), dict):
-                    raise KeyError(f"unknown config section {part!r} in {key!r}")
+            for part in sections:
                 target = target[part]
-            if [node, *path][-1] not in target:
-                raise KeyError(f"unknown config field {key!r}")
-            target[[node, *path][-1]] = value
+            target[last] = value
         return SAWAMConfig.from_dict(d)
+
+
+# what a trained policy's config may change (sawam train --init, builder.with_config): a field equal to an entry,
+# or under one ending in "."; its weights, tokenizer, layout, text encoder and normalisation fix the rest
+RECONFIGURABLE = ("train.", "diffusion.", "seed", "name", "from_scratch", "policy.n_exec", "policy.action_space",
+                  "policy.depth_fill")
+
+
+def reconfigurable_text() -> str:
+    """:data:`RECONFIGURABLE` as docs and help list it: ``train.*, diffusion.*, seed, ...``."""
+    return ", ".join(f"{r}*" if r.endswith(".") else r for r in RECONFIGURABLE)
 
 
 PRETRAINED_SETTINGS = {"dit": "dit_weights", "tokenizer": "tokenizer.weights"}
@@ -464,21 +473,92 @@ def _build(cls, data: Mapping[str, Any], where: str):
     return cls(**kwargs)
 
 
+class FieldTypeError(TypeError, ValueError):
+    """A config value of the wrong type: ``key`` (dotted, e.g. ``train.max_steps``), what was ``expected`` (in
+    words: "an integer") and the ``value`` given. Its message names all three."""
+
+    def __init__(self, where: str, expected: str, value: Any, hint: str = "") -> None:
+        self.key, self.expected, self.value = where.partition(".")[2] or where, expected, value
+        super().__init__(f"{where}: expected {expected}, got {value!r}{hint}")
+
+
+def expected_type(tp) -> str:
+    """A field type in words, as the type errors name it (``int`` -> "an integer")."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(map(repr, args))
+    if origin is tuple:
+        n = "" if len(args) == 2 and args[1] is Ellipsis else f"{len(args)} "
+        return f"a list of {n}{_plural(args[0]) if args else 'values'}"
+    if origin in (typing.Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        return f"{expected_type(inner[0])} or null"
+    return _WORDS.get(tp, getattr(tp, "__name__", str(tp)))
+
+
+_WORDS = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
+_PLURALS = {int: "integers", float: "numbers", bool: "booleans (true / false)", str: "strings"}
+
+
+def _plural(tp) -> str:
+    return _PLURALS.get(tp, expected_type(tp))
+
+
 def _coerce(tp, value, where: str):
+    """``value`` as a field of type ``tp`` (a list becomes a tuple, an integer a float); a value of another
+    type: :class:`FieldTypeError` naming ``where``, the expected type and the value."""
     if dataclasses.is_dataclass(tp):
         return _build(tp, value, where)
-    origin = typing.get_origin(tp)
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin is tuple:
         if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
-            raise TypeError(f"{where}: expected a list, got {value!r} "
-                            f"(on the command line, JSON: --set {where.partition('.')[2]}='[\"a\", \"b\"]')")
-        return tuple(value)
-    if origin in (typing.Union, types.UnionType) and value is not None:
-        inner = [a for a in typing.get_args(tp) if a is not type(None)]
-        return _coerce(inner[0], value, where)
-    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+            raise FieldTypeError(where, expected_type(tp), value,
+                                 f" (on the command line, JSON: --set {where.partition('.')[2]}='[\"a\", \"b\"]')")
+        items = tuple(value)
+        fixed = not (len(args) == 2 and args[1] is Ellipsis)
+        if fixed and len(items) != len(args):
+            raise FieldTypeError(where, expected_type(tp), value)
+        try:
+            return tuple(_coerce(args[i] if fixed else args[0], v, where) for i, v in enumerate(items))
+        except FieldTypeError:
+            raise FieldTypeError(where, expected_type(tp), value) from None
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        try:
+            return _coerce(inner[0], value, where)
+        except FieldTypeError:
+            raise FieldTypeError(where, expected_type(tp), value) from None
+    if origin is Literal:
+        if value not in args:
+            raise FieldTypeError(where, expected_type(tp), value)
+        return value
+    if tp is bool and not isinstance(value, bool):
+        raise FieldTypeError(where, expected_type(tp), value)
+    if tp is int and (isinstance(value, bool) or not isinstance(value, int)):
+        raise FieldTypeError(where, expected_type(tp), value)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise FieldTypeError(where, expected_type(tp), value)
         return float(value)
+    if tp is str and not isinstance(value, str):
+        raise FieldTypeError(where, expected_type(tp), value)
     return value
+
+
+def field_type(key: str):
+    """The type of the config field at the dotted ``key`` (``"train.max_steps"`` -> ``int``); KeyError naming
+    the key (and a close match) when there is none."""
+    cls = SAWAMConfig
+    parts = key.split(".")
+    for i, part in enumerate(parts):
+        hints = typing.get_type_hints(cls)
+        if part not in hints or not dataclasses.is_dataclass(cls):
+            names = [".".join([*parts[:i], n]) for n in hints]
+            raise KeyError(f"unknown config field {key!r}{close_match_hint('.'.join(parts[:i + 1]), names)}")
+        cls = hints[part]
+    return cls
 
 
 # ----------------------------------------------------------------------------- presets
@@ -534,5 +614,5 @@ PRESETS = {
 def preset(name: str) -> SAWAMConfig:
     """A named, validated preset: one of ``PRESETS``."""
     if name not in PRESETS:
-        raise KeyError(f"unknown preset {name!r}; presets: {sorted(PRESETS)}")
+        raise KeyError(f"unknown preset {name!r}{close_match_hint(name, PRESETS)}; presets: {sorted(PRESETS)}")
     return PRESETS[name]().validate()

@@ -39,6 +39,18 @@ from .transforms import PolicyInputs, PolicyOutputs
 FORMAT_VERSION = 1
 
 
+def require_policy_folder(path: str | Path, flag: str = "") -> Path:
+    """``path`` when it is a saved policy folder (``sawam.json`` and ``config.json``); else FileNotFoundError
+    naming ``flag`` and the missing file, with "did you mean RUN/policy?" for a training run's folder."""
+    path, where = Path(path), f"{flag} {path}" if flag else str(path)
+    missing = [n for n in ("sawam.json", "config.json") if not (path / n).is_file()]
+    if missing:
+        hint = f"; did you mean {path / 'policy'}? (a training run keeps its policy there)" \
+            if (path / "policy" / "sawam.json").is_file() else ""
+        raise FileNotFoundError(f"{where}: not a sawam policy folder ({path / missing[0]} is missing){hint}")
+    return path
+
+
 class SAWAMPolicy(nn.Module):
     """Tokenizer + denoiser + normalisation + depth codec + instruction embedder, wired (module docstring)."""
 
@@ -311,9 +323,7 @@ class SAWAMPolicy(nn.Module):
         from .models.denoiser import Denoiser
         from .models.tokenizer import WanTokenizer
 
-        path = Path(path)
-        if not (path / "config.json").is_file():
-            raise FileNotFoundError(f"{path}: not a sawam policy folder (no config.json)")
+        path = require_policy_folder(path)
         meta = read_json(path / "sawam.json")
         if meta.get("format_version") != FORMAT_VERSION:
             raise ValueError(f"{path}: policy format {meta.get('format_version')} is not {FORMAT_VERSION}")

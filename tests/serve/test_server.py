@@ -181,6 +181,20 @@ def test_malformed_bodies_tokens_and_sizes(http, policy, obs):
     assert r.status_code == 200 and http.get("/health").json()["status"] == "ok"
 
 
+def test_a_token_sent_to_a_server_without_one_is_refused(policy, obs):
+    """A client that sends a token believes it talks to an authenticated server: refused (401), never silently
+    accepted; the same request without the header is served."""
+    ok = raw(obs, seed=0)
+    with TestClient(create_app(policy)) as tc:
+        r = post(tc, ok, token=TOKEN)
+        assert r.status_code == 401 and "started without a token" in r.json()["error"]["message"], r.text
+        assert tc.get("/metadata", headers={"Authorization": "Bearer x"}).status_code == 401
+        assert post(tc, ok, token=None).status_code == 200
+        with pytest.raises(PolicyServerError, match="without a token") as e:
+            PolicyClient(http_client=tc, token=TOKEN).predict_chunk(obs)
+        assert e.value.status == 401
+
+
 def test_client_raises_server_errors(client, obs):
     with pytest.raises(PolicyServerError, match="no camera 'agentview'") as e:
         client.predict_chunk({**obs, "rgb": {"wrist": obs["rgb"]["wrist"]}})

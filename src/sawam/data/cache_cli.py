@@ -17,27 +17,30 @@ import json
 import time
 from pathlib import Path
 
-from ..overrides import parse_overrides
+from ..overrides import add_set_flag, apply_overrides
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("cache", help="pre-encode a dataset into a latent cache (+ text embeddings)")
+    p = subparsers.add_parser("cache", help="pre-encode a dataset into a latent cache (+ text embeddings)",
+                              description="Encode every frame of a dataset once with the frozen tokenizer (and "
+                                          "every instruction with the text encoder) into a cache folder that "
+                                          "sawam train --latent-cache reads instead of pixels.")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--policy", help="a saved policy folder (tokenizer, depth codec and config)")
+    src.add_argument("--policy", help="a saved policy folder, RUN/policy (tokenizer, depth codec and config)")
     src.add_argument("--preset", help="a named preset (its tokenizer; the codec is fitted on --data)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dotted config override")
+    add_set_flag(p)
     p.add_argument("--data", required=True, help="a LeRobot v3 folder or an HDF5 file")
     p.add_argument("--mapping", help="HDF5 key-mapping preset (see sawam.formats.hdf5.HDF5Mapping.preset)")
     p.add_argument("--out", required=True, help="the cache folder to write (replaced atomically)")
-    p.add_argument("--draws", type=int, default=1, help="augmented draws per frame (default 1)")
+    p.add_argument("--draws", type=int, default=1, help="augmented draws per frame")
     p.add_argument("--no-augment", action="store_true", help="cache the test-time centre crop instead")
     p.add_argument("--seed", type=int, default=0, help="seed of the augmentation draws (= the dataset seed)")
     p.add_argument("--batch-size", type=int, default=64, help="images per tokenizer call")
-    p.add_argument("--dtype", choices=("float32", "float16"), default="float32")
+    p.add_argument("--dtype", choices=("float32", "float16"), default="float32", help="latent storage type")
     p.add_argument("--codec", help="a depth_codec.json to use with --preset")
-    p.add_argument("--device", default=None, help="default: cuda when available, else cpu")
+    p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--no-text", action="store_true", help="skip the text embedding cache")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(fn=cmd_cache)
 
 
@@ -62,20 +65,15 @@ def _setup(args):
 
     if args.policy:
         from ..models.tokenizer import WanTokenizer
+        from ..policy import require_policy_folder
 
-        root = Path(args.policy)
-        if not (root / "config.json").is_file():
-            raise FileNotFoundError(f"{root}: not a sawam policy folder (no config.json)")
-        cfg = SAWAMConfig.from_dict(read_json(root / "config.json"))
-        if args.set:
-            cfg = cfg.replace(**parse_overrides(args.set))
+        root = require_policy_folder(args.policy, "--policy")
+        cfg = apply_overrides(SAWAMConfig.from_dict(read_json(root / "config.json")), args.set)
         codec = DepthCodec.load(root / "depth_codec.json") if (root / "depth_codec.json").is_file() else None
         return cfg, WanTokenizer.from_pretrained(root / "tokenizer"), codec
     from ..models.tokenizer import build_tokenizer
 
-    cfg = preset(args.preset)
-    if args.set:
-        cfg = cfg.replace(**parse_overrides(args.set))
+    cfg = apply_overrides(preset(args.preset), args.set)
     cfg.require_pretrained(parts=("tokenizer",))  # latents of a random Wan2.1 VAE: only with from_scratch=true
     codec = DepthCodec.load(args.codec) if args.codec else None
     return cfg, build_tokenizer(cfg.tokenizer), codec

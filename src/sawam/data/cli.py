@@ -35,8 +35,9 @@ def add_read_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--cameras", help="comma-separated subset of cameras to read")
     g.add_argument("--instruction", help="instruction text for demos whose file has none")
     g.add_argument("--flip", action=argparse.BooleanOptionalAction, default=None, help="flip images (and depth)")
-    g.add_argument("--flip-mode", choices=("vertical", "rot180"))
-    g.add_argument("--depth-unit", choices=("m", "mm", "normalized-robosuite"))
+    g.add_argument("--flip-mode", choices=("vertical", "rot180"), help="how --flip flips (default: the mapping's)")
+    g.add_argument("--depth-unit", choices=("m", "mm", "normalized-robosuite"),
+                   help="unit of the file's depth (default: the mapping's, else metres)")
     g.add_argument("--depth-near", type=float, help="near clip plane [m] for normalized-robosuite depth")
     g.add_argument("--depth-far", type=float, help="far clip plane [m] for normalized-robosuite depth")
     g.add_argument("--proprio-keys", help="comma-separated obs keys concatenated into proprio")
@@ -238,35 +239,44 @@ def cmd_inspect(args) -> int:
 
 def register(subparsers) -> None:
     """Add ``convert``, ``stats`` and ``inspect`` to an ``argparse`` subparsers object (``fn`` default set)."""
-    p = subparsers.add_parser("convert", help="convert robomimic-style HDF5 <-> LeRobot v3 (atomic)")
+    p = subparsers.add_parser("convert", help="convert robomimic-style HDF5 <-> LeRobot v3 (atomic)",
+                              description="Convert a dataset between robomimic-style HDF5 and LeRobot v3 (RGB, "
+                                          "metric depth, proprio, actions); the destination is written to a "
+                                          "temporary path and renamed. docs/datasets.md.")
     p.add_argument("src", help="source: LeRobot v3 folder or .hdf5/.h5 file")
     p.add_argument("dst", help="destination (written to a temporary path, then renamed)")
     p.add_argument("--to", choices=("lerobot", "hdf5"),
                    help="output format (default: hdf5 for .hdf5/.h5, else lerobot)")
     p.add_argument("--fps", type=int, help="frames per second (default: the source's)")
-    p.add_argument("--robot-type", default="panda")
+    p.add_argument("--robot-type", default="panda", help="robot_type recorded in a LeRobot dataset's info.json")
     p.add_argument("--rgb-storage", choices=("video", "image"), default="video",
                    help="LeRobot RGB: H.264 mp4 (lossy, small) or PNG in parquet (exact)")
     p.add_argument("--depth-storage", choices=("float32", "uint16_mm"), default="float32",
                    help="LeRobot depth: float32 metres (exact) or uint16 millimetres (1 mm steps)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing destination")
     p.add_argument("--no-stats", action="store_true", help="do not compute the statistics JSON afterwards")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_read_options(p)
     p.set_defaults(fn=cmd_convert)
 
-    p = subparsers.add_parser("stats", help="compute (or load) dataset statistics, saved next to the dataset")
-    p.add_argument("path")
+    p = subparsers.add_parser("stats", help="compute (or load) dataset statistics, saved next to the dataset",
+                              description="Compute the dataset statistics training normalises with (action and "
+                                          "proprio ranges, depth bounds per camera), saved next to the dataset and "
+                                          "reused while its files are unchanged.")
+    p.add_argument("path", help="LeRobot v3 folder or .hdf5/.h5 file")
     p.add_argument("--recompute", action="store_true", help="ignore the saved statistics")
-    p.add_argument("--depth-mode", choices=("log", "linear", "inverse"), default="log")
+    p.add_argument("--depth-mode", choices=("log", "linear", "inverse"), default="log",
+                   help="depth codec the bounds are reported for (policy.depth_mode of the config)")
     p.add_argument("--json", action="store_true", help="print the statistics JSON")
     add_read_options(p)
     p.set_defaults(fn=cmd_stats)
 
-    p = subparsers.add_parser("inspect", help="print episodes, cameras, depth/action ranges; render a contact sheet")
-    p.add_argument("path")
+    p = subparsers.add_parser("inspect", help="print episodes, cameras, depth/action ranges; render a contact sheet",
+                              description="Check a dataset before training: episodes, cameras and their image "
+                                          "sizes, depth and action ranges; --sheet renders RGB and depth frames.")
+    p.add_argument("path", help="LeRobot v3 folder or .hdf5/.h5 file")
     p.add_argument("--sheet", metavar="PNG", help="write a contact sheet of RGB and colour-mapped depth")
-    p.add_argument("--episodes", default="0", help="comma-separated episodes for the sheet (default 0)")
+    p.add_argument("--episodes", default="0", help="comma-separated episodes for the sheet")
     p.add_argument("--frames", type=int, default=4, help="steps per camera row in the sheet")
     p.add_argument("--list", type=int, default=10, help="how many episodes to list")
     add_read_options(p)

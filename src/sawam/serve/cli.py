@@ -37,15 +37,19 @@ LIMIT_HELP = {
 
 def register(subparsers) -> argparse.ArgumentParser:
     """Add the ``serve`` subcommand to ``sawam``'s subparsers; it runs :func:`cmd_serve`."""
-    p = subparsers.add_parser("serve", help="serve a policy over HTTP (POST /act, /reset; GET /health, /metadata)")
+    p = subparsers.add_parser("serve", help="serve a policy over HTTP (POST /act, /reset; GET /health, /metadata)",
+                              description="Serve a saved policy over HTTP to a robot or a separate simulator "
+                                          "(sawam.client.PolicyClient); every request is bounded by the limits "
+                                          "below. docs/serving.md.")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--policy", help="a saved policy folder (SAWAMPolicy.save_pretrained)")
+    src.add_argument("--policy", help="a saved policy folder (RUN/policy; SAWAMPolicy.save_pretrained)")
     src.add_argument("--preset", help="serve a freshly initialised preset instead (random weights)")
     p.add_argument("--from-scratch", action="store_true",
                    help="with --preset: allow the published architectures (2B DiT, Wan2.1 VAE) with random weights")
-    p.add_argument("--host", default="127.0.0.1", help="bind address (default: loopback only)")
-    p.add_argument("--port", type=int, default=8777)
-    p.add_argument("--token", default=None, help="bearer token clients must send (default: $SAWAM_SERVE_TOKEN)")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default: %(default)s, loopback only)")
+    p.add_argument("--port", type=int, default=8777, help="TCP port")
+    p.add_argument("--token", default=None, help="bearer token clients must send (default: $SAWAM_SERVE_TOKEN; "
+                   "without one, a request that sends a token is refused with 401)")
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     defaults = ServerLimits()
     for f in fields(ServerLimits):
@@ -56,7 +60,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--allow-resize", action="store_true",
                    help="accept images of any size (the policy resizes); default: exactly the policy's size")
     p.add_argument("--insecure", action="store_true", help="allow a non-loopback host without a token")
-    p.add_argument("--log-level", default="info")
+    p.add_argument("--log-level", default="info", help="uvicorn log level (debug, info, warning, error)")
     p.set_defaults(fn=cmd_serve)
     return p
 

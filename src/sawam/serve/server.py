@@ -25,9 +25,9 @@ flush active ones; a request on an expired or evicted session gets 410 saying wh
 Every bound a client could push is in :class:`~.limits.ServerLimits`: body size (413), headers / body / whole
 request time (408, 408, 504; the model stops at its next denoising step), open connections, pending requests,
 batch, denoising steps and instruction length (422), sessions, and the instruction-embedding cache. Undecodable
-bodies get 400, a wrong bearer token 401, invalid observations 422 (the message names the field and the
-expected shape / dtype / unit); all are checked before the model is called. Waypoint policies
-(``action_space == "abs_eef_waypoint"``) get :func:`.keystep.postprocess_waypoints` on every chunk. Run it with
+bodies get 400, a wrong bearer token 401 (so does a token sent to a server started without one), invalid
+observations 422 (the message names the field and the expected shape / dtype / unit); all are checked before
+the model is called. Waypoint policies (``action_space == "abs_eef_waypoint"``) get :func:`.keystep.postprocess_waypoints` on every chunk. Run it with
 :func:`uvicorn_config` (its HTTP protocol enforces the connection limits). Bind to loopback unless a token is
 set and the network is trusted.
 """
@@ -346,11 +346,15 @@ def create_app(policy, *, token: str | None = None, allow_resize: bool = False, 
     app.state.service, app.state.limits = service, limits
 
     def authorize(request: Request) -> None:
-        if expected is not None:
-            got = request.headers.get("authorization", "").encode()
-            if not hmac.compare_digest(got, expected):
-                raise ProtocolError("missing or wrong bearer token (header 'Authorization: Bearer <token>')", 401,
-                                    "authorization")
+        got = request.headers.get("authorization")
+        if expected is None:
+            if got is not None:  # the client believes it is authenticated: it may be talking to the wrong server
+                raise ProtocolError("this server was started without a token and takes none: drop the "
+                                    "'Authorization' header (or start the server with --token)", 401, "authorization")
+            return
+        if not hmac.compare_digest((got or "").encode(), expected):
+            raise ProtocolError("missing or wrong bearer token (header 'Authorization: Bearer <token>')", 401,
+                                "authorization")
 
     async def read_body(request: Request, deadline: float) -> bytes:
         size, cap = request.headers.get("content-length"), limits.max_body_bytes

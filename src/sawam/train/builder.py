@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..config import SAWAMConfig
+from ..config import RECONFIGURABLE, SAWAMConfig
 from ..data.latent_cache import LatentCache
 from ..data.samples import TrainingDataset, collate
 from ..data.stats import DatasetStats, load_or_compute_stats
@@ -34,7 +34,7 @@ from ..depth_fit import depth_codec_for
 from ..formats.dataset import open_dataset
 from ..formats.episode import EpisodeSource
 from ..io import read_json, write_json
-from ..policy import SAWAMPolicy
+from ..policy import SAWAMPolicy, require_policy_folder
 from . import checkpoint as ckpt
 from . import run as run_state
 from .distributed import DistInfo, barrier
@@ -43,8 +43,6 @@ from .loop import TRAINER_STATE, Trainer
 # what a trained policy's config may change without touching its weights, tokenizer, layout, text encoder or
 # normalisation: a field equal to one of these or under one ending in "." (the depth fill rule re-derives the
 # codec from the same bounds)
-RECONFIGURABLE = ("train.", "diffusion.", "seed", "name", "from_scratch", "policy.n_exec", "policy.action_space",
-                  "policy.depth_fill")
 
 
 @dataclass(frozen=True)
@@ -66,6 +64,7 @@ class RunSpec:
     cache_draws: int | None = None
     text_cache: str | Path | None = None
     progress: bool = True
+    allow_resize: bool = False  # train on images of another size than policy.image_size (resized); else refused
 
     def __post_init__(self) -> None:
         if self.init is not None and self.resume is not None:
@@ -128,9 +127,7 @@ def init_config(init_dir: str | Path, overrides: Mapping[str, Any] | None = None
     """The config of a run that starts from the saved policy ``init_dir``: its own config with every override
     applied; an override of a field outside :data:`RECONFIGURABLE` (its architecture, layout, tokenizer, text
     encoder, ...) that changes its value is refused with a ValueError naming the overrides and the fields."""
-    path = Path(init_dir) / "config.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"--init {init_dir}: not a sawam policy folder ({path} is missing)")
+    path = require_policy_folder(init_dir, "--init") / "config.json"
     base = SAWAMConfig.from_dict(read_json(path))
     overrides = dict(overrides or {})
     cfg = base.replace(**overrides) if overrides else base
@@ -165,6 +162,21 @@ def load_data(data: str | Path, cfg: SAWAMConfig, info: DistInfo | None = None) 
         load_or_compute_stats(source, depth_mode=cfg.policy.depth_mode)
     barrier(info)
     return source, load_or_compute_stats(source, depth_mode=cfg.policy.depth_mode)
+
+
+def check_image_size(source: EpisodeSource, cfg: SAWAMConfig, data: str | Path, allow_resize: bool = False) -> None:
+    """Refuse data whose images (first frame of episode 0, each policy camera it has) are not
+    ``policy.image_size``: training would resize every one (ValueError naming both sizes and the opt-in)."""
+    if allow_resize or not len(source):
+        return
+    want = tuple(cfg.policy.image_size)
+    rgb = source.frame(0, 0).rgb
+    other = {c: tuple(rgb[c].shape[:2]) for c in cfg.policy.cameras if c in rgb and tuple(rgb[c].shape[:2]) != want}
+    if other:
+        sizes = ", ".join(f"{c} {h}x{w}" for c, (h, w) in other.items())
+        raise ValueError(f"{data}: images are {sizes} px, the config's policy.image_size is {want[0]}x{want[1]}: "
+                         "collect the data at that size, train at the data's size (--set policy.image_size=[H, W]) "
+                         "or pass --allow-resize to train on resized images")
 
 
 def new_policy(cfg: SAWAMConfig, stats: DatasetStats) -> SAWAMPolicy:
@@ -249,6 +261,7 @@ def build_run(spec: RunSpec, info: DistInfo | None = None, *, before_write: Call
     if spec.cache_draws is not None and info.world > 1:
         raise ValueError("building a latent cache under torchrun is not supported: build it first with sawam cache")
     source, stats = load_data(spec.data, spec.cfg, info)
+    check_image_size(source, spec.cfg, spec.data, spec.allow_resize)
     policy, same = _policy(spec, stats)
     if info.is_main:
         if before_write is not None:
@@ -275,6 +288,7 @@ def resume_point(run_dir: str | Path) -> ckpt.ResumePoint | None:
     return point if point.found is not None else None
 
 
-__all__ = ["RECONFIGURABLE", "Run", "RunSpec", "build_run", "config_changes", "init_config", "init_policy",
+__all__ = ["RECONFIGURABLE", "Run", "RunSpec", "build_run", "check_image_size", "config_changes", "init_config",
+           "init_policy",
            "load_data", "new_policy", "open_cache", "reconfigurable", "resume_point", "resumed_policy",
            "training_sets", "with_config"]

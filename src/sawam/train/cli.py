@@ -3,7 +3,7 @@
     sawam train --preset tiny --data DATASET --output-dir runs/lift [--set train.max_steps=2000 ...]
                 [--latent-cache DIR] [--init POLICY_DIR] [--dry-run] [--device cuda]
     sawam train --resume runs/lift --data DATASET            (continue exactly, with the run's own config)
-                [--restart] [--allow-other-data]
+                [--max-steps N] [--restart] [--allow-other-data]  (--max-steps N = --set train.max_steps=N)
     torchrun --nproc_per_node 8 -m sawam.cli train ...        (same command, DDP / FSDP)
     sawam train-tokenizer --data DATASET --out DIR [--steps 3000] [--base-dim 8] [--image-size 64]
 """
@@ -13,21 +13,37 @@ import json
 import sys
 from pathlib import Path
 
+from ..config import reconfigurable_text
+from ..overrides import add_set_flag
+
 RESTART_HINT = ("pass --restart to start {run} over from step 0 (its checkpoints, policy/ and metrics are moved to "
                 "{run}/aside/restart/, never deleted)")
 
 
+def _set_pairs(args) -> list[str]:
+    """The run's ``--set`` pairs, ``--max-steps N`` as ``train.max_steps=N`` (refused when a --set disagrees)."""
+    pairs = list(args.set)
+    if args.max_steps is not None:
+        given = [p.partition("=")[2] for p in pairs if p.partition("=")[0] == "train.max_steps"]
+        if any(g != str(args.max_steps) for g in given):
+            raise ValueError(f"--max-steps {args.max_steps} and --set train.max_steps={given[-1]} disagree: give one "
+                             "(--max-steps N is --set train.max_steps=N)")
+        pairs.append(f"train.max_steps={args.max_steps}")
+    return pairs
+
+
 def _resolve_config(args):
     """The run's one config: a new run's preset, the saved policy's (``--init``: overrides it cannot take are
-    refused) or the run's own (``--resume``), then every ``--set``."""
+    refused) or the run's own (``--resume``), then every ``--set`` (and ``--max-steps``)."""
     from ..config import SAWAMConfig, preset
     from ..io import read_json
-    from ..overrides import parse_overrides
+    from ..overrides import apply_overrides, naming_overrides, parse_overrides
     from .builder import init_config
 
-    overrides = parse_overrides(args.set)
+    pairs = _set_pairs(args)
     if args.init:
-        cfg = init_config(args.init, overrides)
+        with naming_overrides(pairs):
+            cfg = init_config(args.init, parse_overrides(pairs))
         if args.preset and args.preset != cfg.name:
             raise ValueError(f"--init {args.init} holds a {cfg.name!r} policy, and its config is the run's; "
                              f"--preset {args.preset} would be ignored: drop it (training settings: --set train.*)")
@@ -39,7 +55,7 @@ def _resolve_config(args):
         cfg = SAWAMConfig.from_dict(read_json(saved))
     else:
         cfg = preset(args.preset or "tiny")
-    return cfg.replace(**overrides) if overrides else cfg
+    return apply_overrides(cfg, pairs)
 
 
 def _check_flags(args) -> None:
@@ -111,17 +127,23 @@ def cmd_train(args) -> int:
     run = Path(args.run)
     reuse = not args.resume and _reusable(run)
     point = _resume_point(args, run)
+    if point is not None and point.step >= cfg.train.max_steps:
+        raise ValueError(f"--resume {run}: already at step {point.step} >= train.max_steps = {cfg.train.max_steps}, "
+                         f"nothing to train; extend the run with --max-steps N (N > {point.step})")
     spec = RunSpec(cfg, args.data, run, init=args.init, resume=point, allow_other_data=args.allow_other_data,
-                   latent_cache=args.latent_cache, text_cache=args.text_cache, progress=not args.quiet)
+                   latent_cache=args.latent_cache, text_cache=args.text_cache, progress=not args.quiet,
+                   allow_resize=args.allow_resize)
     info = init_distributed(args.device)
     try:
         built = build_run(spec, info, before_write=lambda: _bookkeeping(args, run, reuse))
         trainer = built.trainer
         if point is not None and info.is_main:
             print(f"resumed {run} at step {trainer.step}")
-        last = trainer.fit(args.max_steps)
+        last = trainer.fit()
         if info.is_main:
             print(json.dumps({"step": trainer.step, **{k: round(v, 6) for k, v in last.items()}}))
+            print(f"policy written to {run / 'policy'} (step {trainer.step}; serve it: sawam serve --policy "
+                  f"{run / 'policy'})")
     finally:
         shutdown(info)
     return 0
@@ -145,16 +167,19 @@ def cmd_train_tokenizer(args) -> int:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("train", help="train a policy (single process or under torchrun)")
+    p = sub.add_parser("train", help="train a policy (single process or under torchrun)",
+                       description="Train a policy: a new run (--output-dir), a fine-tune of a saved policy (--init) "
+                                   "or the continuation of a run (--resume). Writes RUN/config.json, checkpoints/, "
+                                   "metrics.jsonl and RUN/policy (the policy to evaluate or serve). docs/training.md.")
     p.add_argument("--preset", default=None, help="the config of a new run (default: tiny); --init and --resume "
                    "take the saved policy's / the run's")
     p.add_argument("--data", required=True, help="LeRobot v3 folder or robomimic-style HDF5 file")
     p.add_argument("--output-dir", "-o", help="run directory of a new run (config, checkpoints, policy/, tb/)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dotted config override")
+    add_set_flag(p)
     p.add_argument("--latent-cache", help="train from this latent cache (sawam cache) instead of pixels")
-    p.add_argument("--init", help="start from this saved policy folder: its weights, normalisation, depth codec and "
-                   "config (--set may change train.*, diffusion.*, seed, policy.n_exec, policy.depth_fill; other "
-                   "changes are refused)")
+    p.add_argument("--init", metavar="POLICY_DIR", help="start from this saved policy folder (RUN/policy): its "
+                   f"weights, normalisation, depth codec and config (--set may change {reconfigurable_text()}; "
+                   "other changes are refused)")
     p.add_argument("--from-scratch", action="store_true",
                    help="build the published architectures (2B DiT, Wan2.1 VAE) with random weights on purpose")
     p.add_argument("--text-cache", help="instruction embeddings (a sawam cache text_embeddings.safetensors; "
@@ -167,21 +192,26 @@ def register(sub) -> None:
     p.add_argument("--allow-other-data", action="store_true",
                    help="with --resume: continue on --data other than the run's, keeping the run's normalisation "
                         "and depth codec")
-    p.add_argument("--max-steps", type=int, help="stop at this step (default: train.max_steps)")
+    p.add_argument("--max-steps", type=int, metavar="N", help="train to step N: --set train.max_steps=N (recorded in "
+                   "the run's config; with --resume a larger N extends a finished run; default: train.max_steps)")
+    p.add_argument("--allow-resize", action="store_true", help="train on data whose images are not "
+                   "policy.image_size, resized (default: refused, naming both sizes)")
     p.add_argument("--device", help="cpu | cuda | cuda:N (default: cuda when available)")
     p.add_argument("--dry-run", action="store_true", help="print the resolved config and exit")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(fn=cmd_train)
-    p = sub.add_parser("train-tokenizer", help="train the small Wan VAE of the embedded default on RGB frames")
-    p.add_argument("--data", required=True)
-    p.add_argument("--out", required=True)
-    p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--base-dim", type=int, default=8)
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--max-frames", type=int, default=20000)
+    p = sub.add_parser("train-tokenizer", help="train the small Wan VAE of the embedded default on RGB frames",
+                       description="Train a small Wan VAE (the tokenizer of the tiny preset) on a dataset's RGB "
+                                   "frames and save it as a diffusers folder (--set tokenizer.weights=OUT uses it).")
+    p.add_argument("--data", required=True, help="LeRobot v3 folder or robomimic-style HDF5 file")
+    p.add_argument("--out", required=True, help="the tokenizer folder to write")
+    p.add_argument("--steps", type=int, default=3000, help="optimiser steps")
+    p.add_argument("--batch-size", type=int, default=32, help="frames per step")
+    p.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate")
+    p.add_argument("--base-dim", type=int, default=8, help="VAE width (tokenizer.vae.base_dim of the config)")
+    p.add_argument("--image-size", type=int, default=64, help="frames are resized to this square size")
+    p.add_argument("--max-frames", type=int, default=20000, help="frames sampled from the dataset")
     p.add_argument("--grey-p", type=float, default=0.0,
                    help="share of grey, intensity-jittered RGB frames (teaches the VAE grey images; never depth)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the frame sample, the weights and the batches")
     p.set_defaults(fn=cmd_train_tokenizer)

@@ -289,8 +289,15 @@ class Trainer:
             f.write(json.dumps({"step": self.step, **metrics}) + "\n")
 
     def fit(self, stop: int | None = None) -> dict[str, float]:
+        """Train from ``self.step`` to ``stop`` (default: ``train.max_steps``; an earlier stop is a run cut short,
+        as a kill would: the schedule does not depend on it). A ``stop`` past ``train.max_steps`` is refused: the
+        run's length is its config's (extend it with ``train.max_steps``, ``sawam train --max-steps``)."""
         t = self.cfg.train
-        stop = min(stop or t.max_steps, t.max_steps)
+        stop = t.max_steps if stop is None else stop
+        if stop > t.max_steps:
+            raise ValueError(f"fit(stop={stop}) is past train.max_steps = {t.max_steps}: extend the run's config "
+                             "instead (sawam train --resume RUN --max-steps N; Python: with_config(policy, "
+                             "cfg.replace(**{'train.max_steps': N})))")
         bar = None
         if self.progress and self.info.is_main:
             bar = tqdm(total=stop, initial=self.step, desc="train", dynamic_ncols=True)
