@@ -133,7 +133,7 @@ def runs(tmp_path_factory):
     finally:
         _kill_tree(proc)
     assert marker.exists(), "the 2-process run died before its first checkpoint"
-    resumed = _run(_train(data, killed, 2, "--max-steps", str(STEPS), steps=50, resume=True))
+    resumed = _run(_train(data, killed, 2, steps=STEPS, resume=True))  # the killed run was to go to 50
     return {"data": data, "one": one, "two": two, "killed": killed, "resumed": resumed}
 
 

@@ -170,7 +170,7 @@ def test_policy_is_not_replaced_by_an_older_state(run, dataset):
     _corrupt(_ckpt(run, 4) / "optimizer.safetensors")
     policy = _snapshot(run / "policy")
     with pytest.warns(UserWarning, match="holds step 4; not replaced by step 3"):
-        assert _train(dataset, run, "--max-steps", "3") == 0
+        assert _train(dataset, run, "--max-steps", "3", steps=3) == 0
     assert _ckpt(run, 3).is_dir() and _snapshot(run / "policy") == policy
 
 

@@ -155,8 +155,11 @@ class SampleIndex:
         self.split, self.episodes = split, chosen.astype(np.int64)
         self._ends = np.cumsum(self.lengths[self.episodes])
         if len(self) == 0:
-            raise ValueError(f"split {split!r} has no samples ({n} episodes, val_fraction={val_fraction}); "
-                             "use split='all' or another val_fraction")
+            why = ("a validation split needs 2 or more episodes (one stays for training)" if split == "val"
+                   else "the dataset has no steps")
+            raise ValueError(f"split {split!r} has no samples ({n} episode(s), val_fraction={val_fraction}): {why}; "
+                             "train without validation: sawam train --set train.val_fraction=0 (Python: "
+                             "val_fraction=0 or split='all'), or collect more episodes")
 
     def __len__(self) -> int:
         return int(self._ends[-1]) if len(self._ends) else 0

@@ -95,8 +95,8 @@ class LeRobotDataset(EpisodeSource):
             raise ValueError(f"{self.root}/meta/episodes: episode_index must be 0..{n - 1} without gaps")
         if n != self.info["total_episodes"]:
             raise ValueError(f"{info_path}: total_episodes = {self.info['total_episodes']} but meta/episodes has "
-                             f"{n} rows (an interrupted write? reopen it with LeRobotWriter(root, resume=True) "
-                             "and call finalize())")
+                             f"{n} rows (an interrupted write? continue it: sawam collect --resume --out {self.root}; "
+                             "Python: LeRobotWriter(root, resume=True), then finalize())")
         for key in self._video_keys():
             for col in ("chunk_index", "file_index", "from_timestamp"):
                 if n and f"videos/{key}/{col}" not in self._rows[0]:

@@ -30,7 +30,8 @@ def encode_video(path: str | os.PathLike, frames: np.ndarray, fps: int) -> None:
     if c != 3 or frames.dtype != np.uint8:
         raise ValueError(f"{path}: video frames must be T,H,W,3 uint8, got {frames.shape} {frames.dtype}")
     if h % 2 or w % 2:
-        raise ValueError(f"{path}: yuv420p video needs even image sizes, got {h}x{w}; use rgb_storage='image'")
+        raise ValueError(f"{path}: yuv420p video needs even image sizes, got {h}x{w}; store PNG frames "
+                         "(--rgb-storage image; Python: rgb_storage='image')")
     with av.open(str(path), "w", format="mp4") as out:
         stream = out.add_stream(VIDEO_CODEC, rate=int(fps), options=dict(VIDEO_OPTIONS))
         stream.width, stream.height, stream.pix_fmt = w, h, VIDEO_PIX_FMT

@@ -102,8 +102,8 @@ class LeRobotWriter:
         self._frames = 0  # frames committed + staged
         if self.root.exists() and any(self.root.iterdir()):
             if not resume:
-                raise ValueError(f"{self.root}: folder exists and is not empty; pass resume=True to continue "
-                                 "writing it, or choose a new folder")
+                raise ValueError(f"{self.root}: folder exists and is not empty; continue writing it (sawam collect "
+                                 "--resume; Python: LeRobotWriter(..., resume=True)), or choose a new folder")
             self._recover()
         self.root.mkdir(parents=True, exist_ok=True)
 
@@ -130,7 +130,7 @@ class LeRobotWriter:
                 odd = {c: img.shape[1:3] for c, img in ep.rgb.items() if img.shape[1] % 2 or img.shape[2] % 2}
                 if odd:
                     raise ValueError(f"{where}: video (yuv420p) needs even image sizes, got {odd}; "
-                                     "use rgb_storage='image'")
+                                     "store PNG frames (--rgb-storage image; Python: rgb_storage='image')")
             features = build_features(ep, self.rgb_storage, self.depth_storage)
         else:
             check_matches(ep, features, where)
