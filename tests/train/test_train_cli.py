@@ -3,11 +3,14 @@
 saying so and writes nothing; the policy folder is named at the end; wrong `--set` values, data of another image
 size, a run folder given to `--init`, and a validation split that one episode cannot give are usage errors
 (exit 2, the flag or key named, nothing written)."""
+import re
 import shutil
+from pathlib import Path
 
 import pytest
 
-from sawam.cli import main
+from sawam.cli import build_parser, main
+from sawam.config import RECONFIGURABLE
 from sawam.formats.lerobot import LeRobotWriter
 from sawam.io import read_json
 from tests.formats.rgbd_episodes import make_episode
@@ -118,3 +121,14 @@ def test_one_episode_needs_val_fraction_zero_and_the_message_says_so(tmp_path, c
         assert "a validation split needs 2 or more episodes" in err
         assert "sawam train --set train.val_fraction=0" in err and "(Python: val_fraction=0 or split='all')" in err
     assert _train(data, "-o", str(tmp_path / "run0"), "--set", "train.val_fraction=0", steps=1) == 0
+
+
+def test_init_help_and_docs_list_the_keys_the_code_allows():
+    """`train --init`'s help is generated from sawam.config.RECONFIGURABLE; docs/training.md lists the same."""
+    allowed = {f"{r}*" if r.endswith(".") else r for r in RECONFIGURABLE}
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    init = next(a for a in sub.choices["train"]._actions if a.dest == "init")
+    assert {k.strip() for k in re.search(r"may change (.*?); other", init.help).group(1).split(",")} == allowed
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "training.md").read_text()
+    sentence = re.search(r"`--init` applies only overrides of (.*?)\n\(the codec", doc, flags=re.S).group(1)
+    assert set(re.findall(r"`([^`]+)`", sentence)) == allowed
