@@ -132,3 +132,11 @@ def test_init_help_and_docs_list_the_keys_the_code_allows():
     doc = (Path(__file__).resolve().parents[2] / "docs" / "training.md").read_text()
     sentence = re.search(r"`--init` applies only overrides of (.*?)\n\(the codec", doc, flags=re.S).group(1)
     assert set(re.findall(r"`([^`]+)`", sentence)) == allowed
+
+
+def test_a_camera_the_data_lacks_is_named_with_a_close_match(dataset, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert _train(dataset, "-o", str(run), "--set", 'policy.cameras=["Wrist", "agentview"]', steps=1) == 2
+    err = capsys.readouterr().err
+    assert f"{dataset} has no camera 'Wrist' (did you mean 'wrist'?); its cameras: wrist, agentview" in err
+    assert "'policy.cameras=[\"wrist\", \"agentview\"]'" in err and not run.exists()

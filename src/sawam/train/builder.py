@@ -20,6 +20,7 @@ and ``policy/config.json`` are both ``policy.cfg``.
 """
 from __future__ import annotations
 
+import json
 import sys
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
@@ -34,6 +35,7 @@ from ..depth_fit import depth_codec_for
 from ..formats.dataset import open_dataset
 from ..formats.episode import EpisodeSource
 from ..io import read_json, write_json
+from ..names import close_match_hint
 from ..policy import SAWAMPolicy, require_policy_folder
 from . import checkpoint as ckpt
 from . import run as run_state
@@ -164,15 +166,21 @@ def load_data(data: str | Path, cfg: SAWAMConfig, info: DistInfo | None = None) 
     return source, load_or_compute_stats(source, depth_mode=cfg.policy.depth_mode)
 
 
-def check_image_size(source: EpisodeSource, cfg: SAWAMConfig, data: str | Path, allow_resize: bool = False) -> None:
-    """Refuse data whose images (first frame of episode 0, each policy camera it has) are not
-    ``policy.image_size``: training would resize every one (ValueError naming both sizes and the opt-in)."""
-    if allow_resize or not len(source):
+def check_frames(source: EpisodeSource, cfg: SAWAMConfig, data: str | Path, allow_resize: bool = False) -> None:
+    """Refuse data that lacks a camera of ``policy.cameras`` (naming it, a close match and the data's cameras), or
+    whose images (first frame of episode 0) are not ``policy.image_size``: training would resize every one
+    (ValueError naming both sizes and the opt-in ``allow_resize``)."""
+    if not len(source):
         return
-    want = tuple(cfg.policy.image_size)
     rgb = source.frame(0, 0).rgb
-    other = {c: tuple(rgb[c].shape[:2]) for c in cfg.policy.cameras if c in rgb and tuple(rgb[c].shape[:2]) != want}
-    if other:
+    missing = [c for c in cfg.policy.cameras if c not in rgb]
+    if missing:
+        raise ValueError(f"{data} has no camera {missing[0]!r}{close_match_hint(missing[0], rgb)}; its cameras: "
+                         f"{', '.join(rgb)} (policy.cameras is {list(cfg.policy.cameras)}; --set "
+                         f"'policy.cameras={json.dumps(list(rgb))}' trains on them)")
+    want = tuple(cfg.policy.image_size)
+    other = {c: tuple(rgb[c].shape[:2]) for c in cfg.policy.cameras if tuple(rgb[c].shape[:2]) != want}
+    if other and not allow_resize:
         sizes = ", ".join(f"{c} {h}x{w}" for c, (h, w) in other.items())
         raise ValueError(f"{data}: images are {sizes} px, the config's policy.image_size is {want[0]}x{want[1]}: "
                          "collect the data at that size, train at the data's size (--set policy.image_size=[H, W]) "
@@ -261,7 +269,7 @@ def build_run(spec: RunSpec, info: DistInfo | None = None, *, before_write: Call
     if spec.cache_draws is not None and info.world > 1:
         raise ValueError("building a latent cache under torchrun is not supported: build it first with sawam cache")
     source, stats = load_data(spec.data, spec.cfg, info)
-    check_image_size(source, spec.cfg, spec.data, spec.allow_resize)
+    check_frames(source, spec.cfg, spec.data, spec.allow_resize)
     policy, same = _policy(spec, stats)
     if info.is_main:
         if before_write is not None:
@@ -288,7 +296,7 @@ def resume_point(run_dir: str | Path) -> ckpt.ResumePoint | None:
     return point if point.found is not None else None
 
 
-__all__ = ["RECONFIGURABLE", "Run", "RunSpec", "build_run", "check_image_size", "config_changes", "init_config",
+__all__ = ["RECONFIGURABLE", "Run", "RunSpec", "build_run", "check_frames", "config_changes", "init_config",
            "init_policy",
            "load_data", "new_policy", "open_cache", "reconfigurable", "resume_point", "resumed_policy",
            "training_sets", "with_config"]
