@@ -27,9 +27,9 @@ request time (408, 408, 504; the model stops at its next denoising step), open c
 batch, denoising steps and instruction length (422), sessions, and the instruction-embedding cache. Undecodable
 bodies get 400, a wrong bearer token 401 (so does a token sent to a server started without one), invalid
 observations 422 (the message names the field and the expected shape / dtype / unit); all are checked before
-the model is called. Waypoint policies (``action_space == "abs_eef_waypoint"``) get :func:`.keystep.postprocess_waypoints` on every chunk. Run it with
-:func:`uvicorn_config` (its HTTP protocol enforces the connection limits). Bind to loopback unless a token is
-set and the network is trusted.
+the model is called. Waypoint policies (``action_space == "abs_eef_waypoint"``) get
+:func:`.keystep.postprocess_waypoints` on every chunk. Run it with :func:`uvicorn_config` (its HTTP protocol
+enforces the connection limits). Bind to loopback unless a token is set and the network is trusted.
 """
 from __future__ import annotations
 
