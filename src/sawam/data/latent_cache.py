@@ -159,8 +159,9 @@ class LatentCache:
         if [int(n) for n in lengths] != self.lengths.tolist():
             raise ValueError(f"latent cache {self.path}: episode lengths differ from the dataset's; rebuild it")
         if augment and not self.augmented:
-            raise ValueError(f"latent cache {self.path} holds the non-augmented view only; train with "
-                             "augment=False or rebuild it with augmentation (sawam cache --draws N)")
+            raise ValueError(f"latent cache {self.path} holds the non-augmented view only; train without "
+                             "augmentation (sawam train --set train.augment=false; Python: augment=False) or rebuild "
+                             "it with augmentation (sawam cache --draws N)")
         if not augment and self.augmented:
             raise ValueError(f"latent cache {self.path} holds augmented draws, not the test-time centre crop; "
                              "read this split from pixels (latent_cache=None) or build a cache with --no-augment")
