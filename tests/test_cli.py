@@ -93,7 +93,10 @@ def test_a_run_folder_given_as_policy_suggests_its_policy_folder(tmp_path, capsy
     capsys.readouterr()
     (run / "config.json").write_text((run / "policy" / "config.json").read_text())  # as a training run has
     err = _usage_error(["predict", "--policy", str(run)], capsys)
-    assert f"not a sawam policy folder ({run / 'sawam.json'} is missing); did you mean {run / 'policy'}?" in err
+    assert f"sawam predict: error: --policy {run}: not a sawam policy folder ({run / 'sawam.json'} is missing); " \
+           f"did you mean {run / 'policy'}?" in err
+    err = _usage_error(["serve", "--policy", str(run), "--port", "0"], capsys)
+    assert f"sawam serve: error: --policy {run}: not a sawam policy folder" in err and "did you mean" in err
 
 
 def _commands(parser):

@@ -87,11 +87,11 @@ def cmd_predict(args) -> int:
     import torch
 
     from .depth_fit import depth_codec_for
-    from .policy import SAWAMPolicy
+    from .policy import SAWAMPolicy, require_policy_folder
 
     t0 = time.perf_counter()
     if args.policy:
-        policy = SAWAMPolicy.from_pretrained(args.policy)
+        policy = SAWAMPolicy.from_pretrained(require_policy_folder(args.policy, "--policy"))
         cfg = policy.cfg
     else:
         cfg = _config(args)

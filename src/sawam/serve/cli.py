@@ -77,11 +77,11 @@ def _is_loopback(host: str) -> bool:
 def load_policy(args):
     import torch
 
-    from ..policy import SAWAMPolicy
+    from ..policy import SAWAMPolicy, require_policy_folder
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     if args.policy:
-        return SAWAMPolicy.from_pretrained(args.policy, device=device)
+        return SAWAMPolicy.from_pretrained(require_policy_folder(args.policy, "--policy"), device=device)
     from ..config import preset
     from ..depth_fit import depth_codec_for
     from ..synthetic import synthetic_observation
