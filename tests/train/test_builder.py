@@ -121,6 +121,9 @@ def test_a_run_builds_its_latent_cache_once_and_resumes(dataset, tmp_path):
     assert len(messages) == 1 and (cache / "manifest.json").read_text() == manifest  # reopened, not rebuilt
     assert again.trainer.step == 2 and again.policy.codec.to_dict() == built.policy.codec.to_dict()
     assert read_json(run / "config.json")["train"]["max_steps"] == 4  # the resumed run's config, rewritten
+    with pytest.raises(ValueError, match=r"fit\(stop=5\) is past train.max_steps = 4: extend the run's config"):
+        again.trainer.fit(5)  # never silently lowered to max_steps
+    assert again.trainer.step == 2
     trained = built.policy.denoiser.dit.state_dict()
     assert all(torch.equal(v, trained[k]) for k, v in again.policy.denoiser.dit.state_dict().items())
 
