@@ -72,7 +72,7 @@ def test_set_coerces_each_field_type(capsys):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["config", "tiny", "--set", "train.max_steps"], "sawam config: error: argument --set: --set expects KEY=VALUE"),
+    (["config", "tiny", "--set", "train.max_steps"], "sawam config: error: argument --set: expects KEY=VALUE"),
     (["config", "tiny", "--set", "policy.colour=1"], "sawam config: error: argument --set: unknown config field "
                                                      "'policy.colour'"),
     (["config", "tiny", "--set", "train.max_step=3"], "(did you mean 'train.max_steps'?)"),

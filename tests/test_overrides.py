@@ -43,5 +43,5 @@ def test_override_pair_is_an_argparse_type():
     with pytest.raises(argparse.ArgumentTypeError, match="unknown config field 'train.max_step' "
                                                          r"\(did you mean 'train.max_steps'\?\)"):
         override_pair("train.max_step=3")
-    with pytest.raises(argparse.ArgumentTypeError, match="--set expects KEY=VALUE"):
+    with pytest.raises(argparse.ArgumentTypeError, match="^expects KEY=VALUE"):
         override_pair("=3")

@@ -89,7 +89,7 @@ def override_pair(text: str) -> str:
         key, _ = _split(text)
         field_type(key)
     except (KeyError, ValueError) as e:
-        raise argparse.ArgumentTypeError(e.args[0]) from None
+        raise argparse.ArgumentTypeError(e.args[0].removeprefix("--set ")) from None  # argparse names --set
     return text
 
 

@@ -80,7 +80,7 @@ def test_max_steps_and_a_disagreeing_set_are_refused(finished, dataset, capsys):
 @pytest.mark.parametrize("argv, message", [
     (["--set", "train.max_steps=abc"], "sawam train: error: --set train.max_steps=abc: expected an integer"),
     (["--set", "train.val_fraction=half"], "sawam train: error: --set train.val_fraction=half: expected a number"),
-    (["--set", "train.max_steps"], "sawam train: error: argument --set: --set expects KEY=VALUE"),
+    (["--set", "train.max_steps"], "sawam train: error: argument --set: expects KEY=VALUE"),
     (["--preset", "Tiny"], "sawam train: error: unknown preset 'Tiny' (did you mean 'tiny'?)"),
     (["--max-steps", "x"], "sawam train: error: argument --max-steps: invalid int value: 'x'"),
 ])
