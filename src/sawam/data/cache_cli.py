@@ -25,36 +25,39 @@ import os
 import time
 from pathlib import Path
 
-from ..overrides import parse_overrides
+from ..overrides import add_set_flag, apply_overrides
 from .cache_plan import ENCODE_DTYPES, STORAGE_DTYPES, parse_shard, shard_from_env, shard_ranges
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("cache", help="pre-encode a dataset into a latent cache (+ text embeddings)")
+    p = subparsers.add_parser("cache", help="pre-encode a dataset into a latent cache (+ text embeddings)",
+                              description="Encode every frame of a dataset once with the frozen tokenizer (and "
+                                          "every instruction with the text encoder) into a cache folder that "
+                                          "sawam train --latent-cache reads instead of pixels.")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--policy", help="a saved policy folder (tokenizer, depth codec and config)")
+    src.add_argument("--policy", help="a saved policy folder, RUN/policy (tokenizer, depth codec and config)")
     src.add_argument("--preset", help="a named preset (its tokenizer; the codec is fitted on --data)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dotted config override")
+    add_set_flag(p)
     p.add_argument("--data", help="a LeRobot v3 folder or an HDF5 file (required unless --dry-run --steps N)")
     p.add_argument("--mapping", help="HDF5 key-mapping preset (see sawam.formats.hdf5.HDF5Mapping.preset)")
     p.add_argument("--out", required=True, help="the cache folder (shards, then its manifest written atomically)")
-    p.add_argument("--draws", type=int, default=1, help="augmented draws per frame (default 1)")
+    p.add_argument("--draws", type=int, default=1, help="augmented draws per frame")
     p.add_argument("--no-augment", action="store_true", help="cache the test-time centre crop instead")
     p.add_argument("--seed", type=int, default=0, help="seed of the augmentation draws (= the dataset seed)")
-    p.add_argument("--batch-size", type=int, default=64, help="images per tokenizer call (default 64)")
+    p.add_argument("--batch-size", type=int, default=64, help="images per tokenizer call")
     p.add_argument("--clips-per-call", type=int, default=None,
                    help="samples per tokenizer call (sequence mode: that many clips; default: from --batch-size)")
     p.add_argument("--storage-dtype", "--dtype", dest="storage_dtype", choices=STORAGE_DTYPES, default="float16",
-                   help="dtype of the stored latents (default float16; read back as float32)")
+                   help="dtype of the stored latents (read back as float32)")
     p.add_argument("--encode-dtype", choices=("auto", *ENCODE_DTYPES), default="auto",
                    help="tokenizer precision: bfloat16 autocast or float32 (auto: bfloat16 on CUDA, else float32)")
     p.add_argument("--shard", default=None, metavar="I/N", help="write only shard I of N (torchrun: RANK/WORLD_SIZE)")
     p.add_argument("--dry-run", action="store_true", help="print the storage plan and exit")
     p.add_argument("--steps", type=int, default=None, help="with --dry-run: plan for N total steps (no --data)")
     p.add_argument("--codec", help="a depth_codec.json to use with --preset")
-    p.add_argument("--device", default=None, help="default: cuda when available, else cpu")
+    p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
     p.add_argument("--no-text", action="store_true", help="skip the text embedding cache")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(fn=cmd_cache)
 
 
@@ -77,13 +80,13 @@ def _config(args):
     from ..io import read_json
 
     if args.policy:
-        root = Path(args.policy)
-        if not (root / "config.json").is_file():
-            raise FileNotFoundError(f"{root}: not a sawam policy folder (no config.json)")
+        from ..policy import require_policy_folder
+
+        root = require_policy_folder(args.policy, "--policy")
         cfg = SAWAMConfig.from_dict(read_json(root / "config.json"))
     else:
         cfg = preset(args.preset)
-    return cfg.replace(**parse_overrides(args.set)) if args.set else cfg
+    return apply_overrides(cfg, args.set)
 
 
 def _setup(args):

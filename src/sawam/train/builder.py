@@ -20,6 +20,7 @@ and ``policy/config.json`` are both ``policy.cfg``.
 """
 from __future__ import annotations
 
+import json
 import sys
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
@@ -28,7 +29,7 @@ from typing import Any
 
 import torch
 
-from ..config import SAWAMConfig
+from ..config import RECONFIGURABLE, SAWAMConfig
 from ..data.latent_cache import LatentCache
 from ..data.samples import TrainingDataset, collate
 from ..data.stats import DatasetStats, cached_stats, load_or_compute_stats, stats_path
@@ -36,7 +37,8 @@ from ..depth_fit import depth_codec_for
 from ..formats.dataset import open_dataset
 from ..formats.episode import EpisodeSource
 from ..io import read_json, write_json
-from ..policy import SAWAMPolicy
+from ..names import close_match_hint
+from ..policy import SAWAMPolicy, require_policy_folder
 from . import checkpoint as ckpt
 from . import run as run_state
 from .distributed import DistInfo, barrier
@@ -45,8 +47,6 @@ from .loop import TRAINER_STATE, Trainer
 # what a trained policy's config may change without touching its weights, tokenizer, layout, text encoder or
 # normalisation: a field equal to one of these or under one ending in "." (the depth fill rule re-derives the
 # codec from the same bounds)
-RECONFIGURABLE = ("train.", "diffusion.", "seed", "name", "from_scratch", "policy.n_exec", "policy.action_space",
-                  "policy.depth_fill")
 
 
 @dataclass(frozen=True)
@@ -68,6 +68,7 @@ class RunSpec:
     cache_draws: int | None = None
     text_cache: str | Path | None = None
     progress: bool = True
+    allow_resize: bool = False  # train on images of another size than policy.image_size (resized); else refused
 
     def __post_init__(self) -> None:
         if self.init is not None and self.resume is not None:
@@ -130,9 +131,7 @@ def init_config(init_dir: str | Path, overrides: Mapping[str, Any] | None = None
     """The config of a run that starts from the saved policy ``init_dir``: its own config with every override
     applied; an override of a field outside :data:`RECONFIGURABLE` (its architecture, layout, tokenizer, text
     encoder, ...) that changes its value is refused with a ValueError naming the overrides and the fields."""
-    path = Path(init_dir) / "config.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"--init {init_dir}: not a sawam policy folder ({path} is missing)")
+    path = require_policy_folder(init_dir, "--init") / "config.json"
     base = SAWAMConfig.from_dict(read_json(path))
     overrides = dict(overrides or {})
     cfg = base.replace(**overrides) if overrides else base
@@ -173,6 +172,27 @@ def load_data(data: str | Path, cfg: SAWAMConfig, info: DistInfo | None = None) 
                            f"dataset changed since). Under torchrun they are not computed (one pass over every "
                            f"depth frame, while the other ranks would wait): run `sawam stats {data}` first, once")
     return source, stats
+
+
+def check_frames(source: EpisodeSource, cfg: SAWAMConfig, data: str | Path, allow_resize: bool = False) -> None:
+    """Refuse data that lacks a camera of ``policy.cameras`` (naming it, a close match and the data's cameras), or
+    whose images (first frame of episode 0) are not ``policy.image_size``: training would resize every one
+    (ValueError naming both sizes and the opt-in ``allow_resize``)."""
+    if not len(source):
+        return
+    rgb = source.frame(0, 0).rgb
+    missing = [c for c in cfg.policy.cameras if c not in rgb]
+    if missing:
+        raise ValueError(f"{data} has no camera {missing[0]!r}{close_match_hint(missing[0], rgb)}; its cameras: "
+                         f"{', '.join(rgb)} (policy.cameras is {list(cfg.policy.cameras)}; --set "
+                         f"'policy.cameras={json.dumps(list(rgb))}' trains on them)")
+    want = tuple(cfg.policy.image_size)
+    other = {c: tuple(rgb[c].shape[:2]) for c in cfg.policy.cameras if tuple(rgb[c].shape[:2]) != want}
+    if other and not allow_resize:
+        sizes = ", ".join(f"{c} {h}x{w}" for c, (h, w) in other.items())
+        raise ValueError(f"{data}: images are {sizes} px, the config's policy.image_size is {want[0]}x{want[1]}: "
+                         "collect the data at that size, train at the data's size (--set policy.image_size=[H, W]) "
+                         "or pass --allow-resize to train on resized images")
 
 
 def new_policy(cfg: SAWAMConfig, stats: DatasetStats) -> SAWAMPolicy:
@@ -268,6 +288,7 @@ def build_run(spec: RunSpec, info: DistInfo | None = None, *, before_write: Call
         raise ValueError("training does not build its latent cache under torchrun: build it first with sawam cache "
                          "(sharded over the GPUs: torchrun --nproc_per_node N -m sawam.cli cache ...)")
     source, stats = load_data(spec.data, spec.cfg, info)
+    check_frames(source, spec.cfg, spec.data, spec.allow_resize)
     policy, same = _policy(spec, stats)
     if info.is_main:
         if before_write is not None:
@@ -295,6 +316,7 @@ def resume_point(run_dir: str | Path) -> ckpt.ResumePoint | None:
     return point if point.found is not None else None
 
 
-__all__ = ["RECONFIGURABLE", "Run", "RunSpec", "build_run", "config_changes", "init_config", "init_policy",
+__all__ = ["RECONFIGURABLE", "Run", "RunSpec", "build_run", "check_frames", "config_changes", "init_config",
+           "init_policy",
            "load_data", "new_policy", "open_cache", "reconfigurable", "resume_point", "resumed_policy",
            "training_sets", "with_config"]
