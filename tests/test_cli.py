@@ -119,7 +119,7 @@ def test_help_has_one_line_per_flag_and_shows_defaults(name, capsys):
         shown = action.default not in (None, False, [], argparse.SUPPRESS)
         if action.option_strings and shown:
             flag = action.option_strings[-1]
-            line = re.search(rf"^  (?:-\S+, )*{re.escape(flag)}\b.*?(?=\n  -|\n\n|\Z)", text,
+            line = re.search(rf"^  (?:-\S+(?: \S+)?, )*{re.escape(flag)}\b.*?(?=\n  -|\n\n|\Z)", text,
                              flags=re.S | re.M).group(0)
             value = f"{action.default:g}" if isinstance(action.default, float) else str(action.default)
             assert "default" in line and value in line, (name, flag, line)

@@ -36,9 +36,7 @@ def _shows_default(action: argparse.Action) -> bool:
 # Commands whose help text other branches of issue #28 fix (h28sim: the simulator commands; h28cli: data, train,
 # serve, the core commands). strict xfail: once those branches are merged each of these passes, and the XPASS
 # fails this test: then empty this set, and every command is checked.
-PENDING_ON_OTHER_BRANCHES = {"config", "predict", "convert", "stats", "inspect", "cache", "train-tokenizer", "serve",
-                             "collect", "eval", "regenerate", "robustness", "libero-eval",
-                             "roundtrip", "worldmodel"}  # these two: the HDF5 reading options of sawam.data.cli
+PENDING_ON_OTHER_BRANCHES = {"collect", "eval", "regenerate", "robustness", "libero-eval"}
 
 
 @pytest.mark.parametrize("name", [
