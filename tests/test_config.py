@@ -121,3 +121,19 @@ def test_ur5_keystep_recipe():
         (2400, 192, 300, 2400, 0.0, 1.0)
     with pytest.raises(ValueError, match=r"0 <= min_factor <= 1.*got min_factor=-0\.1"):
         preset("ur5-keystep").replace(**{"train.min_factor": -0.1})
+
+
+def test_micro_batch_is_validated_and_round_trips():
+    tiny = preset("tiny")
+    assert tiny.train.micro_batch is None and all(preset(n).train.micro_batch == "auto"
+                                                  for n in ("libero", "robocasa", "ur5-keystep"))
+    assert preset("libero").dit_tokens == 2548 and preset("robocasa").dit_tokens == 3332
+    for value in (8, "auto", None):
+        cfg = tiny.replace(**{"train.micro_batch": value})
+        assert SAWAMConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))).train.micro_batch == value
+    for value, match in ((0, "positive int"), ("half", "positive int"), (True, "positive int"),
+                         (5, "batch_size 32 is not a multiple of train.micro_batch 5")):
+        with pytest.raises(ValueError, match=match):
+            tiny.replace(**{"train.micro_batch": value})
+    with pytest.raises(ValueError, match="leave train.grad_accum at 1, got 2"):
+        tiny.replace(**{"train.micro_batch": 8, "train.grad_accum": 2})

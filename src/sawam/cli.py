@@ -27,7 +27,7 @@ from .synthetic import synthetic_observation
 from .threads import apply_threads
 from .train import cli as train_cli
 
-QUIET_COMMANDS = ("presets", "config")  # no torch work: no thread choice to print
+QUIET_COMMANDS = ("presets", "config", "plan")  # no torch work: no thread choice to print
 # each area registers its own subcommands; their heavy imports happen inside the commands (sawam --help stays fast)
 COMMAND_MODULES = (demo_cli, data_cli, cache_cli, train_cli, sim_cli, serve_cli, analysis_cli)
 

@@ -132,6 +132,11 @@ class DiTConfig:
     def hidden_size(self) -> int:
         return self.num_heads * self.head_dim
 
+    def tokens(self, frames: int, latent_hw: tuple[int, int]) -> int:
+        """Tokens per sample of ``frames`` latent frames of ``latent_hw``: ``frames/pt * (h/ph) * (w/pw)``."""
+        pt, ph, pw = self.patch_size
+        return (frames // pt) * (latent_hw[0] // ph) * (latent_hw[1] // pw)
+
     @property
     def text_dim(self) -> int:
         """Width of the text embeddings the model takes as input."""
@@ -277,6 +282,10 @@ class TrainConfig:
     max_steps: int = 45000
     batch_size: int = 800  # global, over all ranks and accumulation steps
     grad_accum: int = 1
+    # per GPU: samples of one forward/backward; sets the accumulation (batch_size = micro_batch x grad_accum x
+    # GPUs, met exactly or refused). "auto": the largest that fits the card by sawam.train.memory (sawam plan);
+    # None: grad_accum as given
+    micro_batch: int | Literal["auto"] | None = None
     bf16: bool = True  # autocast on GPU; ignored on CPU
     grad_checkpointing: bool = False  # recompute each DiT block in the backward (activation checkpointing)
     strategy: Literal["ddp", "fsdp"] = "ddp"  # under torchrun; a single process trains unwrapped either way
@@ -306,6 +315,13 @@ class TrainConfig:
                f"train: warmup_steps and decay_until must be >= 0, got {self.warmup_steps}, {self.decay_until}")
         _check(self.max_steps > 0 and self.batch_size > 0 and self.grad_accum > 0, "train: steps/batch must be > 0")
         _check(self.batch_size % self.grad_accum == 0, "train.batch_size must be divisible by grad_accum")
+        _check(self.micro_batch in (None, "auto") or _pos_int(self.micro_batch),
+               f"train.micro_batch must be a positive int, \"auto\" or null, got {self.micro_batch!r}")
+        _check(self.micro_batch is None or self.grad_accum == 1,
+               f"train.micro_batch={self.micro_batch!r} sets grad_accum (batch_size / (micro_batch x GPUs)); "
+               f"leave train.grad_accum at 1, got {self.grad_accum}")
+        _check(not _pos_int(self.micro_batch) or self.batch_size % self.micro_batch == 0,
+               f"train.batch_size {self.batch_size} is not a multiple of train.micro_batch {self.micro_batch}")
         _check(self.strategy in ("ddp", "fsdp"), f"train.strategy must be ddp|fsdp, got {self.strategy!r}")
         for name in ("fsdp_param_dtype", "fsdp_reduce_dtype"):
             _check(getattr(self, name) in ("bfloat16", "float32"),
@@ -409,6 +425,11 @@ class SAWAMConfig:
         return self
 
     @property
+    def dit_tokens(self) -> int:
+        """DiT tokens per sample: every slot of the layout over the latent grid (the FLOP and memory models')."""
+        return self.dit.tokens(len(self.layout()), self.latent_hw)
+
+    @property
     def latent_hw(self) -> tuple[int, int]:
         f = self.tokenizer.vae.spatial_factor
         return self.policy.image_size[0] // f, self.policy.image_size[1] // f
@@ -504,7 +525,8 @@ def _tiny() -> SAWAMConfig:
 def _paper(name: str, cameras: tuple[str, ...], max_steps: int = 45000, batch_size: int = 800) -> SAWAMConfig:
     return SAWAMConfig(
         name=name,
-        train=TrainConfig(max_steps=max_steps, batch_size=batch_size, strategy="fsdp", grad_checkpointing=True),
+        train=TrainConfig(max_steps=max_steps, batch_size=batch_size, strategy="fsdp", grad_checkpointing=True,
+                          micro_batch="auto"),
         policy=PolicyConfig(cameras=cameras, image_size=(224, 224), action_horizon=32, n_exec=16),
         tokenizer=TokenizerConfig(vae=VAEConfig(), mode="sequence"),
         dit=DiTConfig.cosmos_predict2_2b(),

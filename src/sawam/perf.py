@@ -98,10 +98,8 @@ class DiTFlops:
 
 
 def dit_tokens(dit: DiTConfig, frames: int, latent_hw: tuple[int, int]) -> int:
-    """Tokens per sample: ``frames/pt * (h/ph) * (w/pw)``."""
-    pt, ph, pw = dit.patch_size
-    h, w = latent_hw
-    return (frames // pt) * (h // ph) * (w // pw)
+    """Tokens per sample: ``frames/pt * (h/ph) * (w/pw)`` (:meth:`~sawam.config.DiTConfig.tokens`)."""
+    return dit.tokens(frames, latent_hw)
 
 
 MODULATIONS = ("frame", "token")

@@ -3,8 +3,11 @@ each epoch a seeded permutation, every step's positions split exactly across acc
 import numpy as np
 import pytest
 
+from sawam.data.samples import collate
+from sawam.train.builder import RunSpec, build_run, with_config
 from sawam.train.distributed import DistInfo
-from sawam.train.loop import SampleStream, StreamDataset, sample_seed
+from sawam.train.loop import SampleStream, StreamDataset, Trainer, sample_seed
+from tests.helpers import micro_config
 
 
 def test_each_epoch_is_a_permutation_seeded_by_seed_and_epoch():
@@ -62,3 +65,23 @@ def test_the_stream_dataset_sets_the_epoch_and_carries_the_seed():
     sample = ds[9]  # epoch 2, offset 1
     index, seed = SampleStream(4, seed=2)(9)
     assert sample == {"index": index, "epoch": 2, "_seed": seed}
+
+
+def test_validation_in_micro_batches_equals_one_call_and_micro_batch_sets_the_accumulation(dataset, tmp_path):
+    """The held-out metrics of a per-rank batch of 4 run as 4 micro-batches of 1 equal one call of 4 (noise seeded
+    per sample), and train.micro_batch=2 makes a global batch of 4 two accumulation steps."""
+    cfg = micro_config(**{"train.batch_size": 4, "train.val_fraction": 0.25, "train.val_batches": 2,
+                          "train.num_workers": 0, "train.max_steps": 2})
+    run = build_run(RunSpec(cfg, dataset, tmp_path / "run", progress=False), log=lambda m: None)
+    whole = run.trainer.validate()
+    assert (run.trainer.micro_batch, run.trainer.grad_accum) == (4, 1)
+    split = Trainer(with_config(run.policy, cfg.replace(**{"train.micro_batch": 1})), run.train_set, run.val_set,
+                    tmp_path / "run", collate, progress=False)
+    assert (split.micro_batch, split.grad_accum) == (1, 4)
+    parts = split.validate()
+    assert set(parts) == {"val_loss", "val_action_l1", "val_action_mse"} == set(whole)
+    for k, v in whole.items():
+        assert parts[k] == pytest.approx(v, rel=1e-4, abs=1e-6), k
+    two = Trainer(with_config(run.policy, cfg.replace(**{"train.micro_batch": 2})), run.train_set, run.val_set,
+                  tmp_path / "run", collate, progress=False)
+    assert (two.micro_batch, two.grad_accum) == (2, 2)

@@ -6,6 +6,7 @@
                 [--restart] [--allow-other-data]
     torchrun --nproc_per_node 8 -m sawam.cli train ...        (same command, DDP / FSDP)
     sawam train-tokenizer --data DATASET --out DIR [--steps 3000] [--base-dim 8] [--image-size 64]
+    sawam plan --preset libero --gpus 8 --gpu-memory 80 [--set k=v ...]   (GPU memory per rank; no torch)
 """
 from __future__ import annotations
 
@@ -144,6 +145,19 @@ def cmd_train_tokenizer(args) -> int:
     return 0
 
 
+def cmd_plan(args) -> int:
+    from ..config import preset
+    from ..overrides import parse_overrides
+    from .memory import GiB, plan, report
+
+    if not args.gpu_memory > 0:
+        raise ValueError(f"--gpu-memory must be positive (GiB), got {args.gpu_memory}")
+    cfg = preset(args.preset)
+    cfg = cfg.replace(**parse_overrides(args.set)) if args.set else cfg
+    print(report(plan(cfg, args.gpus, int(args.gpu_memory * GiB))))
+    return 0
+
+
 def register(sub) -> None:
     p = sub.add_parser("train", help="train a policy (single process or under torchrun)")
     p.add_argument("--preset", default=None, help="the config of a new run (default: tiny); --init and --resume "
@@ -185,3 +199,9 @@ def register(sub) -> None:
                    help="share of grey, intensity-jittered RGB frames (teaches the VAE grey images; never depth)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(fn=cmd_train_tokenizer)
+    p = sub.add_parser("plan", help="GPU memory of a training run per rank, and the micro-batch that fits")
+    p.add_argument("--preset", default="libero")
+    p.add_argument("--gpus", type=int, default=8, help="ranks (torchrun --nproc_per_node x nodes)")
+    p.add_argument("--gpu-memory", type=float, default=80.0, metavar="GIB", help="memory of one card, GiB")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dotted config override")
+    p.set_defaults(fn=cmd_plan)

@@ -47,6 +47,7 @@ from .distributed import (
     no_sync,
     shutdown,
 )
+from .memory import resolve_micro_batch
 from .schedule import lr_factor
 
 _MIX = 0x9E3779B97F4A7C15
@@ -123,23 +124,28 @@ class _SeedCollate:
 
 
 class _StepBatches(torch.utils.data.Sampler):
-    def __init__(self, stream: SampleStream, cfg: SAWAMConfig, info: DistInfo, start: int, stop: int) -> None:
-        self.stream, self.cfg, self.info, self.start, self.stop = stream, cfg, info, start, stop
+    def __init__(self, stream: SampleStream, cfg: SAWAMConfig, info: DistInfo, start: int, stop: int,
+                 accum: int) -> None:
+        self.stream, self.cfg, self.info, self.start, self.stop, self.accum = stream, cfg, info, start, stop, accum
 
     def __iter__(self):
-        t = self.cfg.train
         for step in range(self.start, self.stop):
-            yield from self.stream.micro_batches(step, t.batch_size, t.grad_accum, self.info)
+            yield from self.stream.micro_batches(step, self.cfg.train.batch_size, self.accum, self.info)
 
     def __len__(self) -> int:
-        return (self.stop - self.start) * self.cfg.train.grad_accum
+        return (self.stop - self.start) * self.accum
 
 
-def _check_batch_split(cfg: SAWAMConfig, info: DistInfo) -> None:
+def _check_batch_split(cfg: SAWAMConfig, info: DistInfo, accum: int) -> None:
     t = cfg.train
-    if t.batch_size % (t.grad_accum * info.world):
+    if t.batch_size % (accum * info.world):
         raise ValueError(f"train.batch_size {t.batch_size} must be divisible by grad_accum x world size "
-                         f"({t.grad_accum} x {info.world})")
+                         f"({accum} x {info.world})")
+
+
+def _gpu_bytes(device: torch.device) -> int | None:
+    """The card's memory (``train.micro_batch=auto`` plans for it); None off CUDA."""
+    return torch.cuda.get_device_properties(device).total_memory if device.type == "cuda" else None
 
 
 class Trainer:
@@ -158,7 +164,9 @@ class Trainer:
         cfg = policy.cfg
         self.cfg, self.policy, self.collate = cfg, policy, collate
         self.run_dir, self.info, self.progress = Path(run_dir), info or DistInfo(), progress
-        _check_batch_split(cfg, self.info)
+        # samples per forward on each rank and the accumulation that keeps train.batch_size (train.micro_batch)
+        self.micro_batch, self.grad_accum = resolve_micro_batch(cfg, self.info.world, _gpu_bytes(self.info.device))
+        _check_batch_split(cfg, self.info, self.grad_accum)
         self.train_set, self.val_set = train_set, val_set
         self.stream = SampleStream(len(train_set), cfg.seed)
         policy.to(self.info.device)
@@ -219,7 +227,7 @@ class Trainer:
         workers = self.cfg.train.num_workers
         return torch.utils.data.DataLoader(
             StreamDataset(self.train_set, self.stream), batch_sampler=_StepBatches(self.stream, self.cfg, self.info,
-                                                                                start, stop),
+                                                                                start, stop, self.grad_accum),
             collate_fn=_SeedCollate(self.collate), num_workers=workers, pin_memory=self.info.device.type == "cuda",
             persistent_workers=False, prefetch_factor=2 if workers else None)
 
@@ -256,7 +264,9 @@ class Trainer:
 
     @torch.no_grad()
     def validate(self) -> dict[str, float]:
-        """Diffusion loss (fixed seeds) and action L1/MSE of sampled chunks on held-out samples."""
+        """Diffusion loss (fixed seeds) and action L1/MSE of sampled chunks on held-out samples: ``val_batches``
+        per-rank batches, each run in micro-batches of ``micro_batch`` (noise seeded per sample, so the
+        metrics do not depend on the split)."""
         if self.val_set is None or len(self.val_set) == 0:
             return {}
         t, n = self.cfg.train, len(self.val_set)
@@ -264,18 +274,27 @@ class Trainer:
         losses, l1, mse = [], [], []
         for b in range(t.val_batches):
             idx = [(b * per * self.info.world + self.info.rank * per + j) % n for j in range(per)]
-            seeds = [sample_seed(self.cfg.seed + 1, i) for i in idx]
-            batch = self.collate([self.val_set.get(i) for i in idx])
-            with self._autocast():
-                losses.append(self.policy.compute_loss(batch, sample_seeds=seeds)[0].item())
-                pred = self.policy.predict_chunk(batch, seed=b, crop=False)["actions"]  # already centre-cropped
-            target = torch.as_tensor(batch["actions"], device=pred.device)
-            keep = ~torch.as_tensor(batch["action_is_pad"], device=pred.device)
-            err = (pred - target)[keep]
-            l1.append(err.abs().mean().item())
-            mse.append(err.pow(2).mean().item())
+            sums = np.sum([self._validate_micro(idx[i:i + self.micro_batch])
+                           for i in range(0, per, self.micro_batch)], axis=0)
+            losses.append(sums[0] / per)
+            l1.append(sums[1] / sums[3])
+            mse.append(sums[2] / sums[3])
         return {k: all_mean(float(np.mean(v)), self.info) for k, v in
                 (("val_loss", losses), ("val_action_l1", l1), ("val_action_mse", mse))}
+
+    def _validate_micro(self, idx: list[int]) -> tuple[float, float, float, int]:
+        """Sums over the validation samples ``idx``: loss x samples, |action error|, squared action error, and
+        the number of unpadded action values."""
+        seeds = [sample_seed(self.cfg.seed + 1, i) for i in idx]
+        noise = [torch.Generator().manual_seed(sample_seed(self.cfg.seed + 2, i)) for i in idx]
+        batch = self.collate([self.val_set.get(i) for i in idx])
+        with self._autocast():
+            loss = self.policy.compute_loss(batch, sample_seeds=seeds)[0].item()
+            pred = self.policy.predict_chunk(batch, generator=noise, crop=False)["actions"]  # already centre-cropped
+        target = torch.as_tensor(batch["actions"], device=pred.device)
+        keep = ~torch.as_tensor(batch["action_is_pad"], device=pred.device)
+        err = (pred - target)[keep]
+        return loss * len(idx), err.abs().sum().item(), err.pow(2).sum().item(), err.numel()
 
     def _log(self, metrics: dict[str, float]) -> None:
         if not self.info.is_main:
@@ -301,7 +320,7 @@ class Trainer:
         last = {}
         t0, samples0 = time.perf_counter(), 0
         while self.step < stop:
-            micro = [next(loader) for _ in range(t.grad_accum)]
+            micro = [next(loader) for _ in range(self.grad_accum)]
             last = self.train_step(micro)
             samples0 += t.batch_size
             if self.step % t.log_every == 0 or self.step == stop:  # the only host sync of a step

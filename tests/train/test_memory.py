@@ -1,0 +1,164 @@
+"""The memory model of a training step (sawam.train.memory, ``sawam plan``): parameter counts against built models,
+activation bytes against what autograd actually saves on a real forward + loss, and the plan of the paper presets.
+
+Saved bytes are counted with ``torch.autograd.graph.saved_tensors_hooks``: the sum of the unique storages still held
+for the backward at the end of ``policy.compute_loss``, less the parameters' own storages (saved by reference).
+Activation checkpointing keeps a block's arguments itself (the per-frame modulations are a tuple, which the hooks do
+not see), so a spy on ``sawam.models.fast_dit.checkpoint`` (the real one still runs) adds the tensors it is given.
+The CPU computes in float32; the bf16 terms of the model are not checked here (benchmarks/gpu_check.sh)."""
+import weakref
+
+import pytest
+import torch
+from diffusers import AutoencoderKLWan
+
+import sawam.models.fast_dit as fast_dit
+from sawam.cli import main
+from sawam.config import DiTConfig, VAEConfig, preset
+from sawam.models.backbone import build_dit
+from sawam.policy import SAWAMPolicy
+from sawam.train.memory import (
+    DiTShape,
+    GiB,
+    activations,
+    dit_parameters,
+    grad_accum_for,
+    plan,
+    resolve_micro_batch,
+    static_memory,
+    usable_bytes,
+    vae_parameters,
+)
+from tests.helpers import codec_for, micro_config, synthetic_batch
+
+SIZES = {  # micro: 52 tokens, width 64, a text projection, a learnable position embedding; mid: 468 tokens, width
+    # 256, no projection, RoPE only
+    "micro": {},
+    "mid": {"dit.num_heads": 4, "dit.head_dim": 64, "policy.image_size": (96, 96), "dit.adaln_lora_dim": 32,
+            "dit.text_embed_dim": 384, "dit.text_in_dim": None, "dit.learnable_pos_embed": False},
+}
+
+
+def saved_bytes(cfg, batch_size, checkpointing, monkeypatch):
+    """Bytes autograd holds for the backward after one ``compute_loss`` of ``batch_size`` samples (module docstring)."""
+    batch = synthetic_batch(cfg, batch=batch_size)
+    policy = SAWAMPolicy.build(cfg, codec=codec_for(cfg, batch))
+    if checkpointing:
+        policy.denoiser.dit.enable_gradient_checkpointing()
+    params = {p.untyped_storage().data_ptr() for p in policy.parameters()}
+    held = []
+
+    def note(t):
+        held.append((weakref.ref(t), t.untyped_storage().data_ptr(), t.untyped_storage().nbytes()))
+
+    def pack(t):
+        note(t)
+        return t
+
+    real = fast_dit.checkpoint
+
+    def spy(fn, *args, **kwargs):
+        for arg in args:
+            for t in arg if isinstance(arg, tuple) else (arg,):
+                if isinstance(t, torch.Tensor):
+                    note(t)
+        return real(fn, *args, **kwargs)
+
+    monkeypatch.setattr(fast_dit, "checkpoint", spy)
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        loss, _ = policy.compute_loss(batch, sample_seeds=list(range(batch_size)))
+    assert loss.requires_grad
+    storages = {ptr: n for ref, ptr, n in held if ref() is not None and ptr not in params}
+    return sum(storages.values())
+
+
+@pytest.mark.parametrize("size", sorted(SIZES))
+@pytest.mark.parametrize("checkpointing", [False, True], ids=["full", "checkpointed"])
+def test_the_activation_estimate_matches_the_bytes_autograd_saves(size, checkpointing, monkeypatch):
+    cfg = micro_config(**SIZES[size])
+    est = activations(DiTShape.from_config(cfg), 4, checkpointing)
+    one, three = (saved_bytes(cfg, b, checkpointing, monkeypatch) for b in (1, 3))
+    per_sample = (three - one) / 2
+    assert abs(est.per_sample / per_sample - 1) < 0.15, (est.per_sample, per_sample)
+    assert abs(est.saved(3) / three - 1) < 0.15, (est.saved(3), three)
+    if not checkpointing:  # what one checkpointed block recomputes is one block of the full forward
+        assert est.per_sample > 3 * activations(DiTShape.from_config(cfg), 4, True).per_sample
+
+
+def test_checkpointing_keeps_only_the_block_inputs_per_sample():
+    s = DiTShape.from_config(preset("libero"))
+    full, ck = activations(s, 2, False), activations(s, 2, True)
+    assert ck.per_sample < full.per_sample / 20  # 28 blocks of ~50 L*D bytes against one L*D input each
+    assert ck.recompute_per_sample * s.layers > 0.9 * (full.per_sample - ck.per_sample)
+
+
+@pytest.mark.parametrize("dit", [micro_config().dit, preset("tiny").dit, SIZES["mid"], DiTConfig.cosmos_predict2_2b()],
+                         ids=["micro", "tiny", "mid", "2b"])
+def test_the_parameter_count_is_the_built_dit_s(dit):
+    if isinstance(dit, dict):
+        dit = micro_config(**dit).dit
+    model = build_dit(dit, device="meta")
+    assert dit_parameters(dit) == sum(p.numel() for p in model.parameters())
+
+
+def test_the_vae_count_is_exact_for_the_released_vae_and_close_for_a_small_one():
+    for vae, tol in ((VAEConfig(), 0), (VAEConfig(base_dim=8), 0.1)):
+        with torch.device("meta"):
+            built = sum(p.numel() for p in AutoencoderKLWan(**vae.to_diffusers_kwargs()).parameters())
+        assert abs(vae_parameters(vae) - built) <= tol * built
+
+
+@pytest.mark.parametrize("name", ["libero", "robocasa", "ur5-keystep"])
+def test_the_paper_presets_fit_an_80_gb_gpu_at_their_global_batch(name):
+    cfg = preset(name)
+    p = plan(cfg, 8, 80 * GiB)
+    assert p.micro_batch * p.grad_accum * 8 == cfg.train.batch_size
+    assert p.peak(p.micro_batch) <= usable_bytes(80 * GiB)
+    assert resolve_micro_batch(cfg, 8, 80 * GiB) == (p.micro_batch, p.grad_accum)
+    per_rank = cfg.train.batch_size // 8
+    if name != "ur5-keystep":  # the old default, the whole per-rank batch in one forward, does not fit
+        assert p.peak(per_rank) > usable_bytes(80 * GiB) and p.grad_accum > 1
+
+
+def test_fsdp_shards_the_state_and_one_gpu_holds_it_all():
+    cfg = preset("libero")
+    one, eight = static_memory(cfg, 1), static_memory(cfg, 8)
+    p = dit_parameters(cfg.dit)
+    assert (one.weights, one.gradients, one.optimizer) == (4 * p, 4 * p, 8 * p)
+    assert (eight.weights, eight.gradients, eight.optimizer) == (4 * p // 8, 4 * p // 8, 8 * p // 8)
+    ddp = static_memory(cfg.replace(**{"train.strategy": "ddp"}), 8)
+    assert ddp.gradients == 8 * p  # the gradients and DDP's all-reduce buckets
+    with pytest.raises(ValueError, match="not one sample per GPU fits 16 GiB"):
+        plan(cfg.replace(**{"train.strategy": "ddp"}), 8, 16 * GiB)
+
+
+def test_the_accumulation_meets_the_global_batch_exactly_or_is_refused_with_the_numbers():
+    assert grad_accum_for(960, 60, 8) == 2 and grad_accum_for(800, 25, 8) == 4
+    with pytest.raises(ValueError, match=r"960 / \(7 x 8\) is not an integer.*1, 2, 3, 4, 5, 6, 8, 10, 12"):
+        grad_accum_for(960, 7, 8)
+    with pytest.raises(ValueError, match="not divisible by 7 GPUs"):
+        grad_accum_for(960, 1, 7)
+
+
+def test_micro_batch_none_int_and_auto_resolve_the_accumulation():
+    cfg = preset("tiny").replace(**{"train.batch_size": 32, "train.grad_accum": 2})
+    assert resolve_micro_batch(cfg, 2, None) == (8, 2)  # None: grad_accum as configured
+    fixed = preset("tiny").replace(**{"train.micro_batch": 4})
+    assert resolve_micro_batch(fixed, 2, 80 * GiB) == (4, 4)
+    with pytest.raises(ValueError, match="train.micro_batch 4 on 3 GPU"):
+        resolve_micro_batch(fixed, 3, None)
+    auto = preset("libero")
+    assert auto.train.micro_batch == "auto" and preset("tiny").train.micro_batch is None
+    assert resolve_micro_batch(auto, 8, None) == (120, 1)  # no GPU to plan for: the whole per-rank batch
+
+
+def test_sawam_plan_prints_the_parts_and_refuses_a_batch_that_does_not_split(capsys):
+    assert main(["plan", "--preset", "robocasa", "--gpus", "8", "--gpu-memory", "80"]) == 0
+    out = capsys.readouterr().out
+    p = plan(preset("robocasa"), 8, 80 * GiB)
+    for part in ("weights (float32 master)", "AdamW moments", "frozen VAE", "no checkpointing",
+                 "per-block checkpoint", f"micro-batch {p.micro_batch} x grad_accum {p.grad_accum} x 8 GPU(s) = "
+                 "global batch 800"):
+        assert part in out, part
+    assert main(["plan", "--preset", "libero", "--gpus", "7"]) == 2
+    assert "sawam plan: error: train.batch_size 960 does not split over 7 GPUs" in capsys.readouterr().err
