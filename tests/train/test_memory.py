@@ -5,7 +5,9 @@ Saved bytes are counted with ``torch.autograd.graph.saved_tensors_hooks``: the s
 for the backward at the end of ``policy.compute_loss``, less the parameters' own storages (saved by reference).
 Activation checkpointing keeps a block's arguments itself (the per-frame modulations are a tuple, which the hooks do
 not see), so a spy on ``sawam.models.fast_dit.checkpoint`` (the real one still runs) adds the tensors it is given.
-The CPU computes in float32; the bf16 terms of the model are not checked here (benchmarks/gpu_check.sh)."""
+Both DiT forwards are counted: sawam's fused one and diffusers' own (``Denoiser.reference_dit``, whose checkpointed
+blocks go through ``dit._gradient_checkpointing_func``, spied on alike). The CPU computes in float32; the bf16 terms
+of the model are not checked here (benchmarks/gpu_check.sh)."""
 import weakref
 
 import pytest
@@ -39,12 +41,15 @@ SIZES = {  # micro: 52 tokens, width 64, a text projection, a learnable position
 }
 
 
-def saved_bytes(cfg, batch_size, checkpointing, monkeypatch):
-    """Bytes autograd holds for the backward after one ``compute_loss`` of ``batch_size`` samples (module docstring)."""
+def saved_bytes(cfg, batch_size, checkpointing, monkeypatch, reference=False):
+    """Bytes autograd holds for the backward after one ``compute_loss`` of ``batch_size`` samples (module docstring);
+    ``reference``: through diffusers' own DiT forward."""
     batch = synthetic_batch(cfg, batch=batch_size)
     policy = SAWAMPolicy.build(cfg, codec=codec_for(cfg, batch))
+    policy.denoiser.reference_dit = reference
+    dit = policy.denoiser.dit
     if checkpointing:
-        policy.denoiser.dit.enable_gradient_checkpointing()
+        dit.enable_gradient_checkpointing()
     params = {p.untyped_storage().data_ptr() for p in policy.parameters()}
     held = []
 
@@ -55,16 +60,18 @@ def saved_bytes(cfg, batch_size, checkpointing, monkeypatch):
         note(t)
         return t
 
-    real = fast_dit.checkpoint
+    def spy(real):
+        def checkpoint(fn, *args, **kwargs):
+            for arg in args:
+                for t in arg if isinstance(arg, tuple) else (arg,):
+                    if isinstance(t, torch.Tensor):
+                        note(t)
+            return real(fn, *args, **kwargs)
+        return checkpoint
 
-    def spy(fn, *args, **kwargs):
-        for arg in args:
-            for t in arg if isinstance(arg, tuple) else (arg,):
-                if isinstance(t, torch.Tensor):
-                    note(t)
-        return real(fn, *args, **kwargs)
-
-    monkeypatch.setattr(fast_dit, "checkpoint", spy)
+    monkeypatch.setattr(fast_dit, "checkpoint", spy(fast_dit.checkpoint))
+    if checkpointing:  # diffusers' forward checkpoints each block through this attribute
+        monkeypatch.setattr(dit, "_gradient_checkpointing_func", spy(dit._gradient_checkpointing_func))
     with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
         loss, _ = policy.compute_loss(batch, sample_seeds=list(range(batch_size)))
     assert loss.requires_grad
@@ -74,15 +81,16 @@ def saved_bytes(cfg, batch_size, checkpointing, monkeypatch):
 
 @pytest.mark.parametrize("size", sorted(SIZES))
 @pytest.mark.parametrize("checkpointing", [False, True], ids=["full", "checkpointed"])
-def test_the_activation_estimate_matches_the_bytes_autograd_saves(size, checkpointing, monkeypatch):
+@pytest.mark.parametrize("forward", ["fused", "reference"])
+def test_the_activation_estimate_matches_the_bytes_autograd_saves(size, checkpointing, forward, monkeypatch):
     cfg = micro_config(**SIZES[size])
-    est = activations(DiTShape.from_config(cfg), 4, checkpointing)
-    one, three = (saved_bytes(cfg, b, checkpointing, monkeypatch) for b in (1, 3))
+    est = activations(DiTShape.from_config(cfg), 4, checkpointing, forward)
+    one, three = (saved_bytes(cfg, b, checkpointing, monkeypatch, reference=forward == "reference") for b in (1, 3))
     per_sample = (three - one) / 2
     assert abs(est.per_sample / per_sample - 1) < 0.15, (est.per_sample, per_sample)
     assert abs(est.saved(3) / three - 1) < 0.15, (est.saved(3), three)
     if not checkpointing:  # what one checkpointed block recomputes is one block of the full forward
-        assert est.per_sample > 3 * activations(DiTShape.from_config(cfg), 4, True).per_sample
+        assert est.per_sample > 3 * activations(DiTShape.from_config(cfg), 4, True, forward).per_sample
 
 
 def test_checkpointing_keeps_only_the_block_inputs_per_sample():
@@ -109,12 +117,13 @@ def test_the_vae_count_is_exact_for_the_released_vae_and_close_for_a_small_one()
 
 
 @pytest.mark.parametrize("name", ["libero", "robocasa", "ur5-keystep"])
-def test_the_paper_presets_fit_an_80_gb_gpu_at_their_global_batch(name):
+@pytest.mark.parametrize("forward", ["fused", "reference"])
+def test_the_paper_presets_fit_an_80_gb_gpu_at_their_global_batch(name, forward):
     cfg = preset(name)
-    p = plan(cfg, 8, 80 * GiB)
+    p = plan(cfg, 8, 80 * GiB, forward)
     assert p.micro_batch * p.grad_accum * 8 == cfg.train.batch_size
     assert p.peak(p.micro_batch) <= usable_bytes(80 * GiB)
-    assert resolve_micro_batch(cfg, 8, 80 * GiB) == (p.micro_batch, p.grad_accum)
+    assert resolve_micro_batch(cfg, 8, 80 * GiB, forward) == (p.micro_batch, p.grad_accum)
     per_rank = cfg.train.batch_size // 8
     if name != "ur5-keystep":  # the old default, the whole per-rank batch in one forward, does not fit
         assert p.peak(per_rank) > usable_bytes(80 * GiB) and p.grad_accum > 1

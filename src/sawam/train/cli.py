@@ -154,7 +154,7 @@ def cmd_plan(args) -> int:
         raise ValueError(f"--gpu-memory must be positive (GiB), got {args.gpu_memory}")
     cfg = preset(args.preset)
     cfg = cfg.replace(**parse_overrides(args.set)) if args.set else cfg
-    print(report(plan(cfg, args.gpus, int(args.gpu_memory * GiB))))
+    print(report(plan(cfg, args.gpus, int(args.gpu_memory * GiB), args.forward)))
     return 0
 
 
@@ -203,5 +203,8 @@ def register(sub) -> None:
     p.add_argument("--preset", default="libero")
     p.add_argument("--gpus", type=int, default=8, help="ranks (torchrun --nproc_per_node x nodes)")
     p.add_argument("--gpu-memory", type=float, default=80.0, metavar="GIB", help="memory of one card, GiB")
+    p.add_argument("--forward", choices=("fused", "reference"), default="fused",
+                   help="the DiT forward the run uses: sawam's fused one, or diffusers' (Denoiser.reference_dit, "
+                        "what an FSDP-sharded DiT runs without the fused one)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dotted config override")
     p.set_defaults(fn=cmd_plan)

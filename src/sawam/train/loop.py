@@ -164,9 +164,6 @@ class Trainer:
         cfg = policy.cfg
         self.cfg, self.policy, self.collate = cfg, policy, collate
         self.run_dir, self.info, self.progress = Path(run_dir), info or DistInfo(), progress
-        # samples per forward on each rank and the accumulation that keeps train.batch_size (train.micro_batch)
-        self.micro_batch, self.grad_accum = resolve_micro_batch(cfg, self.info.world, _gpu_bytes(self.info.device))
-        _check_batch_split(cfg, self.info, self.grad_accum)
         self.train_set, self.val_set = train_set, val_set
         self.stream = SampleStream(len(train_set), cfg.seed)
         policy.to(self.info.device)
@@ -174,6 +171,12 @@ class Trainer:
             policy.denoiser.dit.enable_gradient_checkpointing()
         self.parallel = Parallel.from_config(cfg.train, self.info)  # DDP/FSDP: wraps, saves, restores
         self.model = self.parallel.wrap(policy.denoiser)
+        # samples per forward on each rank and the accumulation that keeps train.batch_size (train.micro_batch),
+        # planned for the DiT forward the wrapped denoiser runs
+        forward = "reference" if policy.denoiser.reference_dit else "fused"
+        self.micro_batch, self.grad_accum = resolve_micro_batch(cfg, self.info.world, _gpu_bytes(self.info.device),
+                                                                forward)
+        _check_batch_split(cfg, self.info, self.grad_accum)
         t = cfg.train
         params = [p for p in self.model.parameters() if p.requires_grad]
         self.optimizer = torch.optim.AdamW(params, lr=t.lr, betas=tuple(t.betas), eps=t.eps,

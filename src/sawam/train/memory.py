@@ -36,7 +36,9 @@ copies the fused forward concatenates (QKV, cross K/V, the LoRA stacks), the RoP
 position embedding. With per-block activation checkpointing a block keeps only its input (``L D c``) and one
 block at a time recomputes its activations in the backward, next to its gradient temporaries
 (:func:`backward_temporaries`, an estimate: the gradients of the MLP's hidden and of a few ``L D`` tensors).
-tests/train/test_memory.py counts the bytes autograd actually saves on the CPU (float32) against these.
+Diffusers' own forward (``Denoiser.reference_dit``) runs the AdaLN-LoRA per token and saves more
+(:func:`reference_block_activations`); ``forward="reference"`` plans for it. tests/train/test_memory.py counts
+the bytes autograd actually saves on the CPU (float32) against both.
 """
 from __future__ import annotations
 
@@ -139,6 +141,22 @@ def block_activations(s: DiTShape, c: int) -> int:
     return residual + self_attn + cross_attn + mlp + stats
 
 
+def reference_block_activations(s: DiTShape, c: int) -> int:
+    """As :func:`block_activations` for diffusers' own forward (``Denoiser.reference_dit``, what a sharded DiT runs
+    without the fused one): the AdaLN-LoRA runs per token, so each of the 3 norms saves its SiLU output, the
+    LoRA hidden (L r), ``1 + scale``, the 3 L D modulation (through the gate) besides the norm's input, output and
+    the modulated input; the attention saves Q, K raw and normalised, the rotated Q, K, V copies and the output;
+    ``39 L D + 2 L M + 4 Lt D + 3 L r`` values a block in float32."""
+    f = 4
+    L, Lt, D, M, H, r = s.tokens, s.text_tokens, s.hidden, s.mlp, s.heads, s.lora
+    norms = 3 * (L * D * (c + c + f + c + c + 3 * c) + L * r * c)
+    self_attn = 2 * L * D * c + 2 * L * D * f + 3 * L * D * c + L * D * c + L * D * c
+    cross_attn = L * D * (c + f + c + c + c) + 4 * Lt * D * c
+    mlp = 2 * L * M * c + L * D * c
+    stats = (6 + 5 * H) * L * f + H * Lt * f
+    return norms + self_attn + cross_attn + mlp + stats
+
+
 def block_input(s: DiTShape, c: int) -> int:
     """Bytes a checkpointed block keeps per sample: its input, ``L D`` in the compute dtype."""
     return s.tokens * s.hidden * c
@@ -154,6 +172,26 @@ def shared_activations(s: DiTShape, c: int) -> int:
     modulation = (6 * T * D + (3 * n + 1) * T * s.lora + (9 * n + 2) * T * D) * c
     final = 2 * L * D * c + L * D * f + 2 * L * f
     return L * s.patch_in * c + modulation + text + final + 2 * s.latents * f
+
+
+def reference_shared_activations(s: DiTShape, c: int, checkpointing: bool) -> int:
+    """:func:`shared_activations` for diffusers' forward: the per-token embedded timestep (L D), the final layer
+    (5 L D + L r), the time embedding (4 T D), the text, the loss and the learnable position embedding, which
+    diffusers builds for every sample (L D + 2 L); checkpointed blocks also keep the per-token ``temb`` (3 L D)
+    and the position embedding (L D) they are called with."""
+    f = 4
+    L, T, D = s.tokens, s.frames, s.hidden
+    text = s.text_tokens * ((s.text_in + 2 * s.context) if s.text_in else s.context) * c
+    per_token = L * D * c + (3 * L * D * c if checkpointing else 0)
+    final = 4 * L * D * c + L * D * f + L * s.lora * c + 2 * L * f
+    position = (L * D + 2 * L) * f + (L * D * c if checkpointing else 0) if s.learnable_pos else 0
+    return L * s.patch_in * c + 4 * T * D * c + per_token + text + final + position + 2 * s.latents * f
+
+
+def reference_constant_activations(s: DiTShape) -> int:
+    """Batch-independent bytes of diffusers' forward: the two float32 RoPE tables (it reads the weights
+    themselves, no concatenated copies)."""
+    return 2 * s.tokens * (s.hidden // s.heads) * 4
 
 
 def constant_activations(s: DiTShape, c: int, blocks: int, checkpointing: bool = False) -> int:
@@ -200,8 +238,16 @@ class Activations:
                 + self.recompute_constant)
 
 
-def activations(s: DiTShape, c: int, checkpointing: bool) -> Activations:
-    """The activation bytes of the forward + loss with shape ``s`` in compute dtype bytes ``c``."""
+FORWARDS = ("fused", "reference")
+
+
+def activations(s: DiTShape, c: int, checkpointing: bool, forward: str = "fused") -> Activations:
+    """The activation bytes of the forward + loss with shape ``s`` in compute dtype bytes ``c``; ``forward``:
+    sawam's fused DiT forward or diffusers' own (``"reference"``)."""
+    if forward not in FORWARDS:
+        raise ValueError(f"forward must be one of {FORWARDS}, got {forward!r}")
+    if forward == "reference":
+        return _reference_activations(s, c, checkpointing)
     shared = shared_activations(s, c)
     if not checkpointing:
         return Activations(s.layers * block_activations(s, c) + shared, constant_activations(s, c, s.layers), 0, 0,
@@ -209,6 +255,14 @@ def activations(s: DiTShape, c: int, checkpointing: bool) -> Activations:
     stored = constant_activations(s, c, 0, checkpointing=True)
     return Activations(s.layers * block_input(s, c) + shared, stored, block_activations(s, c),
                        constant_activations(s, c, 1, checkpointing=True) - stored, backward_temporaries(s, c))
+
+
+def _reference_activations(s: DiTShape, c: int, checkpointing: bool) -> Activations:
+    shared, const = reference_shared_activations(s, c, checkpointing), reference_constant_activations(s)
+    block = reference_block_activations(s, c)
+    if not checkpointing:
+        return Activations(s.layers * block + shared, const, 0, 0, backward_temporaries(s, c))
+    return Activations(s.layers * block_input(s, c) + shared, const, block, 0, backward_temporaries(s, c))
 
 
 # ----------------------------------------------------------------------------------------- the plan
@@ -279,7 +333,7 @@ class Plan:
     """The memory plan of ``cfg`` on ``gpus`` GPUs of ``gpu_bytes``: ``static`` per GPU, ``train`` activations
     (with the config's checkpointing), ``other`` (with the other choice, for comparison), ``max_fit``: the
     largest micro-batch that fits (0: none), ``micro_batch`` / ``grad_accum``: the largest that fits and meets
-    ``train.batch_size`` exactly, ``peak`` at it."""
+    ``train.batch_size`` exactly, ``peak`` at it; ``forward``: the DiT forward planned for."""
 
     cfg: SAWAMConfig
     gpus: int
@@ -291,6 +345,7 @@ class Plan:
     max_fit: int
     micro_batch: int
     grad_accum: int
+    forward: str = "fused"
 
     @property
     def usable(self) -> int:
@@ -305,17 +360,19 @@ def usable_bytes(gpu_bytes: int) -> int:
     return int(gpu_bytes * (1 - FRAGMENTATION)) - RESERVED_BYTES
 
 
-def plan(cfg: SAWAMConfig, gpus: int, gpu_bytes: int) -> Plan:
+def plan(cfg: SAWAMConfig, gpus: int, gpu_bytes: int, forward: str = "fused") -> Plan:
     """The micro-batch per GPU and accumulation that fit ``gpu_bytes`` and keep ``cfg.train.batch_size``
-    (compute dtype bf16 with ``train.bf16``, as on a GPU); a ValueError naming the numbers when the global
-    batch does not split over ``gpus`` or not even one sample fits."""
+    (compute dtype bf16 with ``train.bf16``, as on a GPU; ``forward``: the DiT forward that runs, as
+    :func:`activations`); a ValueError naming the numbers when the global batch does not split over ``gpus``
+    or not even one sample fits."""
     t = cfg.train
     if gpus <= 0:
         raise ValueError(f"--gpus must be positive, got {gpus}")
     if t.batch_size % gpus:
         raise ValueError(f"train.batch_size {t.batch_size} does not split over {gpus} GPUs")
     s, c = DiTShape.from_config(cfg), DTYPE_BYTES["bfloat16" if t.bf16 else "float32"]
-    train, other = activations(s, c, t.grad_checkpointing), activations(s, c, not t.grad_checkpointing)
+    train = activations(s, c, t.grad_checkpointing, forward)
+    other = activations(s, c, not t.grad_checkpointing, forward)
     static = static_memory(cfg, gpus)
     vae = vae_encode_per_sample(cfg)
     room = usable_bytes(gpu_bytes) - static.total
@@ -329,21 +386,22 @@ def plan(cfg: SAWAMConfig, gpus: int, gpu_bytes: int) -> Plan:
                          f"usable, one sample's activations {train.peak(1) / GiB:.2f} GiB (more GPUs shard the "
                          "state with train.strategy=fsdp; train.grad_checkpointing=true saves activations)")
     micro = usable[-1]
-    return Plan(cfg, gpus, gpu_bytes, static, train, other, vae, max_fit, micro, grad_accum_for(t.batch_size,
-                                                                                             micro, gpus))
+    return Plan(cfg, gpus, gpu_bytes, static, train, other, vae, max_fit, micro,
+                grad_accum_for(t.batch_size, micro, gpus), forward)
 
 
-def resolve_micro_batch(cfg: SAWAMConfig, world: int, gpu_bytes: int | None) -> tuple[int, int]:
+def resolve_micro_batch(cfg: SAWAMConfig, world: int, gpu_bytes: int | None, forward: str = "fused"
+                        ) -> tuple[int, int]:
     """``(micro_batch, grad_accum)`` per GPU a run of ``world`` ranks trains with: ``train.micro_batch`` None
     keeps ``train.grad_accum``; an int sets the accumulation from it; ``"auto"`` asks :func:`plan` for the
-    card's ``gpu_bytes`` (None, no GPU: the whole per-rank batch at once)."""
+    card's ``gpu_bytes`` (None, no GPU: the whole per-rank batch at once) and the DiT ``forward`` that runs."""
     t = cfg.train
     if t.micro_batch is None:
         return t.batch_size // (t.grad_accum * world), t.grad_accum
     if t.micro_batch == "auto":
         if gpu_bytes is None:
             return t.batch_size // world, grad_accum_for(t.batch_size, t.batch_size // world, world)
-        p = plan(cfg, world, gpu_bytes)
+        p = plan(cfg, world, gpu_bytes, forward)
         return p.micro_batch, p.grad_accum
     return t.micro_batch, grad_accum_for(t.batch_size, t.micro_batch, world)
 
@@ -363,7 +421,8 @@ def report(p: Plan) -> str:
     b = p.micro_batch
     return "\n".join([
         f"plan: {cfg.name} on {p.gpus} x {p.gpu_bytes / GiB:.0f} GiB ({strategy}; compute "
-        f"{'bf16 autocast' if t.bf16 else 'float32'}; sawam's fused DiT forward)",
+        f"{'bf16 autocast' if t.bf16 else 'float32'}; "
+        f"{'sawam' + chr(39) + 's fused' if p.forward == 'fused' else 'diffusers' + chr(39) + ' own'} DiT forward)",
         f"  DiT {dit_parameters(cfg.dit):,} parameters, {cfg.dit.num_layers} blocks, {shape.tokens:,} tokens and "
         f"{shape.text_tokens} text tokens a sample",
         _row("weights (float32 master)", s.weights, shard.replace("+ DDP buckets", "")),
