@@ -7,7 +7,7 @@ Activation checkpointing keeps a block's arguments itself (the per-frame modulat
 not see), so a spy on ``sawam.models.fast_dit.checkpoint`` (the real one still runs) adds the tensors it is given.
 Both DiT forwards are counted: sawam's fused one and diffusers' own (``Denoiser.reference_dit``, whose checkpointed
 blocks go through ``dit._gradient_checkpointing_func``, spied on alike). The CPU computes in float32; the bf16 terms
-of the model are not checked here (benchmarks/gpu_check.sh)."""
+of the model are not checked here (that needs a GPU)."""
 import weakref
 
 import pytest

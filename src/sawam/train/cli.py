@@ -6,7 +6,7 @@
                 [--restart] [--allow-other-data]
     torchrun --nproc_per_node 8 -m sawam.cli train ...        (same command, DDP / FSDP)
     sawam train-tokenizer --data DATASET --out DIR [--steps 3000] [--base-dim 8] [--image-size 64]
-    sawam plan --preset libero --gpus 8 --gpu-memory 80 [--set k=v ...]   (GPU memory per rank; no torch)
+    sawam plan --preset libero --gpus 8 --gpu-memory 80 [--set k=v ...]   (GPU memory per rank; arithmetic only)
 """
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
-"""GPU memory of a training step, from the config alone (no torch): what ``sawam plan`` prints and what
-``train.micro_batch = "auto"`` picks the micro-batch from.
+"""GPU memory of a training step, from the config alone (arithmetic: no tensor, no model built): what
+``sawam plan`` prints and what ``train.micro_batch = "auto"`` picks the micro-batch from.
 
 What the trainer holds (``sawam.train.loop``, ``sawam.train.fsdp``), ``P`` the DiT's trainable parameters,
 ``N`` the GPUs:
