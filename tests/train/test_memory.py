@@ -9,6 +9,7 @@ Both DiT forwards are counted: sawam's fused one and diffusers' own (``Denoiser.
 blocks go through ``dit._gradient_checkpointing_func``, spied on alike). The CPU computes in float32; the bf16 terms
 of the model are not checked here (that needs a GPU)."""
 import weakref
+from pathlib import Path
 
 import pytest
 import torch
@@ -26,6 +27,7 @@ from sawam.train.memory import (
     dit_parameters,
     grad_accum_for,
     plan,
+    report,
     resolve_micro_batch,
     static_memory,
     usable_bytes,
@@ -165,9 +167,15 @@ def test_sawam_plan_prints_the_parts_and_refuses_a_batch_that_does_not_split(cap
     assert main(["plan", "--preset", "robocasa", "--gpus", "8", "--gpu-memory", "80"]) == 0
     out = capsys.readouterr().out
     p = plan(preset("robocasa"), 8, 80 * GiB)
-    for part in ("weights (float32 master)", "AdamW moments", "frozen VAE", "no checkpointing",
+    for part in ("weights (float32 master)", "AdamW moments", "frozen VAE (float32)", "no checkpointing",
                  "per-block checkpoint", f"micro-batch {p.micro_batch} x grad_accum {p.grad_accum} x 8 GPU(s) = "
                  "global batch 800"):
         assert part in out, part
     assert main(["plan", "--preset", "libero", "--gpus", "7"]) == 2
     assert "sawam plan: error: train.batch_size 960 does not split over 7 GPUs" in capsys.readouterr().err
+
+
+def test_the_plans_in_docs_training_are_what_sawam_plan_prints():
+    docs = (Path(__file__).resolve().parents[2] / "docs" / "training.md").read_text()
+    for name in ("libero", "robocasa"):
+        assert report(plan(preset(name), 8, 80 * GiB)) in docs, f"docs/training.md: rerun sawam plan --preset {name}"

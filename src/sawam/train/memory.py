@@ -11,8 +11,8 @@ What the trainer holds (``sawam.train.loop``, ``sawam.train.fsdp``), ``P`` the D
                  for the step (2 P); FSDP all-gathers bf16 weights one block at a time (two blocks alive, the
                  prefetched one included) and holds one block's gradients in bf16 and float32 for the
                  reduce-scatter, plus the DiT's own (non-block) weights in bf16
-    frozen       the Wan VAE's weights, float32 (the policy moves its tokenizer to the GPU); the T5 encoder
-                 is never loaded for training (its embeddings are cached), MiniLM is (float32)
+    frozen       the Wan VAE's weights, float32 (the policy moves its tokenizer to the GPU); no text encoder
+                 (T5 is never loaded for training, its embeddings are cached; MiniLM runs on the CPU)
 
 Saved activations, per sample, of sawam's fused DiT forward (:mod:`sawam.models.fast_dit`) with
 ``L`` tokens, ``Lt`` text tokens, ``T`` latent frames, width ``D = H * Dh`` (``H`` heads), MLP width ``M``,
@@ -45,7 +45,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ..config import DiTConfig, SAWAMConfig, TextConfig, VAEConfig
+from ..config import DiTConfig, SAWAMConfig, VAEConfig
 
 GiB = 2 ** 30
 DTYPE_BYTES = {"float32": 4, "bfloat16": 2}
@@ -54,7 +54,6 @@ DTYPE_BYTES = {"float32": 4, "bfloat16": 2}
 RESERVED_BYTES = 3 * GiB
 FRAGMENTATION = 0.10
 PUBLISHED_VAE_PARAMETERS = 126_892_531  # diffusers AutoencoderKLWan with VAEConfig() (the released Wan2.1 VAE)
-MINILM_PARAMETERS = 22_713_216  # all-MiniLM-L6-v2, the bundled instruction encoder
 # the Wan VAE encoder runs a clip causally, 4 frames at a time; per frame at full resolution it holds a few
 # feature maps of base_dim channels (an estimate for validation's encode, not a measured figure)
 VAE_ENCODE_FRAMES = 4
@@ -118,11 +117,6 @@ def vae_parameters(vae: VAEConfig) -> int:
     """The Wan VAE's parameters: exact for the released architecture; other widths scale as ``base_dim^2``
     (convolutions dominate; within a few percent at base_dim 8)."""
     return round(PUBLISHED_VAE_PARAMETERS * (vae.base_dim / VAEConfig().base_dim) ** 2)
-
-
-def text_encoder_parameters(text: TextConfig) -> int:
-    """The instruction encoder on the GPU while training: none for T5 (cached embeddings only), MiniLM's."""
-    return 0 if text.kind == "t5" else MINILM_PARAMETERS
 
 
 # ----------------------------------------------------------------------------------------- activations
@@ -294,7 +288,7 @@ def static_memory(cfg: SAWAMConfig, gpus: int) -> Static:
         copies = 2 * blk * pd + blk * (pd + DTYPE_BYTES[t.fsdp_reduce_dtype]) + (p - cfg.dit.num_layers * blk) * pd
     else:
         copies = 2 * p if t.bf16 else 0  # autocast's cached bf16 cast of every weight
-    frozen = 4 * (vae_parameters(cfg.tokenizer.vae) + text_encoder_parameters(cfg.text))
+    frozen = 4 * vae_parameters(cfg.tokenizer.vae)
     return Static(weights=4 * p // share, gradients=grads, optimizer=8 * p // share, compute_copies=copies,
                   frozen=frozen)
 
@@ -430,7 +424,7 @@ def report(p: Plan) -> str:
         _row("AdamW moments (2 x float32)", s.optimizer, shard.replace("+ DDP buckets", "")),
         _row("bf16 compute copies of the weights", s.compute_copies,
              "all-gathered blocks" if sharded else "autocast's cast cache"),
-        _row("frozen VAE + text encoder (float32)", s.frozen),
+        _row("frozen VAE (float32)", s.frozen, "no text encoder on the GPU"),
         _row("static per GPU", s.total),
         _row("activations/sample, no checkpointing", nock.per_sample),
         _row("activations/sample, per-block checkpoint", ck.per_sample,
