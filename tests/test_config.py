@@ -135,5 +135,5 @@ def test_micro_batch_is_validated_and_round_trips():
                          (5, "batch_size 32 is not a multiple of train.micro_batch 5")):
         with pytest.raises(ValueError, match=match):
             tiny.replace(**{"train.micro_batch": value})
-    with pytest.raises(ValueError, match="leave train.grad_accum at 1, got 2"):
+    with pytest.raises(ValueError, match=r"leave train.grad_accum at 1 \(got 2\), or set train.micro_batch=null"):
         tiny.replace(**{"train.micro_batch": 8, "train.grad_accum": 2})

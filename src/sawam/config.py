@@ -319,7 +319,8 @@ class TrainConfig:
                f"train.micro_batch must be a positive int, \"auto\" or null, got {self.micro_batch!r}")
         _check(self.micro_batch is None or self.grad_accum == 1,
                f"train.micro_batch={self.micro_batch!r} sets grad_accum (batch_size / (micro_batch x GPUs)); "
-               f"leave train.grad_accum at 1, got {self.grad_accum}")
+               f"leave train.grad_accum at 1 (got {self.grad_accum}), or set train.micro_batch=null to give "
+               "grad_accum yourself")
         _check(not _pos_int(self.micro_batch) or self.batch_size % self.micro_batch == 0,
                f"train.batch_size {self.batch_size} is not a multiple of train.micro_batch {self.micro_batch}")
         _check(self.strategy in ("ddp", "fsdp"), f"train.strategy must be ddp|fsdp, got {self.strategy!r}")
