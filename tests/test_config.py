@@ -131,9 +131,19 @@ def test_micro_batch_is_validated_and_round_trips():
     for value in (8, "auto", None):
         cfg = tiny.replace(**{"train.micro_batch": value})
         assert SAWAMConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))).train.micro_batch == value
-    for value, match in ((0, "positive int"), ("half", "positive int"), (True, "positive int"),
+    for value, match in ((0, "positive int"), ("half", "expected an integer or one of 'auto' or null"), (True, "positive int|expected an integer"),
                          (5, "batch_size 32 is not a multiple of train.micro_batch 5")):
         with pytest.raises(ValueError, match=match):
             tiny.replace(**{"train.micro_batch": value})
     with pytest.raises(ValueError, match=r"leave train.grad_accum at 1 \(got 2\), or set train.micro_batch=null"):
         tiny.replace(**{"train.micro_batch": 8, "train.grad_accum": 2})
+
+
+def test_a_union_field_takes_any_of_its_members_and_names_them_all():
+    from sawam.config import FieldTypeError
+
+    cfg = preset("tiny")
+    assert cfg.replace(**{"train.micro_batch": "auto"}).train.micro_batch == "auto"
+    assert cfg.replace(**{"train.micro_batch": 8}).train.micro_batch == 8
+    with pytest.raises(FieldTypeError, match=r"train.micro_batch: expected an integer or one of 'auto' or null"):
+        cfg.replace(**{"train.micro_batch": "most"})

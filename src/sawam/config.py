@@ -513,8 +513,8 @@ def expected_type(tp) -> str:
         n = "" if len(args) == 2 and args[1] is Ellipsis else f"{len(args)} "
         return f"a list of {n}{_plural(args[0]) if args else 'values'}"
     if origin in (typing.Union, types.UnionType):
-        inner = [a for a in args if a is not type(None)]
-        return f"{expected_type(inner[0])} or null"
+        words = [expected_type(a) for a in args if a is not type(None)]
+        return " or ".join(words + (["null"] if type(None) in args else []))
     return _WORDS.get(tp, getattr(tp, "__name__", str(tp)))
 
 
@@ -547,11 +547,12 @@ def _coerce(tp, value, where: str):
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
-        inner = [a for a in args if a is not type(None)]
-        try:
-            return _coerce(inner[0], value, where)
-        except FieldTypeError:
-            raise FieldTypeError(where, expected_type(tp), value) from None
+        for inner in (a for a in args if a is not type(None)):  # the first member that takes the value
+            try:
+                return _coerce(inner, value, where)
+            except FieldTypeError:
+                continue
+        raise FieldTypeError(where, expected_type(tp), value)
     if origin is Literal:
         if value not in args:
             raise FieldTypeError(where, expected_type(tp), value)
