@@ -32,7 +32,7 @@ from sawam.batch import to_numpy  # noqa: E402
 from sawam.perf import median  # noqa: E402
 from sawam.protocols import PolicyMetadata  # noqa: E402
 from sawam.sim.episode import EpisodeRunner, load_policy  # noqa: E402
-from sawam.sim.evaluate import EvalConfig, evaluate  # noqa: E402
+from sawam.sim.evaluate import EvalConfig, episode_rows, evaluate  # noqa: E402
 
 
 class RecordingPolicy:
@@ -112,8 +112,8 @@ def ceiling(args) -> dict:
             t0 = time.perf_counter()
             rep = evaluate(spec, two)
             walls[name].append(time.perf_counter() - t0)
-            outcomes[name] = _outcomes(rep["episodes_detail"])
-            episode_s[name].append(sum(r["wall_s"] for r in rep["episodes_detail"]) / 2)
+            outcomes[name] = _outcomes(episode_rows(rep))
+            episode_s[name].append(sum(r["wall_s"] for r in episode_rows(rep)) / 2)
     same = outcomes["policy"] == outcomes["replay"] == _outcomes(recorded)
     med = {k: median(v) for k, v in walls.items()}
     steady = {k: median(v) for k, v in episode_s.items()}
@@ -163,7 +163,7 @@ def main() -> None:
             t0 = time.perf_counter()
             rep = evaluate(args.policy, cfg)
             walls[(w, b)].append(time.perf_counter() - t0)
-            outcomes[(w, b)] = _outcomes(rep["episodes_detail"])
+            outcomes[(w, b)] = _outcomes(episode_rows(rep))
     base = median(walls[configs[0]])
     same = all(o == outcomes[configs[0]] for o in outcomes.values())
     rows = []

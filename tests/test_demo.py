@@ -13,9 +13,9 @@ from sawam.demo import DemoConfig, run_demo
 
 def _check_successes(ev: dict, episodes: int, horizon: int) -> int:
     """The evaluation's success figures agree with its own episode records; returns the successful episodes."""
-    detail = ev["episodes_detail"]
+    detail = ev["episodes"]
     wins = sum(bool(r["success"]) for r in detail)
-    assert ev["episodes"] == len(detail) == episodes
+    assert ev["n_episodes"] == len(detail) == episodes
     assert ev["per_seed"][0]["successes"] == wins and ev["success_rate"] == wins / episodes
     lengths = [r["length"] for r in detail]
     assert all(1 <= n <= horizon for n in lengths) and ev["mean_length"] == pytest.approx(sum(lengths) / episodes)
@@ -63,7 +63,7 @@ def test_short_demo_end_to_end(tmp_path):
     seed1 = rows["linear"]["seeds"][1]["eval"]
     wins1 = _check_successes(seed1, episodes=2, horizon=20)
     pooled = rows["linear"]["eval"]
-    assert pooled["episodes"] == 4 and pooled["success_rate"] == (wins + wins1) / 4
+    assert pooled["n_episodes"] == 4 and pooled["success_rate"] == (wins + wins1) / 4
     assert f"| 0: {wins / 2:.0%}, 1: {wins1 / 2:.0%} |" in write_ablation(cfg, rows).read_text()
 
 

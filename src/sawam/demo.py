@@ -27,6 +27,7 @@ from .experiment import CHECKPOINT_ASSET, TOKENIZER_ASSET, DemoConfig
 from .formats.dataset import open_dataset
 from .pipeline import ensure_data, evaluate_policy, log, shipped_policy, train_variant
 from .policy import SAWAMPolicy
+from .sim.evaluate import episode_count
 
 
 def plot_curves(runs: dict[str, Path], path: Path) -> Path:
@@ -75,7 +76,7 @@ def write_report(cfg: DemoConfig, results: dict[str, dict], runs: dict[str, Path
     for name, rep in results.items():
         lo, hi = rep["ci95"]
         wins = sum(p["successes"] for p in rep["per_seed"])
-        lines.append(f"| {name} | {rep['success_rate']:.0%} ({wins}/{rep['episodes']}) | "
+        lines.append(f"| {name} | {rep['success_rate']:.0%} ({wins}/{episode_count(rep)}) | "
                      f"{lo:.0%}-{hi:.0%} | {rep['mean_length']:.1f} |")
     lines += ["", f"![training loss]({curve.name})", ""]
     for name, run in runs.items():

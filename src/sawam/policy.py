@@ -312,6 +312,8 @@ class SAWAMPolicy(nn.Module):
         from .models.tokenizer import WanTokenizer
 
         path = Path(path)
+        if not (path / "sawam.json").is_file() and (path / "policy" / "sawam.json").is_file():
+            raise FileNotFoundError(f"{path}: a training run, not a policy folder; did you mean {path / 'policy'}?")
         if not (path / "config.json").is_file():
             raise FileNotFoundError(f"{path}: not a sawam policy folder (no config.json)")
         meta = read_json(path / "sawam.json")

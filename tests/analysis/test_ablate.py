@@ -20,12 +20,12 @@ def _eval(wins_per_seed: list[int], episodes: int, mean_length: float) -> dict:
 def test_pooled_eval_sums_episodes_over_training_seeds():
     per_seed = {0: {"eval": _eval([3, 4], 10, 100.0)}, 2: {"eval": _eval([9, 8], 10, 50.0)}}
     ev = pooled_eval(per_seed)
-    assert ev["episodes"] == 40 and ev["success_rate"] == 24 / 40
+    assert ev["n_episodes"] == 40 and ev["success_rate"] == 24 / 40
     assert ev["ci95"] == list(wilson_interval(24, 40))
     assert ev["mean_length"] == pytest.approx(75.0)  # episode-weighted
     assert [(p["train_seed"], p["seed"], p["successes"]) for p in ev["per_seed"]] == \
         [(0, 100, 3), (0, 101, 4), (2, 100, 9), (2, 101, 8)]
-    assert [(p["train_seed"], p["successes"], p["episodes"]) for p in ev["per_train_seed"]] == [(0, 7, 20), (2, 17, 20)]
+    assert [(p["train_seed"], p["successes"], p["n_episodes"]) for p in ev["per_train_seed"]] == [(0, 7, 20), (2, 17, 20)]
 
 
 def test_table_shows_each_training_seed_when_there_are_several():

@@ -11,7 +11,7 @@ from tests.sim.policies import ScriptedPolicy
 
 def _outcomes(report):
     return [(r["seed"], r["index"], r["episode_seed"], r["success"], r["length"], r["final_state"])
-            for r in report["episodes_detail"]]
+            for r in report["episodes"]]
 
 
 def test_wilson_interval():
@@ -26,8 +26,8 @@ def test_expert_succeeds_random_fails(tmp_path):
     rep = evaluate("expert", EvalConfig("Lift", episodes=2, seeds=(0, 1), out=str(out), progress=False))
     assert rep["success_rate"] == 1.0 and [p["success_rate"] for p in rep["per_seed"]] == [1.0, 1.0]
     saved = json.loads(out.read_text())
-    assert saved["per_seed"][0]["ci95"][1] == 1.0 and len(saved["episodes_detail"]) == 4
-    assert all(r["renders"] == 0 for r in rep["episodes_detail"])  # privileged expert: nothing rendered
+    assert saved["per_seed"][0]["ci95"][1] == 1.0 and len(saved["episodes"]) == 4
+    assert all(r["renders"] == 0 for r in rep["episodes"])  # privileged expert: nothing rendered
     rnd = evaluate("random", EvalConfig("Lift", episodes=2, seeds=(0,), horizon=40, progress=False))
     assert rnd["success_rate"] == 0.0 and rnd["mean_length"] == 40
 
@@ -50,7 +50,7 @@ def test_worker_count_does_not_change_results(tmp_path):
         for k in ("pred_depth", "real_depth", "mask", "K", "cam_to_world"):
             np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
     assert any(r.meta["due_after_end"] for r in r1)
-    assert [e["object_error"] for e in one["episodes_detail"]] == [e["object_error"] for e in two["episodes_detail"]]
+    assert [e["object_error"] for e in one["episodes"]] == [e["object_error"] for e in two["episodes"]]
 
 
 class ChunkPolicy(ScriptedPolicy):
@@ -82,7 +82,7 @@ def test_chunk_queue_renders_only_when_observing_and_writes_videos(tmp_path):
     policy = ChunkPolicy()
     rep = evaluate(policy, cfg)
     assert 0.1 < np.mean(policy.holes) < 0.3  # the policy saw the perturbed depth
-    with_video, without = rep["episodes_detail"]
+    with_video, without = rep["episodes"]
     assert without["renders"] == 4 and without["video"] is None  # ceil(10 / n_exec=3) observations
     assert with_video["renders"] == 10
     with av.open(with_video["video"]) as f:
@@ -99,7 +99,7 @@ def test_sawam_policy_in_the_loop(tmp_path):
     folder, _ = saved_micro_policy(tmp_path / "policy")
     rep = evaluate(str(folder), EvalConfig("Lift", episodes=1, seeds=(0,), horizon=6, videos=1,
                                            video_dir=str(tmp_path / "v"), progress=False))
-    ep = rep["episodes_detail"][0]
+    ep = rep["episodes"][0]
     assert ep["length"] == 6 and ep["video"] and rep["config"]["image_size"] is None
 
 
@@ -124,4 +124,4 @@ def test_select_action_policy_is_observed_every_step():
     policy = StepPolicy()
     rep = evaluate(policy, EvalConfig("Lift", episodes=1, seeds=(0,), horizon=5, cameras=("wrist",),
                                       image_size=(32, 32), progress=False))
-    assert rep["episodes_detail"][0]["renders"] == 5 and policy.seen == 5
+    assert rep["episodes"][0]["renders"] == 5 and policy.seen == 5

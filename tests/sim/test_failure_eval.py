@@ -44,7 +44,7 @@ def test_record_at_the_chunk_after_the_grasp(tmp_path):
     cfg = EvalConfig("Lift", episodes=1, seeds=(0,), horizon=20, cameras=("wrist", "agentview"), image_size=(64, 64),
                      failure_records=str(tmp_path), monitor=1e-4, progress=False)
     rep = evaluate(policy, cfg)
-    ep = rep["episodes_detail"][0]
+    ep = rep["episodes"][0]
     assert ep["grasp_step"] == 5 and ep["renders"] == 7  # grasp mid-chunk; ceil(20 / 3) policy observations
     (rec,) = read_record(tmp_path / "Lift_seed0_ep000.npz")
     # evaluated chunk: the first predicted at or after the grasp (step 6), compared at 6 + H = 12

@@ -1,20 +1,28 @@
 """Lockstep evaluation (``EvalConfig.batch``): several envs share one policy and their chunks are predicted in one
-batched call. The records (success, length, final simulator state hash, renders) must be those of the
-one-episode-at-a-time path for the same seeds, in process and with worker processes, with a video (which asks
-for the decoded future of one episode only) in the mix. The policy is a random-weight micro SAWAMPolicy (no
-published weights here); its random actions make every episode's final state a sensitive fingerprint."""
+batched call. What ``--batch`` guarantees (sawam.sim.lockstep): the same episodes, in the same order, with the same
+episode seeds and per-episode noise streams as the one-episode-at-a-time path, in process and with worker processes,
+with a video (which asks for the decoded future of one episode only) in the mix; a sawam policy's chunks equal the
+batch-1 ones up to float rounding (a batched DiT forward may round differently from batch 1 on some CPUs, so the
+trajectories, and the final simulator states, may then diverge); a policy whose math is batch-invariant by
+construction (``Noisy``: per-sample float64 noise from per-sample generators) gives bit-identical records. The
+sawam policy is a random-weight micro SAWAMPolicy (no published weights here)."""
 import numpy as np
 import pytest
 import torch
 
 from sawam.observation import Observation, ObservationError
 from sawam.sim.evaluate import EvalConfig, evaluate
+from tests.helpers import assert_matches_to_scale
 from tests.sim.policies import ScriptedPolicy
 
 
 def _outcomes(report):
     return [(r["seed"], r["index"], r["episode_seed"], r["success"], r["length"], r["renders"], r["final_state"])
-            for r in report["episodes_detail"]]
+            for r in report["episodes"]]
+
+
+def _episodes(report):
+    return [(r["seed"], r["index"], r["episode_seed"]) for r in report["episodes"]]
 
 
 @pytest.fixture(scope="module")
@@ -26,18 +34,60 @@ def micro_policy(tmp_path_factory):
     return str(folder)
 
 
-def test_lockstep_matches_one_episode_at_a_time(micro_policy, tmp_path):
+class Recording:
+    """A saved SAWAMPolicy that keeps every action chunk it returns, per episode seed (the seed its stream was
+    reset to alone; the seed of the sample's generator in a batch)."""
+
+    needs_observation = True
+
+    def __init__(self, folder):
+        from sawam.policy import SAWAMPolicy
+
+        self.policy, self.chunks, self.seed_of, self.seed = SAWAMPolicy.from_pretrained(folder), {}, {}, None
+
+    @property
+    def metadata(self):
+        return self.policy.metadata
+
+    def noise_generator(self, seed=None):
+        g = self.policy.noise_generator(seed)
+        self.seed_of[id(g)] = seed
+        return g
+
+    def reset(self, seed=None):
+        self.seed = seed
+        self.policy.reset(seed=seed)
+
+    def select_action(self, obs):
+        raise AssertionError("the runner asks for chunks")
+
+    def predict_chunk(self, obs, *, return_future=False, generator=None, **kw):
+        out = self.policy.predict_chunk(obs, return_future=return_future, generator=generator, **kw)
+        seeds = [self.seed] if generator is None else [self.seed_of[id(g)] for g in generator]
+        for k, s in enumerate(seeds):
+            self.chunks.setdefault(s, []).append(out["actions"][k].clone())
+        return out
+
+
+def test_lockstep_plays_the_same_episodes_with_chunks_equal_up_to_rounding(micro_policy, tmp_path):
     common = dict(episodes=3, seeds=(0, 1), horizon=12, threads=1, videos=1, progress=False)
-    one = evaluate(micro_policy, EvalConfig("Lift", video_dir=str(tmp_path / "one"), **common))
-    batched = evaluate(micro_policy, EvalConfig("Lift", batch=4, video_dir=str(tmp_path / "batched"), **common))
+    alone, together = Recording(micro_policy), Recording(micro_policy)
+    one = evaluate(alone, EvalConfig("Lift", video_dir=str(tmp_path / "one"), **common))
+    batched = evaluate(together, EvalConfig("Lift", batch=4, video_dir=str(tmp_path / "batched"), **common))
     workers = evaluate(micro_policy, EvalConfig("Lift", batch=2, workers=2, video_dir=str(tmp_path / "w"), **common))
-    assert len(one["episodes_detail"]) == 6
-    assert len({r[-1] for r in _outcomes(one)}) == 6  # six different episodes
-    assert _outcomes(batched) == _outcomes(one)
-    assert _outcomes(workers) == _outcomes(one)
-    videos = [r["video"] for r in batched["episodes_detail"] if r["video"]]
-    assert len(videos) == 2  # the first episode of each seed, written while the other slots played without
-    assert [r["renders"] for r in batched["episodes_detail"]][:3] == [12, 3, 3]  # a video renders every step
+    assert len(one["episodes"]) == one["n_episodes"] == 6
+    assert len({r["final_state"] for r in one["episodes"]}) == 6  # six different episodes
+    assert _episodes(batched) == _episodes(one) and _episodes(workers) == _episodes(one)
+    assert len(set(alone.chunks)) == 6 and alone.chunks.keys() == together.chunks.keys()
+    for s in alone.chunks:  # each episode's first chunk: the same observation (seeded reset) and the same noise
+        assert_matches_to_scale(together.chunks[s][0], alone.chunks[s][0], rel=1e-3, what=f"episode seed {s}")
+    firsts = [c[0] for c in alone.chunks.values()]
+    assert all((a - firsts[0]).abs().max() > 1e-2 for a in firsts[1:])  # the tolerance is far below what differs
+    for rep in (batched, workers):
+        videos = [r["video"] for r in rep["episodes"] if r["video"]]
+        assert len(videos) == 2  # the first episode of each seed, written while the other slots played without
+    # a random policy lifts nothing in 12 steps: every episode runs to the horizon, so the renders are fixed
+    assert [r["renders"] for r in batched["episodes"]][:3] == [12, 3, 3]  # a video renders every step
     assert batched["config"]["batch"] == 4
 
 
@@ -101,11 +151,11 @@ def test_lockstep_batches_the_rendered_observations_checked_once(monkeypatch):
     common = dict(episodes=3, seeds=(0,), horizon=7, progress=False)
     alone, batched = Noisy(), Noisy()
     one = evaluate(alone, EvalConfig("Lift", **common))
-    assert checks == ["constructor"] * sum(r["renders"] for r in one["episodes_detail"])
+    assert checks == ["constructor"] * sum(r["renders"] for r in one["episodes"])
     checks.clear()
     together = evaluate(batched, EvalConfig("Lift", batch=3, **common))
-    assert _outcomes(together) == _outcomes(one)
-    renders = sum(r["renders"] for r in together["episodes_detail"])
+    assert _outcomes(together) == _outcomes(one)  # exact: Noisy's math is per sample, batch-invariant by construction
+    renders = sum(r["renders"] for r in together["episodes"])
     assert renders == 12 and checks == ["constructor"] * renders  # 3 episodes x ceil(7 / n_exec=2) chunks
     assert alone.seen.keys() == batched.seen.keys() and len(alone.seen) == 3
     for s in alone.seen:

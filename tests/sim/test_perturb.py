@@ -280,7 +280,7 @@ def test_evaluate_applies_axes():
         policy = _Recorder()
         report = evaluate(policy, EvalConfig("Lift", episodes=1, seeds=(100,), horizon=2, cameras=("agentview",),
                                              image_size=(32, 32), perturb=text, progress=False))
-        runs[name] = (policy.seen, report["episodes_detail"][0])
+        runs[name] = (policy.seen, report["episodes"][0])
     (nominal, rec0), (seen, rec) = runs["nominal"], runs["axes"]
     assert nominal[0][0] == "lift the red cube" and seen[0][0] in TASKS["Lift"].paraphrases
     assert np.linalg.norm(seen[0][1][2:5] - nominal[0][1][2:5]) > 0.01  # the hand starts elsewhere

@@ -28,6 +28,7 @@ from ..experiment import DemoConfig
 from ..intervals import wilson_interval
 from ..io import atomic_path, write_json
 from ..pipeline import ensure_data, evaluate_policy, train_variant
+from ..sim.evaluate import episode_count
 from .runs import across_runs, paired_run_difference, run_difference
 
 
@@ -88,13 +89,14 @@ def pooled_eval(per_seed: dict[int, dict]) -> dict:
     for seed, row in per_seed.items():
         ev = row["eval"]
         k = sum(p["successes"] for p in ev["per_seed"])
-        wins, n, length = wins + k, n + ev["episodes"], length + ev["mean_length"] * ev["episodes"]
+        count = episode_count(ev)
+        wins, n, length = wins + k, n + count, length + ev["mean_length"] * count
         per_eval += [{**p, "train_seed": seed} for p in ev["per_seed"]]
-        per_train.append({"train_seed": seed, "successes": k, "episodes": ev["episodes"],
+        per_train.append({"train_seed": seed, "successes": k, "n_episodes": count,
                           "success_rate": ev["success_rate"], "ci95": list(ev["ci95"])})
-    return {"success_rate": wins / n, "ci95": list(wilson_interval(wins, n)), "episodes": n,
+    return {"success_rate": wins / n, "ci95": list(wilson_interval(wins, n)), "n_episodes": n,
             "mean_length": length / n, "per_seed": per_eval, "per_train_seed": per_train,
-            "across_runs": across_runs([(r["successes"], r["episodes"]) for r in per_train])
+            "across_runs": across_runs([(r["successes"], r["n_episodes"]) for r in per_train])
             if len(per_train) > 1 else None}
 
 
@@ -105,7 +107,7 @@ def run_differences(rows: dict[str, dict], reference: str = "rgb_only") -> list[
     the same data split, initialisation seed and draws)."""
     def rates(row: dict) -> dict[int, float]:
         ev = row.get("eval") or {}
-        return {r["train_seed"]: r["successes"] / r["episodes"] for r in ev.get("per_train_seed", [])}
+        return {r["train_seed"]: r["successes"] / episode_count(r) for r in ev.get("per_train_seed", [])}
     ref = rates(rows[reference]) if reference in rows else {}
     if len(ref) < 2:
         return []
@@ -146,7 +148,7 @@ def ablation_table(rows: dict[str, dict]) -> str:
         if ev:
             wins = sum(p["successes"] for p in ev["per_seed"])
             lo, hi = ev["ci95"]
-            succ = f"{ev['success_rate']:.0%} ({wins}/{ev['episodes']})"
+            succ = f"{ev['success_rate']:.0%} ({wins}/{episode_count(ev)})"
             ci, length = f"{lo:.0%}-{hi:.0%}", f"{ev['mean_length']:.1f}"
         else:
             succ, ci, length = "not evaluated", "-", "-"
@@ -165,8 +167,8 @@ def ablation_table(rows: dict[str, dict]) -> str:
 
 
 def _eval_summary(ev: dict | None) -> dict | None:
-    keys = ("success_rate", "ci95", "episodes", "mean_length", "per_seed", "per_train_seed", "across_runs")
-    return None if ev is None else {k: ev[k] for k in keys if k in ev}
+    keys = ("success_rate", "ci95", "mean_length", "per_seed", "per_train_seed", "across_runs")
+    return None if ev is None else {"n_episodes": episode_count(ev), **{k: ev[k] for k in keys if k in ev}}
 
 
 def write_ablation(cfg: DemoConfig, rows: dict[str, dict]) -> Path:

@@ -50,7 +50,15 @@ from typing import Any
 from ..intervals import mcnemar_exact
 from ..io import atomic_path
 from ..protocols import Closable, Policy, check_policy
-from ..sim.evaluate import EvalConfig, evaluate, evaluate_perturbations, load_policy, wilson_interval
+from ..sim.evaluate import (
+    EvalConfig,
+    episode_count,
+    episode_rows,
+    evaluate,
+    evaluate_perturbations,
+    load_policy,
+    wilson_interval,
+)
 from ..sim.perturb import AXES, parse_perturbations
 from .runs import group_comparisons, groups_markdown
 
@@ -148,15 +156,15 @@ def _cached_cell(path: Path, key: Mapping[str, Any]) -> dict[str, Any] | None:
 
 def _episode_rows(report: Mapping[str, Any]) -> list[dict[str, Any]]:
     keep = ("index", "episode_seed", "success", "length", "perturbation", "grasp_step", "object_error")
-    rows = [{k: r[k] for k in keep if k in r} for r in report["episodes_detail"]]
-    for row, r in zip(rows, report["episodes_detail"]):
+    rows = [{k: r[k] for k in keep if k in r} for r in episode_rows(report)]
+    for row, r in zip(rows, episode_rows(report)):
         if r.get("failure_record"):
             row["failure_record"] = Path(r["failure_record"]).name
     return rows
 
 
 def _cell(report: Mapping[str, Any]) -> dict[str, Any]:
-    return {"successes": int(sum(r["success"] for r in report["episodes_detail"])), "episodes": report["episodes"],
+    return {"successes": int(sum(r["success"] for r in episode_rows(report))), "episodes": episode_count(report),
             "mean_length": report["mean_length"], "wall_s": report["wall_s"],
             "episodes_detail": _episode_rows(report)}
 
@@ -178,9 +186,9 @@ def _has_records(cell: Mapping[str, Any], out: Path) -> bool:
 
 def _records_info(report: Mapping[str, Any], folder: Path, out: Path) -> dict[str, Any]:
     """The cell's ``failure_records`` entry; removes record files of ``folder`` that this cell does not list."""
-    files = [Path(r["failure_record"]).name for r in report["episodes_detail"] if r.get("failure_record")]
-    if len(files) != report["episodes"]:
-        raise RuntimeError(f"{folder}: {len(files)} failure records for {report['episodes']} episodes")
+    files = [Path(r["failure_record"]).name for r in episode_rows(report) if r.get("failure_record")]
+    if len(files) != episode_count(report):
+        raise RuntimeError(f"{folder}: {len(files)} failure records for {episode_count(report)} episodes")
     for f in folder.iterdir():
         if f.suffix in (".npz", ".json") and not f.name.startswith(".") and f.name not in files:
             f.unlink()  # a record of an earlier run with other settings: `sawam failure` would read it

@@ -6,12 +6,14 @@ regeneration from recorded states, and the LIBERO / RoboCasa harness.
 
 Importing this package picks a headless GL back end before mujoco is imported: ``MUJOCO_GL`` if set,
 else ``egl`` when libEGL is present, else ``osmesa``. Everything heavy (robosuite, mujoco, torch)
-is imported lazily by the modules that need it.
+is imported lazily by the modules that need it. It also drops the five warnings robosuite logs on import
+where its optional extras are absent (:data:`ROBOSUITE_IMPORT_NOTICES`); its other messages pass.
 """
 from __future__ import annotations
 
 import ctypes.util
 import importlib
+import logging
 import os
 
 
@@ -25,6 +27,22 @@ def _pick_gl_backend() -> str:
 
 
 GL_BACKEND = _pick_gl_backend()
+
+# What robosuite logs on import on every machine without its optional extras: harmless here (sawam needs no
+# private macro file, no robosuite_models robots, no mink IK for GR1). Only these messages are dropped.
+ROBOSUITE_IMPORT_NOTICES = ("No private macro file found!", "It is recommended to use a private macro file",
+                            "To setup, run: python ", "Could not import robosuite_models.",
+                            "Could not load the mink-based whole-body IK.")
+
+
+class _RobosuiteImportNotices(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (record.levelno == logging.WARNING and str(record.msg).startswith(ROBOSUITE_IMPORT_NOTICES))
+
+
+_robosuite_log = logging.getLogger("robosuite_logs")  # robosuite.utils.log_utils.ROBOSUITE_DEFAULT_LOGGER's
+if not any(isinstance(f, _RobosuiteImportNotices) for f in _robosuite_log.filters):
+    _robosuite_log.addFilter(_RobosuiteImportNotices())
 
 _LAZY = {
     "SimEnv": "env", "TASKS": "tasks", "TaskSpec": "tasks", "task_spec": "tasks", "Frame": "env",

@@ -37,14 +37,59 @@ def _cams(text: str | None):
 
 
 def _seeds(text: str) -> tuple[int, ...]:
-    """``3`` -> seeds 0,1,2; ``195,196,197`` -> those seeds; ``100,`` -> seed 100 alone."""
+    """A list of seeds: ``100`` -> seed 100; ``0,1,2`` -> those; ``0-2`` -> 0, 1, 2 (an inclusive range);
+    ``0-2,10`` -> 0, 1, 2, 10. Seeds are distinct non-negative integers."""
+    seeds: list[int] = []
     try:
-        if "," in text:
-            return tuple(int(s) for s in text.split(",") if s.strip())
-        return tuple(range(int(text)))
+        for part in (p.strip() for p in str(text).split(",")):
+            if not part:
+                continue
+            lo, sep, hi = part.partition("-")
+            first, last = (int(lo), int(hi)) if sep else (int(part), int(part))
+            if first < 0 or last < first:
+                raise ValueError
+            seeds += range(first, last + 1)
     except ValueError:
-        raise ValueError(f"--seeds expects N (seeds 0..N-1) or a comma-separated list such as 100, or 0,1,2; "
-                         f"got {text!r}") from None
+        seeds = []
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"expected distinct non-negative seeds as S, S,S,... or FIRST-LAST "
+                                         f"(e.g. 100, 0,1,2 or 0-2), got {text!r}")
+    return tuple(seeds)
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return value
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return value
+
+
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Each flag's help with its default (``(default: X)``), except flags whose help already says it and
+    switches (``store_true``) and options without a default."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if action.default in (None, False) or "default" in text:
+            return text
+        return super()._get_help_string(action)
+
+
+def _parser(subparsers, name: str, help: str):
+    return subparsers.add_parser(name, help=help, description=help, formatter_class=_Help)
 
 
 def cmd_collect(args) -> int:
@@ -61,22 +106,27 @@ def cmd_collect(args) -> int:
 def cmd_eval(args) -> int:
     from .evaluate import EvalConfig, evaluate, format_report
 
+    if args.videos and not args.out:
+        raise ValueError(f"--videos {args.videos} needs --out DIR (the folder for videos/ and eval_TASK.json)")
     out_dir = Path(args.out) if args.out else None
     reports = []
     for task in args.task.split(","):
-        cfg = EvalConfig(task=task, episodes=args.episodes, seeds=_seeds(args.seeds), cameras=_cams(args.cameras),
-                         image_size=args.image_size, horizon=args.horizon, n_exec=args.n_exec, workers=args.workers,
-                         batch=args.batch, threads=args.threads, perturb=args.perturb,
-                         video_dir=str(out_dir / "videos") if out_dir and args.videos else None, videos=args.videos,
-                         out=str(out_dir / f"eval_{task}.json") if out_dir else None, progress=not args.quiet,
-                         failure_records=args.failure_records, failure_camera=args.failure_camera,
-                         failure_horizon=args.failure_horizon, monitor=args.monitor)
+        cfg = EvalConfig(task=task, episodes=args.episodes, seeds=args.seeds, cameras=_cams(args.cameras),
+                         image_size=args.image_size, allow_resize=args.allow_resize, horizon=args.horizon,
+                         n_exec=args.n_exec, workers=args.workers, batch=args.batch, threads=args.threads,
+                         perturb=args.perturb, video_dir=str(out_dir / "videos") if out_dir and args.videos else None,
+                         videos=args.videos, out=str(out_dir / f"eval_{task}.json") if out_dir else None,
+                         progress=not args.quiet, failure_records=args.failure_records,
+                         failure_camera=args.failure_camera, failure_horizon=args.failure_horizon,
+                         monitor=args.monitor)
         report = evaluate(args.policy, cfg)
         print(format_report(report))
         reports.append(report)
     if out_dir:
         paths = [str(out_dir / ("eval_" + r["task"] + ".json")) for r in reports]
         print("results: " + ", ".join(paths))
+    else:
+        print("results not saved (no --out DIR)", file=sys.stderr)
     return 0
 
 
@@ -160,105 +210,124 @@ def cmd_robustness(args) -> int:
                            batch=args.batch,
                            progress=not args.quiet, failure_records=args.failure_records,
                            groups=_groups(args.group))
-    table = run_robustness_seeds(cfg, _seeds(args.seeds) if args.seeds else (args.seed,))
+    table = run_robustness_seeds(cfg, args.seeds or (args.seed,))
     print(markdown_table(table))
     print(f"results: {Path(args.out) / 'robustness.json'}, robustness.md, robustness.png "
           f"({table['cells_reused']} cells reused, {table['wall_s']:.0f} s)")
     return 0
 
 
+CAMERA_HELP = ("comma-separated cameras: wrist, agentview, side (the task's side view: sideview, or frontview for "
+               "PickPlace), any robosuite camera name, or NAME=ROBOSUITE_CAMERA")
+
+
 def register(subparsers) -> None:
-    p = subparsers.add_parser("collect", help="scripted-expert demonstrations -> a LeRobot v3 dataset (RGB-D)")
-    p.add_argument("--task", required=True)
-    p.add_argument("--episodes", type=int, default=50)
+    p = _parser(subparsers, "collect", "scripted-expert demonstrations -> a LeRobot v3 dataset (RGB-D)")
+    p.add_argument("--task", required=True, help="robosuite task, e.g. Lift, Stack, PickPlaceCan")
+    p.add_argument("--episodes", type=_positive, default=50, help="successful episodes to write")
     p.add_argument("--out", help="dataset folder (default: data/TASK)")
-    p.add_argument("--cameras", default="wrist,agentview,side")
-    p.add_argument("--image-size", type=_size, default=(128, 128), metavar="N|HxW")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cameras", default="wrist,agentview", help=CAMERA_HELP)
+    p.add_argument("--image-size", type=_size, default="64", metavar="N|HxW",
+                   help="pixels of every camera (the tiny preset's and the demo's: 64)")
+    p.add_argument("--seed", type=int, default=0, help="collection seed (attempt a plays episode_seed(SEED, a))")
     p.add_argument("--noise", type=float, default=0.05, help="expert action noise std")
-    p.add_argument("--tail", type=int, default=10, help="steps recorded after the first success")
-    p.add_argument("--keep-failures", action="store_true")
+    p.add_argument("--tail", type=_count, default=10, help="steps recorded after the first success")
+    p.add_argument("--keep-failures", action="store_true", help="also write the failed attempts")
     p.add_argument("--resume", action="store_true", help="continue an interrupted collection in --out")
-    p.add_argument("--rgb-storage", choices=("video", "image"), default="video")
+    p.add_argument("--rgb-storage", choices=("video", "image"), default="video", help="how RGB frames are stored")
     p.add_argument("--masks", action="store_true",
                    help="also store per-step segmentation (robot, gripper, target object) in OUT/masks/")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(fn=cmd_collect)
 
-    p = subparsers.add_parser("eval", help="closed-loop evaluation in robosuite (success per seed, videos, JSON)")
-    p.add_argument("--policy", required=True, help="policy folder, http(s)://server, expert[:NOISE] or random")
+    p = _parser(subparsers, "eval", "closed-loop evaluation in robosuite (success per seed, videos, JSON)")
+    p.add_argument("--policy", required=True, help="policy folder (RUN/policy), http(s)://server, expert[:NOISE] "
+                                                   "or random")
     p.add_argument("--task", required=True, help="task name (comma-separated for several)")
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--seeds", default="3", help="N (seeds 0..N-1) or a comma-separated list (one seed: '100,')")
-    p.add_argument("--cameras", help="default: the policy's cameras")
-    p.add_argument("--image-size", type=_size, default=None, metavar="N|HxW", help="default: the policy's")
-    p.add_argument("--horizon", type=int, help="max steps (default: the task's)")
-    p.add_argument("--n-exec", type=int, help="actions executed per chunk (default: the policy's)")
-    p.add_argument("--workers", type=int, default=1, help="parallel episode processes")
-    p.add_argument("--batch", type=int, default=1,
+    p.add_argument("--episodes", type=_positive, default=50,
+                   help="episodes per seed (in all: episodes x number of seeds)")
+    p.add_argument("--seeds", type=_seeds, default="0,1,2",
+                   help="run seeds: S (one seed), S,S,... or FIRST-LAST (0-2 = seeds 0, 1, 2)")
+    p.add_argument("--cameras", help="cameras to render (default: the policy's); " + CAMERA_HELP)
+    p.add_argument("--image-size", type=_size, default=None, metavar="N|HxW",
+                   help="rendered pixels (default: the policy's; another size needs --allow-resize)")
+    p.add_argument("--allow-resize", action="store_true",
+                   help="let --image-size differ from the policy's (the policy resizes every frame)")
+    p.add_argument("--horizon", type=_positive, help="max steps (default: the task's)")
+    p.add_argument("--n-exec", type=_positive, help="actions executed per chunk (default: the policy's)")
+    p.add_argument("--workers", type=_count, default=1, help="parallel episode processes (0 or 1: this one)")
+    p.add_argument("--batch", type=_positive, default=1,
                    help="environments stepped in lockstep per process, their chunks predicted in one batched call "
-                        "(sawam policies; same results as 1)")
-    p.add_argument("--threads", type=int, help="torch threads per worker (same value: identical results)")
+                        "(sawam policies): the same episodes, seeds and noise; the chunks equal batch 1's up to "
+                        "float rounding, which may make a trajectory diverge (docs/simulation.md, Lockstep)")
+    p.add_argument("--threads", type=_positive,
+                   help="torch threads of each episode runner (default: 1 per worker process with --workers > 1, "
+                        "else the global sawam --threads); the same value gives identical results for any "
+                        "--workers")
     p.add_argument("--perturb", help="e.g. depth_holes=0.05,rgb_noise=0.02,depth_noise=0.01,camera_pos=0.01,"
                                      "camera_rot=2,light=0.5,appearance=0.6,robot_init=0.15,layout=0.06,language=1 "
                                      "(docs/simulation.md, Perturbations)")
-    p.add_argument("--videos", type=int, default=0, help="rollout videos for the first N episodes of each seed")
-    p.add_argument("--out", help="folder for eval_TASK.json and videos/")
+    p.add_argument("--videos", type=_count, default=0,
+                   help="rollout videos of the first N episodes of each seed, into OUT/videos/ (needs --out)")
+    p.add_argument("--out", help="folder for eval_TASK.json and videos/ (default: the report is only printed)")
     p.add_argument("--failure-records", metavar="DIR",
                    help="write one sawam-rollout-v1 record per rollout (grasp-time object error) for sawam failure")
     p.add_argument("--failure-camera", default="wrist", help="camera of the failure records / monitor")
-    p.add_argument("--failure-horizon", type=int,
+    p.add_argument("--failure-horizon", type=_positive,
                    help="steps from the evaluated chunk to the compared frame (default: the policy's action_horizon)")
     p.add_argument("--monitor", type=float, metavar="THRESHOLD",
                    help="online early-failure monitor: flag a chunk whose object error exceeds THRESHOLD metres")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(fn=cmd_eval)
 
-    p = subparsers.add_parser("regenerate", help="re-render RGB-D from recorded simulator states")
+    p = _parser(subparsers, "regenerate", "re-render RGB-D from recorded simulator states")
     p.add_argument("--source", required=True, help="dataset folder with states, or a rendered LIBERO HDF5")
-    p.add_argument("--out", required=True)
-    p.add_argument("--cameras", help="default: the source's cameras")
-    p.add_argument("--image-size", type=_size, default=(128, 128), metavar="N|HxW")
-    p.add_argument("--mode", choices=("states", "actions"), default="states")
-    p.add_argument("--keep-noops", action="store_true")
-    p.add_argument("--rgb-storage", choices=("video", "image"), default="video")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--out", required=True, help="folder of the new dataset")
+    p.add_argument("--cameras", help="default: the source's cameras; " + CAMERA_HELP)
+    p.add_argument("--image-size", type=_size, default="128", metavar="N|HxW", help="pixels of every camera")
+    p.add_argument("--mode", choices=("states", "actions"), default="states",
+                   help="states: restore each recorded state; actions: replay the recorded actions")
+    p.add_argument("--keep-noops", action="store_true", help="keep the steps whose action does nothing")
+    p.add_argument("--rgb-storage", choices=("video", "image"), default="video", help="how RGB frames are stored")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(fn=cmd_regenerate)
 
-    p = subparsers.add_parser("robustness", help="policies x perturbation axes (LIBERO-Plus style) on the same "
-                                                 "episodes: success table (markdown, JSON) and bar plot")
+    p = _parser(subparsers, "robustness", "policies x perturbation axes (LIBERO-Plus style) on the same "
+                                          "episodes: success table (markdown, JSON) and bar plot")
     p.add_argument("--policy", action="append", required=True, metavar="[NAME=]SPEC",
                    help="policy folder, expert[:NOISE], random or http://server; repeat for several")
-    p.add_argument("--task", required=True)
-    p.add_argument("--episodes", type=int, default=10, help="episodes per (axis, policy) cell")
+    p.add_argument("--task", required=True, help="robosuite task, e.g. Lift")
+    p.add_argument("--episodes", type=_positive, default=10, help="episodes per (axis, policy) cell and seed")
     p.add_argument("--seed", type=int, default=100, help="run seed of the episodes (disjoint from collection's 0)")
-    p.add_argument("--seeds", help="several run seeds, e.g. 200,201,202: one sub-folder OUT/seed-S each, pooled "
-                                   "into one table (--episodes per seed); overrides --seed")
+    p.add_argument("--seeds", type=_seeds, help="several run seeds (S,S,... or FIRST-LAST, e.g. 200-202): one "
+                                                "sub-folder OUT/seed-S each, pooled into one table; overrides --seed")
     p.add_argument("--axes", help="comma-separated axes besides nominal (default: all: camera, lighting, "
                                   "appearance, sensor, robot_init, layout, language)")
     p.add_argument("--axis", action="append", default=[], metavar="NAME:SPEC",
                    help="define or override an axis, e.g. camera:camera_pos=0.05,camera_rot=5")
-    p.add_argument("--horizon", type=int, help="max steps (default: the task's)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (same value: identical results)")
-    p.add_argument("--workers", type=int, default=1, help="parallel episode processes per cell")
-    p.add_argument("--batch", type=int, default=1, help="environments in lockstep per process (same results)")
+    p.add_argument("--horizon", type=_positive, help="max steps (default: the task's)")
+    p.add_argument("--threads", type=_positive, default=1, help="torch threads per episode runner (the same value: "
+                                                                "identical results for any --workers)")
+    p.add_argument("--workers", type=_count, default=1, help="parallel episode processes per cell")
+    p.add_argument("--batch", type=_positive, default=1,
+                   help="environments in lockstep per process (as sawam eval --batch)")
     p.add_argument("--out", required=True, help="folder for robustness.json/.md/.png and cells/")
     p.add_argument("--failure-records", action="store_true", help="also write each episode's failure record "
                    "into OUT/failure_records/POLICY/AXIS/ (for sawam failure); cells without records are re-run")
     p.add_argument("--group", action="append", default=[], metavar="NAME=POLICY,POLICY[,...]",
                    help="policies that are training runs of one recipe: per axis, the group's mean over runs and "
                         "the first group minus each other one (Welch over runs); repeat for several")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(fn=cmd_robustness)
 
-    p = subparsers.add_parser("libero-eval", help="LIBERO protocol in its own environment, as a policy-server client")
+    p = _parser(subparsers, "libero-eval", "LIBERO protocol in its own environment, as a policy-server client")
     p.add_argument("--suite", required=True, help="libero_spatial | libero_object | libero_goal | libero_10")
-    p.add_argument("--policy-url", default="http://127.0.0.1:8777")
-    p.add_argument("--libero-python", help="python of the LIBERO environment (default $SAWAM_LIBERO_PYTHON)")
-    p.add_argument("--trials", type=int, default=50)
-    p.add_argument("--seeds", default="195,196,197")
+    p.add_argument("--policy-url", default="http://127.0.0.1:8777", help="the policy server (sawam serve)")
+    p.add_argument("--libero-python", help="python of the LIBERO environment (default: $SAWAM_LIBERO_PYTHON)")
+    p.add_argument("--trials", type=_positive, default=50, help="episodes per task and seed")
+    p.add_argument("--seeds", default="195,196,197", help="comma-separated run seeds")
     p.add_argument("--tasks", help="task indices, e.g. 0,1 (default: all 10)")
-    p.add_argument("--out", default="results/libero")
+    p.add_argument("--out", default="results/libero", help="results folder")
     p.set_defaults(fn=cmd_libero_eval)
 
 

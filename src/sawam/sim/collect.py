@@ -122,12 +122,15 @@ def _write_progress(root: Path, data: dict) -> None:
     os.replace(tmp, p)
 
 
-def collect(task: str, out: str | os.PathLike, episodes: int = 50, *, cameras: Sequence[str] = ("wrist", "agentview", "side"),
-            image_size: tuple[int, int] = (128, 128), seed: int = 0, noise: float = 0.05, tail: int = 10,
+def collect(task: str, out: str | os.PathLike, episodes: int = 50, *, cameras: Sequence[str] = ("wrist", "agentview"),
+            image_size: tuple[int, int] = (64, 64), seed: int = 0, noise: float = 0.05, tail: int = 10,
             keep_failures: bool = False, max_attempts: int | None = None, resume: bool = False,
             rgb_storage: str = "video", sink: EpisodeSink | None = None, progress: bool = True,
             masks: bool = False) -> dict:
-    """Write ``episodes`` expert episodes of ``task`` to ``out``; returns a summary dict."""
+    """Write ``episodes`` (>= 1) expert episodes of ``task`` to ``out``; returns a summary dict. The default
+    cameras and size are the ``tiny`` preset's (wrist + agentview, 64 px)."""
+    if int(episodes) < 1:
+        raise ValueError(f"collect: episodes must be >= 1, got {episodes}")
     root = Path(out)
     env = SimEnv(task, cameras=cameras, image_size=image_size)
     expert = make_expert(task, noise=noise)

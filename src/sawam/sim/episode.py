@@ -82,6 +82,23 @@ def policy_info(policy: Policy) -> dict[str, Any]:
     return {"cameras": tuple(meta.cameras) or None, "image_size": meta.image_size, "n_exec": int(meta.n_exec)}
 
 
+def check_fits(info: dict[str, Any], cfg: "EvalConfig") -> None:  # noqa: F821
+    """Refuse an evaluation whose cameras or image size do not fit the policy (``info``: :func:`policy_info`):
+    every camera the policy reads must be rendered (``cfg.cameras``, names before any ``=``), and images of
+    another size than the policy's only with ``cfg.allow_resize``. The errors name both sides."""
+    cams, size = info["cameras"], info["image_size"]
+    if cams and cfg.cameras:
+        rendered = [c.partition("=")[0] for c in cfg.cameras]
+        missing = [c for c in cams if c not in rendered]
+        if missing:
+            raise ValueError(f"cameras (--cameras) {rendered}: the policy reads cameras {list(cams)}, and "
+                             f"{missing} are not among them (leave --cameras out to render the policy's)")
+    if size and cfg.image_size and tuple(cfg.image_size) != tuple(size) and not cfg.allow_resize:
+        raise ValueError(f"image size (--image-size) {cfg.image_size[0]}x{cfg.image_size[1]}: the policy takes "
+                         f"{size[0]}x{size[1]} images; leave --image-size out to render at the policy's size, or "
+                         f"pass --allow-resize (allow_resize=True) to have every frame resized")
+
+
 def policy_env(task: str, info: dict[str, Any], cameras: Sequence[str] | None = None,
                image_size: tuple[int, int] | None = None, horizon: int | None = None):
     """The :class:`~sawam.sim.env.SimEnv` a policy acts in: ``cameras`` / ``image_size`` when given, else the
@@ -123,6 +140,7 @@ class EpisodeRunner:
         self.cfg = cfg
         self.policy = check_policy(policy) if policy is not None else load_policy(policy_spec, cfg.task)
         info = policy_info(self.policy)
+        check_fits(info, cfg)
         self.n_exec = cfg.n_exec or info["n_exec"]
         self.needs_obs = self.policy.needs_observation
         self.env = policy_env(cfg.task, info, cfg.cameras, cfg.image_size, cfg.horizon)

@@ -20,7 +20,13 @@ chunk predicted at / right after the grasp attempt) for ``sawam failure``; ``mon
 
 Lockstep (``batch=N``): each process steps N environments together and predicts the chunks they need in one
 batched ``predict_chunk`` (:mod:`sawam.sim.lockstep`; :class:`~sawam.protocols.Seedable` policies: sawam
-policies); same records as ``batch=1``. The report (``out``) is written atomically (:func:`sawam.io.write_json`).
+policies): the same episodes, episode seeds and per-episode noise streams as ``batch=1``; what it guarantees of
+the chunks is in :mod:`sawam.sim.lockstep`. The report (``out``) is written atomically (:func:`sawam.io.write_json`):
+``n_episodes`` (the count), ``episodes`` (one record per episode; reports before this rename held the count in
+``episodes`` and the records in ``episodes_detail``: :func:`episode_count`, :func:`episode_rows` read both).
+
+Checks first: the policy is loaded (and, with workers, released again) and the cameras and image size are
+checked against it (:func:`~sawam.sim.episode.check_fits`) before any simulator is built or a progress bar drawn.
 
 Determinism: episode ``i`` of seed ``s`` resets the env, the policy and the perturbations with
 ``episode_seed(s, i)``, so results do not depend on the worker count or order. Workers are spawned
@@ -44,7 +50,8 @@ from tqdm import tqdm
 
 from ..intervals import wilson_interval
 from ..io import write_json
-from .episode import EpisodeRunner, episode_seed, load_policy, policy_env, policy_info, torch_threads
+from ..protocols import Closable, Policy
+from .episode import EpisodeRunner, check_fits, episode_seed, load_policy, policy_env, policy_info, torch_threads
 from .lockstep import play_lockstep
 from .perturb import PerturbationSpec, parse_perturbations
 
@@ -59,13 +66,15 @@ class EvalConfig:
     ``failure_horizon``: steps from the evaluated chunk to the compared frame (None: the policy's
     ``action_horizon``; only policies without a world model may set another); ``monitor``: threshold (m)
     of the online early-failure monitor (None: off). ``workers``: spawned processes (<= 1: this one);
-    ``batch``: environments stepped in lockstep per process, their chunks predicted as one batch."""
+    ``batch``: environments stepped in lockstep per process, their chunks predicted as one batch.
+    ``allow_resize``: let ``image_size`` differ from the policy's (the policy resizes every frame); else refused."""
 
     task: str
     episodes: int = 50
     seeds: Sequence[int] = (0, 1, 2)
     cameras: Sequence[str] | None = None
     image_size: tuple[int, int] | None = None
+    allow_resize: bool = False
     horizon: int | None = None
     n_exec: int | None = None
     workers: int = 1
@@ -100,12 +109,12 @@ def summarize(records: list[dict], cfg: EvalConfig) -> dict[str, Any]:
         k, n = sum(r["success"] for r in rs), len(rs)
         lo, hi = wilson_interval(k, n)
         ok_lens = [r["length"] for r in rs if r["success"]]
-        per_seed.append({"seed": seed, "episodes": n, "successes": k, "success_rate": k / n, "ci95": [lo, hi],
+        per_seed.append({"seed": seed, "n_episodes": n, "successes": k, "success_rate": k / n, "ci95": [lo, hi],
                          "mean_length": float(np.mean([r["length"] for r in rs])),
                          "mean_length_success": float(np.mean(ok_lens)) if ok_lens else None})
     k, n = sum(r["success"] for r in records), len(records)
     rates = [p["success_rate"] for p in per_seed]
-    return {"success_rate": k / n, "ci95": list(wilson_interval(k, n)), "episodes": n,
+    return {"success_rate": k / n, "ci95": list(wilson_interval(k, n)), "n_episodes": n,
             "mean_over_seeds": float(np.mean(rates)), "std_over_seeds": float(np.std(rates)),
             "mean_length": float(np.mean([r["length"] for r in records])), "per_seed": per_seed}
 
@@ -113,10 +122,39 @@ def summarize(records: list[dict], cfg: EvalConfig) -> dict[str, Any]:
 Job = tuple[int, int, "PerturbationSpec | None"]  # (run seed, episode index, perturbation or None: cfg's)
 
 
+def episode_count(report: Mapping[str, Any]) -> int:
+    """The number of episodes of an evaluation report (or of one of its ``per_seed`` rows): ``n_episodes``, or
+    in a report written before the rename, ``episodes`` when that is a count."""
+    if "n_episodes" in report:
+        return int(report["n_episodes"])
+    return int(report["episodes"]) if not isinstance(report["episodes"], list) else len(report["episodes"])
+
+
+def episode_rows(report: Mapping[str, Any]) -> list[dict]:
+    """The per-episode records of an evaluation report: ``episodes``, or in a report written before the rename,
+    ``episodes_detail``."""
+    rows = report.get("episodes")
+    return list(rows) if isinstance(rows, list) else list(report.get("episodes_detail", []))
+
+
+def _checked_policy(policy: Any, cfg: EvalConfig) -> Policy | None:
+    """Load ``policy`` here and check ``cfg`` against it (:func:`check_fits`) before any simulator or progress
+    bar. Returns the loaded policy to play with in this process (``cfg.workers <= 1``), else None (a policy this
+    made is closed again: each worker loads its own)."""
+    loaded = load_policy(policy, cfg.task)
+    check_fits(policy_info(loaded), cfg)
+    if cfg.workers <= 1:
+        return loaded
+    if loaded is not policy and isinstance(loaded, Closable):
+        loaded.close()
+    return None
+
+
 def _play_here(cfg: EvalConfig, policy: Any, jobs: Iterator[tuple[int, Job]],
-               on_record: Callable[[int, dict], None]) -> None:
-    """Play ``jobs`` in this process: one runner, or ``cfg.batch`` runners in lockstep sharing one policy."""
-    runners = [EpisodeRunner(cfg, policy)]
+               on_record: Callable[[int, dict], None], loaded: Policy | None = None) -> None:
+    """Play ``jobs`` in this process: one runner, or ``cfg.batch`` runners in lockstep sharing one policy
+    (``loaded``: ``policy`` already loaded)."""
+    runners = [EpisodeRunner(cfg, policy, policy=loaded)]
     try:
         if cfg.batch <= 1:
             for position, job in jobs:
@@ -145,13 +183,14 @@ def _worker(cfg: EvalConfig, policy: Any, threads: int, jobs_in, records_out) ->
         records_out.put(("error", None, traceback.format_exc()))
 
 
-def _play(policy: Any, cfg: EvalConfig, jobs: Sequence[Job], on_record: Callable[[int, dict], None]) -> None:
+def _play(policy: Any, cfg: EvalConfig, jobs: Sequence[Job], on_record: Callable[[int, dict], None],
+          loaded: Policy | None = None) -> None:
     """Play ``jobs`` in this process (``cfg.workers <= 1``) or in ``cfg.workers`` spawned processes (each with
     its own env(s) and policy), ``cfg.batch`` environments in lockstep per process; calls ``on_record(position
     of the job, record)`` as each episode finishes (in any order with workers)."""
     if cfg.workers <= 1:
         with torch_threads(cfg.threads):
-            _play_here(cfg, policy, iter(enumerate(jobs)), on_record)
+            _play_here(cfg, policy, iter(enumerate(jobs)), on_record, loaded)
         return
 
     try:
@@ -201,7 +240,7 @@ def _report(policy: Any, cfg: EvalConfig, records: list[dict], wall: float) -> d
     report = {"task": cfg.task, "policy": policy if isinstance(policy, str) else type(policy).__name__,
               "config": cfg_d, "perturbations": cfg.perturb.to_dict(), **summarize(records, cfg),
               "wall_s": wall, "env_steps_per_s": sum(r["length"] for r in records) / max(wall, 1e-9),
-              "episodes_detail": records}
+              "episodes": records}
     if cfg.failure_records or cfg.monitor is not None:
         from .probe import probe_summary
 
@@ -212,6 +251,7 @@ def _report(policy: Any, cfg: EvalConfig, records: list[dict], wall: float) -> d
 def evaluate(policy: Any, cfg: EvalConfig) -> dict[str, Any]:
     """Run ``cfg.episodes`` x ``len(cfg.seeds)`` episodes; returns (and with ``cfg.out`` writes) the report."""
     jobs = [(seed, i, None) for seed in cfg.seeds for i in range(cfg.episodes)]
+    loaded = _checked_policy(policy, cfg)
     t0 = time.perf_counter()
     bar = _progress(len(jobs), cfg)
     records: list[dict] = []
@@ -221,7 +261,7 @@ def evaluate(policy: Any, cfg: EvalConfig) -> dict[str, Any]:
         _tick(bar, records)
 
     try:
-        _play(policy, cfg, jobs, on_record)
+        _play(policy, cfg, jobs, on_record, loaded)
     finally:
         if bar is not None:
             bar.close()
@@ -246,6 +286,7 @@ def evaluate_perturbations(policy: Any, cfg: EvalConfig, perturbs: Mapping[str, 
     episodes = [(seed, i) for seed in cfg.seeds for i in range(cfg.episodes)]
     jobs = [(seed, i, spec) for spec in specs.values() for seed, i in episodes]
     names = [name for name in specs for _ in episodes]
+    loaded = _checked_policy(policy, cfg)
     bar = _progress(len(jobs), cfg)
     done: dict[str, list[dict]] = {name: [] for name in specs}
     reports: dict[str, dict[str, Any]] = {}
@@ -263,7 +304,7 @@ def evaluate_perturbations(policy: Any, cfg: EvalConfig, perturbs: Mapping[str, 
                 on_report(name, reports[name])
 
     try:
-        _play(policy, cfg, jobs, on_record)
+        _play(policy, cfg, jobs, on_record, loaded)
     finally:
         if bar is not None:
             bar.close()
@@ -288,7 +329,7 @@ def format_report(report: dict[str, Any]) -> str:
     lines = [f"task {report['task']}  policy {report['policy']}  perturbations {report['perturbations'] or 'none'}"]
     for p in report["per_seed"]:
         lo, hi = p["ci95"]
-        lines.append(f"  seed {p['seed']}: {p['successes']}/{p['episodes']} = {p['success_rate']:.1%} "
+        lines.append(f"  seed {p['seed']}: {p['successes']}/{episode_count(p)} = {p['success_rate']:.1%} "
                      f"[95% CI {lo:.1%}, {hi:.1%}]  mean length {p['mean_length']:.1f}")
     lo, hi = report["ci95"]
     lines.append(f"  all: {report['success_rate']:.1%} [95% CI {lo:.1%}, {hi:.1%}]  "
@@ -312,5 +353,5 @@ def format_report(report: dict[str, Any]) -> str:
 PolicyFactory = Callable[[], Any]
 
 
-__all__ = ["EpisodeRunner", "EvalConfig", "episode_seed", "evaluate", "evaluate_perturbations", "format_report",
+__all__ = ["EpisodeRunner", "EvalConfig", "episode_count", "episode_rows", "episode_seed", "evaluate", "evaluate_perturbations", "format_report",
            "load_policy", "policy_env", "policy_info", "summarize", "wilson_interval"]
