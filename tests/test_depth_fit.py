@@ -58,3 +58,12 @@ def test_bad_data_and_bad_settings_are_named():
         fit_codec({"wrist": np.linspace(0.1, 2, 32).reshape(2, 4, 4)}, fill="sideways")
     with pytest.raises(ValueError, match="camera 'wrist': no valid depth pixels"):
         fit_codec({"wrist": np.zeros((2, 4, 4))})
+
+
+def test_a_policy_camera_missing_from_the_data_is_named_with_both_lists():
+    eps = make_episodes(2, steps=4, size=16)
+    stats = compute_stats(EpisodeList(eps))
+    cfg = micro_config(**{"policy.cameras": ["wrist", "front"]})
+    with pytest.raises(ValueError, match=r"cameras \['front'\] of the policy \(policy.cameras \['wrist', 'front'\]\) "
+                                         r"are not in the depth data, whose cameras are \['wrist', 'agentview'\]"):
+        depth_codec_for(cfg, stats)

@@ -45,10 +45,16 @@ def fit_codec(data: DepthData, mode: str = "log", fill: str = "far") -> DepthCod
 
 def depth_codec_for(cfg: SAWAMConfig, data: DepthData) -> DepthCodec | None:
     """The depth codec of a policy with config ``cfg`` (``policy.depth_mode``, ``policy.depth_fill``) fitted
-    on ``data`` (see :func:`fit_codec`); None when the config uses no depth."""
+    on ``data`` (see :func:`fit_codec`); None when the config uses no depth. A camera of the policy that ``data``
+    lacks is a ``ValueError`` naming both camera lists."""
     if not cfg.policy.with_depth:
         return None
-    return fit_codec(data, cfg.policy.depth_mode, cfg.policy.depth_fill)
+    codec = fit_codec(data, cfg.policy.depth_mode, cfg.policy.depth_fill)
+    missing = [c for c in cfg.policy.cameras if c not in codec.bounds]
+    if missing:
+        raise ValueError(f"cameras {missing} of the policy (policy.cameras {list(cfg.policy.cameras)}) are not in "
+                         f"the depth data, whose cameras are {list(codec.bounds)}")
+    return codec
 
 
 __all__ = ["depth_codec_for", "fit_codec"]

@@ -1,10 +1,13 @@
 """``sawam collect | eval | regenerate | libero-eval``: the simulation commands.
 
 Wire into the main parser with ``sawam.sim.cli.register(subparsers)``; each command sets ``fn``
-(returns an exit code). Heavy imports (robosuite, mujoco, torch) happen inside the commands.
+(returns an exit code). Heavy imports (robosuite, mujoco, torch) happen inside the commands. Every flag has a
+help line with its default; a bad value is argparse's usage error (exit 2, ``sawam eval: error: argument ...``),
+a bad combination a ``ValueError`` that ``sawam.cli.main`` reports the same way. ``--seeds`` is always a list
+(``100``, ``0,1,2`` or ``0-2``); ``--episodes`` is per seed.
 
-    sawam collect --task Lift --episodes 50 [--out data/Lift] [--cameras wrist,agentview,side] [--image-size 128] [--masks]
-    sawam eval --policy DIR|expert|random|http://host:port --task Lift --episodes 50 --seeds 3 \
+    sawam collect --task Lift --episodes 50 [--out data/Lift] [--cameras wrist,agentview] [--image-size 64] [--masks]
+    sawam eval --policy DIR|expert|random|http://host:port --task Lift --episodes 50 --seeds 0-2 \
                [--workers 2] [--batch 4] [--perturb depth_holes=0.05,rgb_noise=0.02] [--videos 2] [--out results/] \
                [--failure-records DIR [--failure-camera wrist]] [--monitor 0.02]
     sawam regenerate --source data/lift --out data/lift_224 --image-size 224 [--mode states|actions]
@@ -83,7 +86,7 @@ class _Help(argparse.ArgumentDefaultsHelpFormatter):
 
     def _get_help_string(self, action):
         text = action.help or ""
-        if action.default in (None, False) or "default" in text:
+        if action.default is None or action.default is False or "default" in text:
             return text
         return super()._get_help_string(action)
 
@@ -217,7 +220,7 @@ def cmd_robustness(args) -> int:
     return 0
 
 
-CAMERA_HELP = ("comma-separated cameras: wrist, agentview, side (the task's side view: sideview, or frontview for "
+CAMERA_HELP = ("comma-separated cameras: wrist (robot0_eye_in_hand), agentview, side (sideview; frontview for "
                "PickPlace), any robosuite camera name, or NAME=ROBOSUITE_CAMERA")
 
 

@@ -6,9 +6,15 @@ whenever some episodes ask for a chunk, their observations (each an :class:`~saw
 checked once when it was rendered) are concatenated by :meth:`Observation.concat` without a second check and
 predicted together, each with its own noise generator seeded as the one-episode path seeds the policy
 (``policy.noise_generator(episode seed)``, what ``reset(seed=episode seed)`` restarts). A slot whose episode
-ends takes the next job at once (continuous batching). Per sample, the batched chunk is what the one-episode path computes: with the same
-torch thread count the actions are bit-identical on CPU (checked by tests/sim/test_lockstep.py), decoded future
-frames agree to float rounding; so the records are those of :meth:`EpisodeRunner.run`.
+ends takes the next job at once (continuous batching).
+
+What this guarantees against :meth:`EpisodeRunner.run` (tests/sim/test_lockstep.py): the same episodes, in the
+same order, with the same episode seeds, resets, perturbations and per-episode noise (each sample draws exactly
+what it draws alone); per sample, the batched chunk equals the one-episode chunk for the same observation up to
+float rounding only, since a batched DiT forward may round differently from batch 1 (the CPU's kernels choose
+by batch shape). One such difference can change a later observation, so success and length are usually the
+same but the trajectories may diverge. A policy whose math is per sample by construction (no reduction across
+the batch, as the tests' float64 ``Noisy`` policy) gives bit-identical records.
 
 Needs a :class:`~sawam.protocols.Policy` that is :class:`~sawam.protocols.Seedable` (per-sample noise
 generators for ``predict_chunk(generator=[...])``: :class:`~sawam.policy.SAWAMPolicy`).
