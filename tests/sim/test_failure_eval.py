@@ -16,9 +16,10 @@ from tests.sim.policies import ScriptedPolicy
 class GraspAt(ScriptedPolicy):
     """Chunks of ``H`` actions, ``n_exec`` executed; the gripper closes from step ``close_at`` on. Its "world
     model" predicts the current wrist depth in its own 48 px centre-cropped view (its metadata's image size,
-    ``test_time_crop``); it keeps what it observed."""
+    ``test_time_crop``: rendered at another size, it is evaluated with ``allow_resize``); it keeps what it
+    observed, and reads the wrist camera only."""
 
-    H, n_exec, size, test_time_crop = 6, 3, (48, 48), True
+    H, n_exec, size, test_time_crop, cameras = 6, 3, (48, 48), True, ("wrist",)
 
     def __init__(self, close_at=5):
         self.close_at = close_at
@@ -42,7 +43,7 @@ class GraspAt(ScriptedPolicy):
 def test_record_at_the_chunk_after_the_grasp(tmp_path):
     policy = GraspAt(close_at=5)
     cfg = EvalConfig("Lift", episodes=1, seeds=(0,), horizon=20, cameras=("wrist", "agentview"), image_size=(64, 64),
-                     failure_records=str(tmp_path), monitor=1e-4, progress=False)
+                     allow_resize=True, failure_records=str(tmp_path), monitor=1e-4, progress=False)
     rep = evaluate(policy, cfg)
     ep = rep["episodes"][0]
     assert ep["grasp_step"] == 5 and ep["renders"] == 7  # grasp mid-chunk; ceil(20 / 3) policy observations
@@ -87,13 +88,13 @@ def test_records_do_not_change_what_a_perturbed_policy_sees(tmp_path):
 
 def test_no_grasp_gives_a_json_record(tmp_path):
     rep = evaluate(GraspAt(close_at=10_000), EvalConfig("Lift", episodes=1, seeds=(3,), horizon=6, cameras=("wrist",),
-                                                        image_size=(32, 32), failure_records=str(tmp_path),
-                                                        progress=False))
+                                                        image_size=(32, 32), allow_resize=True,
+                                                        failure_records=str(tmp_path), progress=False))
     (rec,) = read_record(tmp_path / "Lift_seed3_ep000.json")
     assert rec.meta["event"] == "no_grasp" and np.isnan(rec.error()) and rep["failure_records"]["no_grasp"] == 1
     with pytest.raises(ValueError, match="not rendered"):
         evaluate(GraspAt(), EvalConfig("Lift", episodes=1, seeds=(0,), horizon=3, cameras=("wrist",),
-                                       image_size=(32, 32), failure_records=str(tmp_path),
+                                       image_size=(32, 32), allow_resize=True, failure_records=str(tmp_path),
                                        failure_camera="agentview", progress=False))
 
 
