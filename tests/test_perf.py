@@ -14,7 +14,7 @@ from sawam.perf import (
     median,
     policy_dit_flops,
 )
-from tests.helpers import codec_for, micro_config, synthetic_batch
+from tests.helpers import assert_matches_to_scale, codec_for, micro_config, synthetic_batch
 
 
 def _policy(**overrides):
@@ -33,21 +33,30 @@ def _subset(batch, n):
             for k, v in batch.items()}
 
 
+def _assert_same_chunk(fast, ref, cameras):
+    """The fast path's outputs against the reference's, to float rounding: the VAE encodes another number of
+    images on each path (the prefix's vs the whole sequence's), and the math libraries may round a batched
+    convolution differently by batch size and CPU. A wrong slot, noise draw or schedule gives errors of the
+    order of the outputs themselves; decoded RGB may then differ by one grey level."""
+    for key in ("actions", "value", "future_proprio"):
+        assert_matches_to_scale(fast[key], ref[key], rel=1e-4, what=key)
+    for cam in cameras:
+        assert (fast["future_rgb"][cam].int() - ref["future_rgb"][cam].int()).abs().max() <= 1, cam
+        assert_matches_to_scale(fast["future_depth"][cam], ref["future_depth"][cam], rel=1e-4, what=cam)
+
+
 @pytest.mark.parametrize("mode", ["independent", "sequence"])
-def test_fast_path_equals_the_straightforward_path_exactly(mode):
+def test_fast_path_equals_the_straightforward_path_to_rounding(mode):
     """Encoding only the conditioning prefix (and caching the blank latent, the schedule, the text) changes
-    nothing: same actions, value and future frames, bit for bit, as encoding the whole sequence."""
+    only rounding: the same actions, value and future frames as encoding the whole sequence
+    (:func:`_assert_same_chunk`); the fast path itself, repeated without decoding, is the same chunk exactly."""
     pol, batch = _policy(**{"tokenizer.mode": mode})
     obs = {k: v for k, v in batch.items() if not k.startswith("future") and k not in ("actions", "value")}
     for b in (2, 1):
         o = _subset(obs, b)
         fast = pol.predict_chunk(o, seed=7, return_future=True)
         ref = _straightforward_predict_chunk(pol, o, seed=7, return_future=True)
-        assert torch.equal(fast["actions"], ref["actions"]) and torch.equal(fast["value"], ref["value"])
-        for cam in pol.cfg.policy.cameras:
-            assert torch.equal(fast["future_rgb"][cam], ref["future_rgb"][cam])
-            assert torch.equal(fast["future_depth"][cam], ref["future_depth"][cam])
-        assert torch.equal(fast["future_proprio"], ref["future_proprio"])
+        _assert_same_chunk(fast, ref, pol.cfg.policy.cameras)
         assert torch.equal(pol.predict_chunk(o, seed=7)["actions"], fast["actions"])  # no decoding: same chunk
 
 
@@ -83,17 +92,20 @@ def test_inference_cache_is_rebuilt_on_moves_and_never_saved(policy_and_batch, t
     # batch sizes and instructions each get their own entries; results never leak between them
     one = pol.predict_chunk(_subset(batch, 1), seed=0)["actions"]
     assert torch.equal(pol.predict_chunk(batch, seed=0)["actions"], a)
-    assert torch.equal(one, _straightforward_predict_chunk(pol, _subset(batch, 1), seed=0, return_future=False)["actions"])
+    assert_matches_to_scale(one, _straightforward_predict_chunk(pol, _subset(batch, 1), seed=0, return_future=False)
+                            ["actions"], rel=1e-4)  # another code path: equal to rounding (_assert_same_chunk)
     other = dict(batch, instruction=["open the drawer", "open the drawer"])
     b = pol.predict_chunk(other, seed=0)["actions"]
     assert not torch.equal(a, b)
-    assert torch.equal(b, _straightforward_predict_chunk(pol, other, seed=0, return_future=False)["actions"])
+    assert_matches_to_scale(b, _straightforward_predict_chunk(pol, other, seed=0, return_future=False)["actions"],
+                            rel=1e-4)
     path = pol.save_pretrained(tmp_path / "pol")
     assert torch.equal(SAWAMPolicy.from_pretrained(path).predict_chunk(batch, seed=0)["actions"], a)
 
 
 def test_bf16_inference_is_close_and_switches_back(policy_and_batch):
     pol, batch = policy_and_batch
+    span = 2.0  # identity normalisation: actions live in [-1, 1]
     ref = pol.predict_chunk(batch, seed=2)["actions"]
     assert pol.set_inference_dtype(torch.bfloat16) is pol and pol.inference_dtype == torch.bfloat16
     try:
@@ -101,8 +113,7 @@ def test_bf16_inference_is_close_and_switches_back(policy_and_batch):
         also = _straightforward_predict_chunk(pol, batch, seed=2, return_future=False)["actions"]
     finally:
         pol.set_inference_dtype(None)
-    assert low.dtype == torch.float32 and torch.equal(low, also)
-    span = 2.0  # identity normalisation: actions live in [-1, 1]
+    assert low.dtype == torch.float32 and (low - also).abs().max() < 0.02 * span  # bf16 rounding, two VAE batches
     assert 0 < (low - ref).abs().max() < 0.1 * span
     assert torch.equal(pol.predict_chunk(batch, seed=2)["actions"], ref)
     with pytest.raises(ValueError, match="inference dtype"):

@@ -234,12 +234,13 @@ def test_cache_encodes_each_instruction_once(t5, monkeypatch):
     batch = [SENTENCES[0], SENTENCES[1], SENTENCES[0], SENTENCES[2], SENTENCES[1]]
     emb, mask = cache.get(batch)
     assert cache.n_encoded == 3 and calls == [SENTENCES[:3]]
-    ref_emb, ref_mask = real(batch)
-    assert torch.equal(emb, ref_emb) and torch.equal(mask, ref_mask)
+    ref_emb, ref_mask = real(batch)  # 5 texts in one call, the cache's 3: equal to the encoder's batch rounding
+    assert torch.equal(mask, ref_mask) and (emb - ref_emb).abs().max() <= 1e-5 * ref_emb.abs().max()
+    emb_copy = emb.clone()
     emb[:] = 1.0  # returned tensors are copies
     emb2, _ = cache.get(batch[::-1])
     assert cache.n_encoded == 3 and len(calls) == 1
-    assert torch.equal(emb2, ref_emb.flip(0))
+    assert torch.equal(emb2, emb_copy.flip(0))  # the cached rows themselves, reordered
     assert cache.precompute(SENTENCES) == 1 and cache.n_encoded == 4 and calls[-1] == [SENTENCES[3]]
     assert cache.texts == SENTENCES[:3] + [SENTENCES[3]] and len(cache) == 4 and SENTENCES[3] in cache
     e0, m0 = cache.get([])
@@ -318,8 +319,9 @@ def test_cache_keeps_at_most_max_entries_least_recently_used(t5, monkeypatch):
     assert len(cache) == 3 and cache.n_evicted == 7 and cache.texts == texts[7:]
     assert cache.n_encoded == 10 and texts[0] not in cache
     emb, mask = cache.get([texts[0], texts[9], texts[0]])  # an evicted row is encoded again, the same
-    ref_emb, ref_mask = real([texts[0], texts[9], texts[0]])
-    assert torch.equal(emb, ref_emb) and torch.equal(mask, ref_mask) and cache.n_encoded == 11
+    ref_emb, ref_mask = real([texts[0], texts[9], texts[0]])  # the cache encoded [texts[0]] alone: batch rounding
+    assert torch.equal(mask, ref_mask) and (emb - ref_emb).abs().max() <= 1e-5 * ref_emb.abs().max()
+    assert cache.n_encoded == 11
     many, _ = cache.get(texts)  # one call with more distinct texts than the cache keeps is served whole
     assert torch.equal(many, real(texts)[0]) and len(cache) == 3
     row = 20 * 32 * 4 + 20  # one emb row (max_tokens 20, dim 32, float32) and its bool mask
