@@ -6,7 +6,9 @@
 A config ``WxB`` is ``--workers W --batch B`` (W processes, B environments in lockstep each, one torch thread
 per process). Every config plays the same episodes (Lift, seed 0, episode indices 0..N-1); the configs are
 interleaved ``--repeats`` times and the median wall time of each is reported with its ratio to the first
-config, plus a check that every config produced the same records (success, length, final state).
+config, and whether every config produced the same records (success, length, final state: the same episodes
+always, but at another batch size a chunk equals batch 1's only to float rounding, so a trajectory may diverge;
+docs/simulation.md, Lockstep).
 
 ``--ceiling``: what any policy-side speed-up (batching, a faster network) can reach at most. The policy plays
 the episodes once in this process with its chunks recorded; then a replay policy, which answers every
