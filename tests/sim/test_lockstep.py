@@ -79,8 +79,8 @@ def test_lockstep_plays_the_same_episodes_with_chunks_equal_up_to_rounding(micro
     assert len({r["final_state"] for r in one["episodes"]}) == 6  # six different episodes
     assert _episodes(batched) == _episodes(one) and _episodes(workers) == _episodes(one)
     assert len(set(alone.chunks)) == 6 and alone.chunks.keys() == together.chunks.keys()
-    for s in alone.chunks:  # each episode's first chunk: the same observation (seeded reset) and the same noise
-        assert_matches_to_scale(together.chunks[s][0], alone.chunks[s][0], rel=1e-3, what=f"episode seed {s}")
+    for s in alone.chunks:  # each first chunk: the same observation (seeded reset), the same noise; 4e-7 seen here
+        assert_matches_to_scale(together.chunks[s][0], alone.chunks[s][0], rel=1e-4, what=f"episode seed {s}")
     firsts = [c[0] for c in alone.chunks.values()]
     assert all((a - firsts[0]).abs().max() > 1e-2 for a in firsts[1:])  # the tolerance is far below what differs
     for rep in (batched, workers):
