@@ -43,7 +43,8 @@ def test_help_shows_one_line_and_the_default_of_every_flag(capsys):
             sawam([name, "--help"])
         assert e.value.code == 0
     text = " ".join(capsys.readouterr().out.split())
-    assert "--cameras CAMERAS comma-separated cameras: wrist, agentview, side" in text
+    assert "--cameras CAMERAS comma-separated cameras: wrist (robot0_eye_in_hand), agentview, side (sideview; " \
+           "frontview for PickPlace)" in text
     assert "(default: wrist,agentview)" in text and "(default: 64)" in text and "(default: 50)" in text
     assert "episodes per seed" in text and "(default: 0,1,2)" in text and "global sawam --threads" in text
 
@@ -63,6 +64,16 @@ def test_usage_errors_exit_2_naming_the_flag_and_write_nothing(argv, flag, tmp_p
     err = capsys.readouterr().err
     assert f"sawam {argv[0]}: error: argument {flag}" in err
     assert list(tmp_path.iterdir()) == []  # collect's default data/Lift was not made
+
+
+@pytest.mark.parametrize("command", ["collect", "eval"])
+def test_an_unknown_task_is_named_with_the_one_meant(command, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    argv = [command, "--task", "lift", "--episodes", "1", "--quiet"] + (["--policy", "expert"] if command == "eval" else [])
+    assert sawam(argv) == 2
+    err = capsys.readouterr().err
+    assert f"sawam {command}: error: unknown task 'lift' (did you mean 'Lift'?); tasks: ['Lift'," in err
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_eval_videos_without_out_is_refused_before_anything_runs(tmp_path, monkeypatch, capsys):

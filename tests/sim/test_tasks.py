@@ -19,7 +19,7 @@ def test_camera_names_map_to_robosuite_cameras():
 
 
 def test_unknown_tasks_are_named_with_the_known_ones():
-    with pytest.raises(KeyError, match=r"unknown task 'Lfit'; tasks: \['Lift', 'PickPlaceBread'"):
+    with pytest.raises(KeyError, match=r"unknown task 'Lfit' \(did you mean 'Lift'\?\); tasks: \['Lift', 'PickPl"):
         task_spec("Lfit")
     assert task_spec("Stack") is TASKS["Stack"]
 

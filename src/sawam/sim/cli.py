@@ -25,6 +25,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from .tasks import task_spec
+
 
 def _size(text: str) -> tuple[int, int]:
     parts = [int(p) for p in text.lower().replace("x", ",").split(",") if p]
@@ -98,6 +100,8 @@ def _parser(subparsers, name: str, help: str):
 def cmd_collect(args) -> int:
     from .collect import collect
 
+    task_spec(args.task)  # an unknown task before any folder or simulator
+
     summary = collect(args.task, args.out or f"data/{args.task}", episodes=args.episodes, cameras=_cams(args.cameras),
                       image_size=args.image_size, seed=args.seed, noise=args.noise, tail=args.tail,
                       keep_failures=args.keep_failures, resume=args.resume, rgb_storage=args.rgb_storage,
@@ -112,6 +116,8 @@ def cmd_eval(args) -> int:
     if args.videos and not args.out:
         raise ValueError(f"--videos {args.videos} needs --out DIR (the folder for videos/ and eval_TASK.json)")
     out_dir = Path(args.out) if args.out else None
+    for task in args.task.split(","):
+        task_spec(task)  # every task named before any policy or simulator
     reports = []
     for task in args.task.split(","):
         cfg = EvalConfig(task=task, episodes=args.episodes, seeds=args.seeds, cameras=_cams(args.cameras),

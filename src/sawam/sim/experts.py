@@ -105,7 +105,7 @@ def _geometry(task: str) -> TaskGeometry:
         return TaskGeometry(lambda e: _body_pos(e, e.objects[e.object_id].root_body), yaw, bin_goal,
                             grasp_dz=0.0, lift_height=0.18, carry_z=lambda e: e.bin2_pos[2] + 0.17,
                             place_tol=0.05)
-    raise KeyError(f"no scripted expert for task {task!r} (experts: Lift, Stack, PickPlaceCan)")
+    raise ValueError(f"no scripted expert for task {task!r} (experts: Lift, Stack, PickPlaceCan)")
 
 
 EXPERT_TASKS = ("Lift", "Stack", "PickPlaceCan")

@@ -18,6 +18,7 @@ can's 0.025 m radius); bin 1's inner walls are at 0.19, 0.24.
 """
 from __future__ import annotations
 
+import difflib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -120,7 +121,19 @@ TASKS: dict[str, TaskSpec] = {
 }
 
 
+class UnknownTask(ValueError, KeyError):
+    """A task name that is not in :data:`TASKS` (a ``KeyError`` for lookups, a ``ValueError`` for the CLI's usage
+    errors); printed as its message, not as a quoted key."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
 def task_spec(name: str) -> TaskSpec:
+    """The :class:`TaskSpec` of ``name``; an unknown name is an :class:`UnknownTask` that suggests the task
+    differing only in case, or the closest names."""
     if name not in TASKS:
-        raise KeyError(f"unknown task {name!r}; tasks: {sorted(TASKS)}")
+        close = [t for t in TASKS if t.lower() == str(name).lower()] or difflib.get_close_matches(str(name), TASKS, 3)
+        hint = f" (did you mean {' or '.join(repr(t) for t in close)}?)" if close else ""
+        raise UnknownTask(f"unknown task {name!r}{hint}; tasks: {sorted(TASKS)}")
     return TASKS[name]
