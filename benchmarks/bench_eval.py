@@ -6,7 +6,9 @@
 A config ``WxB`` is ``--workers W --batch B`` (W processes, B environments in lockstep each, one torch thread
 per process). Every config plays the same episodes (Lift, seed 0, episode indices 0..N-1); the configs are
 interleaved ``--repeats`` times and the median wall time of each is reported with its ratio to the first
-config, plus a check that every config produced the same records (success, length, final state).
+config, and whether every config produced the same records (success, length, final state: the same episodes
+always, but at another batch size a chunk equals batch 1's only to float rounding, so a trajectory may diverge;
+docs/simulation.md, Lockstep).
 
 ``--ceiling``: what any policy-side speed-up (batching, a faster network) can reach at most. The policy plays
 the episodes once in this process with its chunks recorded; then a replay policy, which answers every
@@ -32,7 +34,7 @@ from sawam.batch import to_numpy  # noqa: E402
 from sawam.perf import median  # noqa: E402
 from sawam.protocols import PolicyMetadata  # noqa: E402
 from sawam.sim.episode import EpisodeRunner, load_policy  # noqa: E402
-from sawam.sim.evaluate import EvalConfig, evaluate  # noqa: E402
+from sawam.sim.evaluate import EvalConfig, episode_rows, evaluate  # noqa: E402
 
 
 class RecordingPolicy:
@@ -112,8 +114,8 @@ def ceiling(args) -> dict:
             t0 = time.perf_counter()
             rep = evaluate(spec, two)
             walls[name].append(time.perf_counter() - t0)
-            outcomes[name] = _outcomes(rep["episodes_detail"])
-            episode_s[name].append(sum(r["wall_s"] for r in rep["episodes_detail"]) / 2)
+            outcomes[name] = _outcomes(episode_rows(rep))
+            episode_s[name].append(sum(r["wall_s"] for r in episode_rows(rep)) / 2)
     same = outcomes["policy"] == outcomes["replay"] == _outcomes(recorded)
     med = {k: median(v) for k, v in walls.items()}
     steady = {k: median(v) for k, v in episode_s.items()}
@@ -163,7 +165,7 @@ def main() -> None:
             t0 = time.perf_counter()
             rep = evaluate(args.policy, cfg)
             walls[(w, b)].append(time.perf_counter() - t0)
-            outcomes[(w, b)] = _outcomes(rep["episodes_detail"])
+            outcomes[(w, b)] = _outcomes(episode_rows(rep))
     base = median(walls[configs[0]])
     same = all(o == outcomes[configs[0]] for o in outcomes.values())
     rows = []

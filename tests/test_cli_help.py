@@ -33,15 +33,7 @@ def _shows_default(action: argparse.Action) -> bool:
     return action.option_strings and action.default not in (None, False, [], (), argparse.SUPPRESS)
 
 
-# Commands whose help text other branches of issue #28 fix (h28sim: the simulator commands; h28cli: data, train,
-# serve, the core commands). strict xfail: once those branches are merged each of these passes, and the XPASS
-# fails this test: then empty this set, and every command is checked.
-PENDING_ON_OTHER_BRANCHES = {"collect", "eval", "regenerate", "robustness", "libero-eval"}
-
-
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="help text fixed on another #28 branch"))
-    if n in PENDING_ON_OTHER_BRANCHES else n for n in _commands()])
+@pytest.mark.parametrize("name", _commands())
 def test_every_command_has_help_for_every_flag_with_its_default(name, capsys):
     """``sawam NAME --help`` exits 0, gives every argument a help line and shows the default of every option that
     has one."""
