@@ -14,8 +14,8 @@ import json
 import sys
 from pathlib import Path
 
-from ..config import reconfigurable_text
-from ..overrides import add_set_flag
+from ..config import PRESETS, preset, reconfigurable_text
+from ..overrides import add_set_flag, apply_overrides
 
 RESTART_HINT = ("pass --restart to start {run} over from step 0 (its checkpoints, policy/ and metrics are moved to "
                 "{run}/aside/restart/, never deleted)")
@@ -168,14 +168,13 @@ def cmd_train_tokenizer(args) -> int:
 
 
 def cmd_plan(args) -> int:
-    from ..config import preset
-    from ..overrides import parse_overrides
     from .memory import GiB, plan, report
 
     if not args.gpu_memory > 0:
         raise ValueError(f"--gpu-memory must be positive (GiB), got {args.gpu_memory}")
-    cfg = preset(args.preset)
-    cfg = cfg.replace(**parse_overrides(args.set)) if args.set else cfg
+    if args.gpus < 1:
+        raise ValueError(f"--gpus must be >= 1, got {args.gpus}")
+    cfg = apply_overrides(preset(args.preset), args.set)
     print(report(plan(cfg, args.gpus, int(args.gpu_memory * GiB), args.forward)))
     return 0
 
@@ -229,12 +228,16 @@ def register(sub) -> None:
                    help="share of grey, intensity-jittered RGB frames (teaches the VAE grey images; never depth)")
     p.add_argument("--seed", type=int, default=0, help="seed of the frame sample, the weights and the batches")
     p.set_defaults(fn=cmd_train_tokenizer)
-    p = sub.add_parser("plan", help="GPU memory of a training run per rank, and the micro-batch that fits")
-    p.add_argument("--preset", default="libero")
+    p = sub.add_parser("plan", help="GPU memory of a training run per rank, and the micro-batch that fits",
+                       description="Per GPU: weights, gradients, AdamW state, saved activations per sample (with and "
+                                   "without checkpointing), the largest micro-batch that fits and the grad_accum "
+                                   "that keeps the preset's global batch (what train.micro_batch=auto picks). "
+                                   "Arithmetic on the config: no GPU, no weights.")
+    p.add_argument("--preset", default="libero", choices=sorted(PRESETS), help="the preset whose run is planned")
     p.add_argument("--gpus", type=int, default=8, help="ranks (torchrun --nproc_per_node x nodes)")
     p.add_argument("--gpu-memory", type=float, default=80.0, metavar="GIB", help="memory of one card, GiB")
     p.add_argument("--forward", choices=("fused", "reference"), default="fused",
                    help="the DiT forward the run uses: sawam's fused one, or diffusers' (Denoiser.reference_dit, "
                         "what an FSDP-sharded DiT runs without the fused one)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="dotted config override")
+    add_set_flag(p)
     p.set_defaults(fn=cmd_plan)
