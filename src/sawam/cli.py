@@ -2,7 +2,7 @@
 
     sawam presets                         list the named presets
     sawam config PRESET [--set k=v ...]   print a resolved, validated config as JSON
-    sawam predict [--preset tiny | --policy DIR] [--seed N] [--future] [--save DIR]
+    sawam predict [--preset tiny | --policy DIR] [--seed N] [--future] [--save DIR] [--device D] [--dtype auto]
                                           build (or load) a policy and predict one chunk on a
                                           synthetic RGB-D observation; prints actions and timings
 """
@@ -17,6 +17,7 @@ from collections.abc import Sequence
 
 from . import demo_cli
 from .analysis import cli as analysis_cli
+from .config import INFERENCE_DTYPE_CHOICES as DTYPE_CHOICES
 from .config import PRESETS, preset
 from .data import cache_cli
 from .data import cli as data_cli
@@ -68,6 +69,7 @@ def cmd_predict(args) -> int:
         codec = depth_codec_for(cfg, synthetic_observation(cfg, seed=1000, batch=4)["depth"]) \
             if cfg.policy.with_depth else None
         policy = SAWAMPolicy.build(cfg, codec=codec)
+    policy.for_inference(args.device or ("cuda" if torch.cuda.is_available() else "cpu"), args.dtype)
     built = time.perf_counter() - t0
     obs = synthetic_observation(cfg, seed=args.seed)
     t1 = time.perf_counter()
@@ -109,6 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--future", action="store_true", help="also decode the predicted future RGB-D")
     p.add_argument("--save", help="save the policy folder here")
+    p.add_argument("--device", help="torch device (default: cuda when available, else cpu)")
+    p.add_argument("--dtype", choices=DTYPE_CHOICES, default="auto",
+                   help="the DiT's inference precision (default auto: bf16 on CUDA, fp32 on CPU)")
     p.set_defaults(fn=cmd_predict)
     for module in COMMAND_MODULES:
         module.register(sub)

@@ -436,6 +436,8 @@ class SAWAMConfig:
         return SAWAMConfig.from_dict(d)
 
 
+# --dtype of sawam serve / eval / predict: the DiT's inference precision (sawam.devices.inference_dtype)
+INFERENCE_DTYPE_CHOICES = ("auto", "bf16", "fp16", "fp32")
 PRETRAINED_SETTINGS = {"dit": "dit_weights", "tokenizer": "tokenizer.weights"}
 _PUBLISHED = {"dit_weights": ("Cosmos-Predict2-2B DiT", "--set dit_weights=PATH: a diffusers folder of "
                               "Cosmos-Predict2-2B-Video2World or its original model .pt"),

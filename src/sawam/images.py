@@ -12,7 +12,8 @@ scene. :func:`center_crop` is the test-time view (the centred 90% crop, no rotat
 policy trained with augmentation (``sawam.data.augment`` draws the random warps) must be evaluated on.
 
 Shapes: ``apply_rgb(img N,3,H,W | 3,H,W uint8) -> N,3,h,w | 3,h,w uint8``;
-``apply_depth(depth N,H,W | H,W float) -> N,h,w | h,w float`` (same dtype), ``(h, w) = out_size``.
+``apply_depth(depth N,H,W | H,W float) -> N,h,w | h,w float`` (same dtype), ``(h, w) = out_size``; every tensor
+the warp makes (grid, masks, indices) is made on the input's device.
 """
 from __future__ import annotations
 
@@ -88,13 +89,15 @@ class Warp:
         return x
 
 
-def warp_grid(warp: Warp, in_hw: tuple[int, int], out_hw: tuple[int, int]) -> torch.Tensor:
-    """``1,h,w,2`` float64 sampling grid (x, y) in the input's normalised coordinates (align_corners=False)."""
+def warp_grid(warp: Warp, in_hw: tuple[int, int], out_hw: tuple[int, int],
+              device: torch.device | str | None = None) -> torch.Tensor:
+    """``1,h,w,2`` float64 sampling grid (x, y) in the input's normalised coordinates (align_corners=False), on
+    ``device`` (None: the CPU): the device of the image it samples, so a CUDA image never meets a CPU grid."""
     (H, W), (h, w) = in_hw, out_hw
     s = warp.scale
     cy, cx = -1 + s + 2 * warp.offset_y * (1 - s), -1 + s + 2 * warp.offset_x * (1 - s)
-    v = (torch.arange(h, dtype=torch.float64) * 2 + 1) / h - 1
-    u = (torch.arange(w, dtype=torch.float64) * 2 + 1) / w - 1
+    v = (torch.arange(h, dtype=torch.float64, device=device) * 2 + 1) / h - 1
+    u = (torch.arange(w, dtype=torch.float64, device=device) * 2 + 1) / w - 1
     dv, du = torch.meshgrid(v * s * H / 2, u * s * W / 2, indexing="ij")  # offsets from the centre, in pixels
     a = math.radians(warp.angle)
     dx, dy = math.cos(a) * du - math.sin(a) * dv, math.sin(a) * du + math.cos(a) * dv
@@ -123,7 +126,7 @@ def apply_rgb(img: torch.Tensor, warp: Warp, out_size: tuple[int, int]) -> torch
     ph, pw = min(H, round(h / warp.scale)), min(W, round(w / warp.scale))
     if (ph, pw) != (H, W):
         f = F.interpolate(f, size=(ph, pw), mode="bilinear", antialias=True, align_corners=False)
-    grid = warp_grid(warp, (H, W), (h, w)).to(f.dtype).expand(f.shape[0], -1, -1, -1)
+    grid = warp_grid(warp, (H, W), (h, w), f.device).to(f.dtype).expand(f.shape[0], -1, -1, -1)
     f = F.grid_sample(f, grid, mode="bilinear", padding_mode="zeros", align_corners=False).clamp(0.0, 1.0)
     out = (warp.colour(f) * 255.0).round().to(torch.uint8)
     return out[0] if single else out
@@ -137,13 +140,13 @@ def apply_depth(depth: torch.Tensor, warp: Warp, out_size: tuple[int, int]) -> t
     if not d.is_floating_point():
         raise TypeError(f"depth: expected float metres, got {d.dtype}")
     N, H, W = d.shape
-    grid = warp_grid(warp, (H, W), tuple(map(int, out_size)))[0]
+    grid = warp_grid(warp, (H, W), tuple(map(int, out_size)), d.device)[0]
     col = torch.floor((grid[..., 0] + 1) / 2 * W).long()
     row = torch.floor((grid[..., 1] + 1) / 2 * H).long()
     inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
     flat = (row.clamp(0, H - 1) * W + col.clamp(0, W - 1)).reshape(-1)
     out = d.reshape(N, H * W)[:, flat].reshape(N, *row.shape)
-    out = torch.where(inside, out, torch.zeros((), dtype=d.dtype))
+    out = torch.where(inside, out, out.new_zeros(()))
     return out[0] if single else out
 
 

@@ -22,6 +22,7 @@ from torch import nn
 
 from . import batch as K
 from .config import DiffusionConfig
+from .devices import check_finite
 from .diffusion import sample_training_sigma, weighted_x0_loss
 from .images import as_tensor
 from .layout import LatentLayout, tile
@@ -29,15 +30,15 @@ from .transforms import PolicyInputs
 
 
 def batch_vector(batch: Mapping[str, Any], key: str, size: int, b: int, device: torch.device) -> torch.Tensor:
-    """``batch[key]`` as ``B,size`` float32 on ``device``, checked: present, of that shape, finite."""
+    """``batch[key]`` as ``B,size`` float32 on ``device``, checked: present, of that shape, finite (checked where
+    it comes from, before the move: a CPU batch costs no device sync)."""
     if key not in batch:
         raise KeyError(f"observation has no {key!r} (expected B,{size})")
-    v = as_tensor(batch[key], key).to(device, torch.float32)
+    v = as_tensor(batch[key], key).to(torch.float32)
     if v.shape != (b, size):
         raise ValueError(f"{key}: expected shape ({b}, {size}), got {tuple(v.shape)}")
-    if not torch.isfinite(v).all():
-        raise ValueError(f"{key}: contains NaN or inf")
-    return v
+    check_finite(v, key)
+    return v.to(device)
 
 
 def batch_instructions(batch: Mapping[str, Any], b: int) -> list[str]:
@@ -85,10 +86,12 @@ class ChunkLoss:
         """The vector slots of a batch of ``b`` samples, normalised by ``inputs``: ``proprio`` /
         ``future_proprio: B,P``, ``action: B,H,D`` and, with a value slot, ``value: B,1``."""
         lay = self.layout
-        actions = as_tensor(batch[K.ACTIONS], K.ACTIONS).to(device, torch.float32)
+        actions = as_tensor(batch[K.ACTIONS], K.ACTIONS).to(torch.float32)
         if actions.shape != (b, lay.action_horizon, lay.action_dim):
             raise ValueError(f"{K.ACTIONS}: expected ({b}, {lay.action_horizon}, {lay.action_dim}), "
                              f"got {tuple(actions.shape)}")
+        check_finite(actions, K.ACTIONS)  # before the move (the normaliser checks only CPU tensors)
+        actions = actions.to(device)
         vectors = {"proprio": inputs.proprio(batch_vector(batch, K.PROPRIO, lay.proprio_dim, b, device)),
                    "future_proprio": inputs.proprio(batch_vector(batch, K.FUTURE_PROPRIO, lay.proprio_dim, b, device)),
                    "action": inputs.actions(actions)}

@@ -57,8 +57,12 @@ class MinMaxNormalizer:
         return low, span, span > EPS_RANGE
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
-        """``...,D`` raw units -> ``...,D`` in [-1,1] (values outside the training range extrapolate)."""
-        if not torch.isfinite(x).all():
+        """``...,D`` raw units -> ``...,D`` in [-1,1] (values outside the training range extrapolate).
+
+        A CPU ``x`` is checked finite here; a tensor on an accelerator is not (the check would wait for the
+        device): the paths that move data there check it on the CPU first (``sawam.loss.batch_vector``, the
+        ``Normalize`` transform, the observation check)."""
+        if x.device.type == "cpu" and not torch.isfinite(x).all():
             raise ValueError(f"{self.name}: input contains NaN or inf")
         low, span, live = self._params(x)
         return torch.where(live, 2.0 * (x - low) / span.clamp_min(EPS_RANGE) - 1.0, torch.zeros_like(x))

@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from . import batch as K
+from . import devices
 from .config import SAWAMConfig
 from .depth import DepthCodec
 from .images import as_tensor
@@ -250,6 +251,16 @@ class SAWAMPolicy(nn.Module):
         the tokenizer and the sampler's arithmetic stay in float32."""
         self.sampler.set_dtype(dtype)
         return self
+
+    def for_inference(self, device: str | torch.device, dtype: str = "auto") -> "SAWAMPolicy":
+        """Place the policy for inference: on ``device``, the DiT under the autocast dtype of ``--dtype``
+        (``auto | bf16 | fp16 | fp32``, :func:`sawam.devices.inference_dtype`: ``auto`` is bfloat16 on CUDA,
+        float32 elsewhere) and, on CUDA, TF32 for the float32 matmuls (the VAE; :func:`sawam.devices.enable_tf32`).
+        What ``sawam serve``, ``sawam eval`` and ``sawam predict`` do with their ``--device`` / ``--dtype``."""
+        device = torch.device(device)
+        self.set_inference_dtype(devices.inference_dtype(dtype, device))
+        devices.enable_tf32(device)
+        return self.to(device)
 
     @property
     def inference_dtype(self) -> torch.dtype:

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from .depth import DepthCodec
+from .devices import check_finite
 from .images import as_tensor, center_crop, resize_depth, rgb_to_model
 from .layout import LatentLayout, SlotKind
 from .normalize import MinMaxNormalizer, Normalization
@@ -69,9 +70,12 @@ class Compose:
 
 
 # ------------------------------------------------------------------------------------------ vectors
-def _float(x: Any, what: str, device: Device) -> torch.Tensor:
-    v = as_tensor(x, what)
-    return v.to(torch.float32) if device is None else v.to(device, torch.float32)
+def _float(x: Any, what: str, device: Device, check: bool = False) -> torch.Tensor:
+    """``x`` as float32 on ``device``; ``check``: finite, checked before the move (no device sync for CPU input)."""
+    v = as_tensor(x, what).to(torch.float32)
+    if check:
+        check_finite(v, what)
+    return _to(v, device)
 
 
 @dataclass(frozen=True)
@@ -95,7 +99,7 @@ class Normalize:
         return self.norm.action if self.which == "action" else self.norm.proprio
 
     def __call__(self, x: Any, *, device: Device = None) -> torch.Tensor:
-        v = _float(x, self.which, device)
+        v = _float(x, self.which, device, check=not self.unnormalize)
         return self.normalizer.unnormalize(v) if self.unnormalize else self.normalizer.normalize(v)
 
     @property

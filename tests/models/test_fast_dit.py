@@ -94,3 +94,29 @@ def test_rope_tables_made_under_inference_mode_are_not_reused_for_training():
         dit_forward(model, *inputs)
     dit_forward(model, *inputs).sum().backward()
     assert model.proj_out.weight.grad.abs().max() > 0
+
+
+def test_cross_attention_rms_norm_takes_the_fused_kernel_under_bf16_weights(monkeypatch):
+    """bf16 weights (FSDP's param dtype, a bf16 checkpoint): every ``F.rms_norm`` with a weight gets an input of
+    the weight's dtype (the fused kernel; a float32 input with a bf16 weight misses it), and the output stays
+    within bf16 rounding of diffusers' forward on the same bf16 model."""
+    model = _model(WITH_EXTRAS).eval().to(torch.bfloat16)
+    inputs = [x.to(torch.bfloat16) for x in _inputs(WITH_EXTRAS)]
+    seen, real = [], torch.nn.functional.rms_norm
+
+    def spy(x, shape, weight=None, eps=None):
+        if weight is not None:
+            seen.append((x.dtype, weight.dtype))
+        return real(x, shape, weight, eps)
+
+    monkeypatch.setattr(torch.nn.functional, "rms_norm", spy)
+    with torch.no_grad():
+        out = dit_forward(model, *inputs)
+    monkeypatch.undo()
+    with torch.no_grad():
+        ref = dit_forward(model, *inputs, reference=True)
+        full = dit_forward(_model(WITH_EXTRAS).eval(), *[x.float() for x in inputs])
+    assert len(seen) == 2 * WITH_EXTRAS.num_layers  # the cross-attention's q and k norms of every block
+    assert all(x == w == torch.bfloat16 for x, w in seen), seen
+    assert out.dtype == ref.dtype == torch.bfloat16
+    assert _rel(out.float(), ref.float()) < 0.05 and _rel(out.float(), full) < 0.05

@@ -172,9 +172,12 @@ def _cross_attention(attn: nn.Module, x: torch.Tensor, context: torch.Tensor) ->
     b, length, _ = x.shape
     heads, eps = attn.heads, attn.norm_q.eps
     q = F.linear(x, attn.to_q.weight).view(b, length, heads, -1)
-    q = F.rms_norm(q.float(), (q.shape[-1],), attn.norm_q.weight, eps)
+    # input in the weight's dtype: F.rms_norm's fused kernel needs both alike (fp32 weights: fp32 as diffusers;
+    # bf16 weights: the bf16 projection as it is, normalised in fp32 inside the kernel, bf16 out as diffusers)
+    wq, wk = attn.norm_q.weight, attn.norm_k.weight
+    q = F.rms_norm(q.to(wq.dtype), (q.shape[-1],), wq, eps)
     kv = F.linear(context, torch.cat([attn.to_k.weight, attn.to_v.weight])).view(b, context.shape[1], 2, heads, -1)
-    k = F.rms_norm(kv[:, :, 0].float(), (kv.shape[-1],), attn.norm_k.weight, eps)
+    k = F.rms_norm(kv[:, :, 0].to(wk.dtype), (kv.shape[-1],), wk, eps)
     out = attn.to_out[0]
     return F.linear(_attend(q, k, kv[:, :, 1]), out.weight, out.bias)
 

@@ -36,6 +36,7 @@ from diffusers import AutoencoderKLWan
 from diffusers.loaders.single_file_utils import convert_wan_vae_to_diffusers
 from diffusers.models.autoencoders.autoencoder_kl_wan import WanCausalConv3d
 
+from sawam.devices import has_values
 from sawam.io import read_json, write_json
 from sawam.models.backbone import (
     cast_floats,
@@ -156,6 +157,8 @@ class WanTokenizer(torch.nn.Module):
         f = self.spatial_factor
         if H % f or W % f:
             raise ValueError(f"H and W must be divisible by {f}; got H={H}, W={W}")
+        if not has_values(x):  # the meta device: shapes only, nothing to check
+            return
         # one device sync for the whole check: min/max propagate NaN, and any inf is an extreme
         lo, hi = torch.stack(torch.aminmax(x)).tolist()
         if not (math.isfinite(lo) and math.isfinite(hi)):
@@ -168,7 +171,7 @@ class WanTokenizer(torch.nn.Module):
         if not isinstance(z, torch.Tensor) or z.ndim != ndim or z.shape[1] != self.z_dim or z.numel() == 0:
             shape = tuple(z.shape) if isinstance(z, torch.Tensor) else type(z).__name__
             raise ValueError(f"expected latents {layout} with {self.z_dim} channels, got {shape}")
-        if not bool(torch.isfinite(z).all()):
+        if has_values(z) and not bool(torch.isfinite(z).all()):
             raise ValueError(f"latents contain NaN or Inf values ({layout})")
 
     def _check_frame_count(self, T: int) -> None:

@@ -1,7 +1,7 @@
 """``sawam serve``: run the policy server (wired into ``sawam.cli`` through :func:`register`).
 
     sawam serve --policy DIR [--host 127.0.0.1] [--port 8777] [--token T | $SAWAM_SERVE_TOKEN]
-                [--device cpu|cuda] [--allow-resize] [limits: --max-body-mb 32 --max-batch 16 --max-sessions 64
+                [--device cpu|cuda] [--dtype auto|bf16|fp16|fp32] [--allow-resize] [limits: --max-body-mb 32 --max-batch 16 --max-sessions 64
                  --request-timeout 30 ... (every field of sawam.serve.limits.ServerLimits, defaults there)]
     sawam serve --preset tiny                 a freshly initialised preset (random weights: to try the wire)
 
@@ -17,6 +17,7 @@ import os
 import sys
 from dataclasses import fields
 
+from ..config import INFERENCE_DTYPE_CHOICES as DTYPE_CHOICES
 from .limits import FLAGS, MIB, MIB_FIELDS, ServerLimits, from_flags
 
 LIMIT_HELP = {
@@ -47,6 +48,8 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8777)
     p.add_argument("--token", default=None, help="bearer token clients must send (default: $SAWAM_SERVE_TOKEN)")
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
+    p.add_argument("--dtype", choices=DTYPE_CHOICES, default="auto",
+                   help="the DiT's inference precision (default auto: bf16 on CUDA, fp32 on CPU)")
     defaults = ServerLimits()
     for f in fields(ServerLimits):
         value = getattr(defaults, f.name)
@@ -76,8 +79,9 @@ def load_policy(args):
     from ..policy import SAWAMPolicy
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    dtype = getattr(args, "dtype", "auto")
     if args.policy:
-        return SAWAMPolicy.from_pretrained(args.policy, device=device)
+        return SAWAMPolicy.from_pretrained(args.policy).for_inference(device, dtype)
     from ..config import preset
     from ..depth_fit import depth_codec_for
     from ..synthetic import synthetic_observation
@@ -87,7 +91,7 @@ def load_policy(args):
         cfg = cfg.replace(from_scratch=True)
     cfg.require_pretrained()  # a paper preset needs dit_weights / tokenizer.weights, or --from-scratch
     codec = depth_codec_for(cfg, synthetic_observation(cfg, seed=1000, batch=4)["depth"])
-    return SAWAMPolicy.build(cfg, codec=codec).to(device)
+    return SAWAMPolicy.build(cfg, codec=codec).for_inference(device, dtype)
 
 
 def build_app(args):

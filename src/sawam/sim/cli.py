@@ -22,6 +22,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from ..config import INFERENCE_DTYPE_CHOICES
+
 
 def _size(text: str) -> tuple[int, int]:
     parts = [int(p) for p in text.lower().replace("x", ",").split(",") if p]
@@ -71,13 +73,25 @@ def cmd_eval(args) -> int:
                          out=str(out_dir / f"eval_{task}.json") if out_dir else None, progress=not args.quiet,
                          failure_records=args.failure_records, failure_camera=args.failure_camera,
                          failure_horizon=args.failure_horizon, monitor=args.monitor)
-        report = evaluate(args.policy, cfg)
+        report = evaluate(_eval_policy(args), cfg)
         print(format_report(report))
         reports.append(report)
     if out_dir:
         paths = [str(out_dir / ("eval_" + r["task"] + ".json")) for r in reports]
         print("results: " + ", ".join(paths))
     return 0
+
+
+def _eval_policy(args):
+    """``--policy`` as :func:`~sawam.sim.episode.load_policy` takes it: a policy folder off the CPU default
+    (``--device`` / ``--dtype``) as a :class:`~sawam.sim.episode.PolicyFolder`, anything else as given."""
+    spec, device = args.policy, args.device or "cpu"
+    named = spec in ("random", "expert") or spec.startswith(("expert:", "http://", "https://"))
+    if named or (device == "cpu" and args.dtype == "auto"):
+        return spec
+    from .episode import PolicyFolder
+
+    return PolicyFolder(spec, device, args.dtype)
 
 
 def cmd_regenerate(args) -> int:
@@ -199,6 +213,9 @@ def register(subparsers) -> None:
                    help="environments stepped in lockstep per process, their chunks predicted in one batched call "
                         "(sawam policies; same results as 1)")
     p.add_argument("--threads", type=int, help="torch threads per worker (same value: identical results)")
+    p.add_argument("--device", help="torch device of a policy folder (default: cpu)")
+    p.add_argument("--dtype", choices=INFERENCE_DTYPE_CHOICES, default="auto",
+                   help="a policy folder's DiT inference precision (default auto: bf16 on CUDA, fp32 on CPU)")
     p.add_argument("--perturb", help="e.g. depth_holes=0.05,rgb_noise=0.02,depth_noise=0.01,camera_pos=0.01,"
                                      "camera_rot=2,light=0.5,appearance=0.6,robot_init=0.15,layout=0.06,language=1 "
                                      "(docs/simulation.md, Perturbations)")

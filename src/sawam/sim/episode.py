@@ -70,9 +70,23 @@ def _named_policy(spec: str, task: str) -> Any:
         from ..client import PolicyClient
 
         return PolicyClient(spec)
-    from ..policy import SAWAMPolicy
+    return PolicyFolder(spec)()
 
-    return SAWAMPolicy.from_pretrained(spec)
+
+@dataclass(frozen=True)
+class PolicyFolder:
+    """A factory (what :func:`load_policy` takes; picklable, so spawned workers load their own) of the saved
+    ``SAWAMPolicy`` in ``path``, placed for inference on ``device`` at ``dtype`` (``auto | bf16 | fp16 |
+    fp32``: ``SAWAMPolicy.for_inference``; ``sawam eval --device --dtype``)."""
+
+    path: str
+    device: str = "cpu"
+    dtype: str = "auto"
+
+    def __call__(self) -> Policy:
+        from ..policy import SAWAMPolicy
+
+        return SAWAMPolicy.from_pretrained(self.path).for_inference(self.device, self.dtype)
 
 
 def policy_info(policy: Policy) -> dict[str, Any]:

@@ -79,24 +79,39 @@ def _unflatten_optimizer(tensors: Mapping[str, torch.Tensor], meta: Mapping[str,
 
 
 def rng_state() -> dict[str, Any]:
-    """Python, numpy and torch (CPU, and CUDA when present) generator states, JSON-able."""
+    """This process's Python, numpy and torch CPU generator states and, with CUDA, its own GPU's (the current
+    device, ``cuda:LOCAL_RANK``; not every visible GPU's), JSON-able. Training draws nothing from the CUDA
+    generator (noise comes from CPU generators seeded per sample), so that state is restored as a courtesy."""
     np_state = np.random.get_state()
     out = {"python": [random.getstate()[0], list(random.getstate()[1]), random.getstate()[2]],
            "numpy": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
            "torch": torch.get_rng_state().tolist()}
     if torch.cuda.is_available():
-        out["cuda"] = [s.tolist() for s in torch.cuda.get_rng_state_all()]
+        out["cuda"] = torch.cuda.get_rng_state().tolist()
     return out
 
 
+def own_cuda_state(saved: Any, device_index: int) -> list[int] | None:
+    """The saved CUDA generator state of GPU ``device_index``: ``saved`` itself (one GPU's bytes, what
+    :func:`rng_state` writes), or from an older checkpoint's list of every visible GPU's, entry ``device_index``;
+    None when that list has no such entry (a run saved with fewer GPUs than this index)."""
+    if not saved or not isinstance(saved[0], list):
+        return list(saved) if saved else None
+    return saved[device_index] if device_index < len(saved) else None
+
+
 def set_rng_state(state: Mapping[str, Any]) -> None:
+    """Restore :func:`rng_state`'s states; the CUDA one only into this process's own GPU, whatever number of
+    GPUs the run was saved with (a state saved for another GPU count is not an error)."""
     v, internal, gauss = state["python"]
     random.setstate((v, tuple(internal), gauss))
     name, keys, pos, has_gauss, cached = state["numpy"]
     np.random.set_state((name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
     torch.set_rng_state(torch.tensor(state["torch"], dtype=torch.uint8))
     if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all([torch.tensor(s, dtype=torch.uint8) for s in state["cuda"]])
+        own = own_cuda_state(state["cuda"], torch.cuda.current_device())
+        if own is not None:
+            torch.cuda.set_rng_state(torch.tensor(own, dtype=torch.uint8))
 
 
 def checkpoint_dir(run_dir: str | Path, step: int) -> Path:

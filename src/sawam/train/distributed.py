@@ -44,13 +44,21 @@ class DistInfo:
         return self.world > 1
 
 
+def resolve_device(requested: str | torch.device | None, local_rank: int, cuda_available: bool) -> torch.device:
+    """The device of the process of ``local_rank``: ``requested`` without an index on CUDA (``--device cuda``)
+    is ``cuda:LOCAL_RANK`` (one GPU per process, what ``torch.cuda.set_device`` needs); one with an index is
+    kept; None is ``cuda:LOCAL_RANK`` when CUDA is available, else the CPU."""
+    if requested is None:
+        return torch.device("cuda", local_rank) if cuda_available else torch.device("cpu")
+    dev = torch.device(requested)
+    return torch.device("cuda", local_rank) if dev.type == "cuda" and dev.index is None else dev
+
+
 def init_distributed(device: str | None = None) -> DistInfo:
     """Initialise the process group from torchrun's environment (no-op for a single process)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
-    if device is None:
-        device = f"cuda:{local}" if torch.cuda.is_available() else "cpu"
-    dev = torch.device(device)
+    dev = resolve_device(device, local, torch.cuda.is_available())
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
     if world > 1 and not tdist.is_initialized():
@@ -172,6 +180,15 @@ def all_mean(value: float, info: DistInfo) -> float:
     t = torch.tensor([value], dtype=torch.float64, device=info.device if info.device.type == "cuda" else "cpu")
     tdist.all_reduce(t)
     return t.item() / info.world
+
+
+def gather_objects(obj: Any, info: DistInfo) -> list[Any]:
+    """``obj`` of every rank, in rank order (``[obj]`` for a single process)."""
+    if not info.enabled:
+        return [obj]
+    out: list[Any] = [None] * info.world
+    tdist.all_gather_object(out, obj)
+    return out
 
 
 def shutdown(info: DistInfo) -> None:

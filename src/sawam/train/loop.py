@@ -43,6 +43,7 @@ from .distributed import (
     Parallel,
     all_mean,
     barrier,
+    gather_objects,
     init_distributed,
     no_sync,
     shutdown,
@@ -205,7 +206,7 @@ class Trainer:
         return True
 
     def save(self) -> None:
-        rngs = [ckpt.rng_state()]
+        rngs = gather_objects(ckpt.rng_state(), self.info)  # per rank: each rank resumes its own
         path, model_state = self.parallel.save(  # collective; model_state: the full weights on rank 0
             self.run_dir, self.step, self.model, self.optimizer,
             {"step": self.step, "scheduler": self.scheduler.state_dict(), "rng": rngs}, self.cfg.train.keep_last)
@@ -266,6 +267,8 @@ class Trainer:
             idx = [(b * per * self.info.world + self.info.rank * per + j) % n for j in range(per)]
             seeds = [sample_seed(self.cfg.seed + 1, i) for i in idx]
             batch = self.collate([self.val_set.get(i) for i in idx])
+            if "latents" not in batch:  # the VAE encodes outside the bf16 autocast, as the latent cache's and the server's
+                batch["latents"] = self.policy.encode_latents(batch)
             with self._autocast():
                 losses.append(self.policy.compute_loss(batch, sample_seeds=seeds)[0].item())
                 pred = self.policy.predict_chunk(batch, seed=b, crop=False)["actions"]  # already centre-cropped

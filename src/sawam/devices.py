@@ -1,0 +1,68 @@
+"""Where tensors live and what precision runs there: the device-aware checks and the inference dtype policy.
+
+Checks of values (NaN / inf, ranges) need the values: on the ``meta`` device (what the tests use to prove a path
+device-clean without a GPU) there are none, so :func:`has_values` is False there and the checks are skipped; on
+a GPU each check is one device-to-host sync, so the training path checks its inputs on the CPU, before they
+are moved (:func:`check_finite` on the tensor as it comes from the data loader).
+
+Inference precision (``--dtype`` of ``sawam serve`` / ``eval`` / ``predict``): :func:`inference_dtype` maps
+``auto | bf16 | fp16 | fp32`` and a device to the DiT's autocast dtype (``auto``: bfloat16 on CUDA, float32
+elsewhere); :func:`enable_tf32` lets CUDA float32 matmuls use TF32 (set once where a CUDA policy is placed).
+"""
+from __future__ import annotations
+
+import contextlib
+
+import torch
+
+from .config import INFERENCE_DTYPE_CHOICES as DTYPE_CHOICES
+
+DTYPE_NAMES = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}
+
+
+def has_values(x: torch.Tensor) -> bool:
+    """Whether ``x`` holds data that can be read (False on the ``meta`` device: shapes only)."""
+    return x.device.type != "meta"
+
+
+def check_finite(x: torch.Tensor, what: str) -> None:
+    """Raise ``ValueError`` naming ``what`` if ``x`` holds NaN or inf; skipped on ``meta`` (no values). On an
+    accelerator this waits for the device: check tensors on the CPU, before they are moved, where possible."""
+    if has_values(x) and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{what}: contains NaN or inf")
+
+
+def no_autocast(device: torch.device | str) -> contextlib.AbstractContextManager:
+    """A context with autocast off on ``device``'s type (the tokenizer encodes in its own dtype even inside a
+    caller's autocast); nothing to turn off on a device type without autocast (``meta``)."""
+    kind = torch.device(device).type
+    return torch.autocast(kind, enabled=False) if torch.amp.is_autocast_available(kind) else contextlib.nullcontext()
+
+
+def inference_dtype(name: str, device: torch.device | str) -> torch.dtype:
+    """The DiT's inference autocast dtype for ``--dtype name`` on ``device``: ``auto`` is bfloat16 on CUDA and
+    float32 elsewhere (the CPU default stays full precision); ``fp16`` only on CUDA."""
+    device = torch.device(device)
+    if name == "auto":
+        return torch.bfloat16 if device.type == "cuda" else torch.float32
+    if name not in DTYPE_NAMES:
+        raise ValueError(f"--dtype: expected one of {list(DTYPE_CHOICES)}, got {name!r}")
+    if name == "fp16" and device.type != "cuda":
+        raise ValueError(f"--dtype fp16 needs a CUDA device (got {device}); use bf16 or fp32")
+    return DTYPE_NAMES[name]
+
+
+def enable_tf32(device: torch.device | str) -> bool:
+    """On a CUDA ``device``, let float32 matmuls and convolutions use TF32 (``float32_matmul_precision
+    'high'``): what the fp32 parts of inference (the VAE, a ``--dtype fp32`` DiT) run at. Process-wide; returns
+    whether it was set (False off CUDA, where nothing changes)."""
+    if torch.device(device).type != "cuda":
+        return False
+    torch.backends.cuda.matmul.allow_tf32 = True
+    torch.backends.cudnn.allow_tf32 = True
+    torch.set_float32_matmul_precision("high")
+    return True
+
+
+__all__ = ["DTYPE_CHOICES", "DTYPE_NAMES", "check_finite", "enable_tf32", "has_values", "inference_dtype",
+           "no_autocast"]
