@@ -15,6 +15,7 @@ from sawam.train.checkpoint import (
     latest_checkpoint,
     list_checkpoints,
     load_checkpoint,
+    own_cuda_state,
     require_resume_point,
     rng_state,
     save_checkpoint,
@@ -182,3 +183,46 @@ def test_saving_over_an_existing_checkpoint_sets_it_aside(tmp_path):
     assert "saved in its place" in (aside / "why.txt").read_text()
     moved = set_aside(tmp_path, old, "test")  # a second one of the same name gets a free name
     assert moved.name == "step-00000010.2" and not old.exists()
+
+
+class _OneGPU:
+    """Stands in for torch.cuda on a machine with one visible GPU (none can exist here): records the states
+    restored, per device index; a device index past the visible count is the IndexError CUDA raises."""
+
+    def __init__(self):
+        self.restored = {}
+
+    def is_available(self):
+        return True
+
+    def device_count(self):
+        return 1
+
+    def current_device(self):
+        return 0
+
+    def set_rng_state(self, state, device="cuda"):
+        index = torch.device(device).index or 0 if not isinstance(device, int) else device
+        if index >= 1:
+            raise IndexError(f"device {index} of 1")
+        self.restored[index] = state.tolist()
+
+    def set_rng_state_all(self, states):
+        for i, s in enumerate(states):
+            self.set_rng_state(s, i)
+
+
+def test_resuming_an_8_gpu_rng_state_with_one_visible_gpu_restores_only_its_own(monkeypatch):
+    """A checkpoint saved with every one of 8 GPUs' CUDA generator states (the older layout), resumed by one
+    process on one GPU: no IndexError, and its own GPU (index 0) gets entry 0; the new layout (one GPU's state
+    per rank) is restored as it is."""
+    random.seed(1)
+    state = rng_state()
+    fake = _OneGPU()
+    monkeypatch.setattr(torch, "cuda", fake)
+    saved = [[i] * 16 for i in range(8)]
+    set_rng_state({**state, "cuda": saved})
+    assert fake.restored == {0: saved[0]}
+    set_rng_state({**state, "cuda": [7] * 16})
+    assert fake.restored == {0: [7] * 16}
+    assert own_cuda_state(saved, 3) == saved[3] and own_cuda_state(saved[:2], 5) is None

@@ -91,3 +91,16 @@ def test_full_state_of_a_single_process_is_the_plain_state_dicts():
     assert all(torch.equal(a, b) for a, b in zip(model.parameters(), other.parameters()))
     with pytest.raises(RuntimeError, match="size mismatch"):
         dist.load_full_state(nn.Sequential(nn.Linear(3, 5), nn.Tanh(), nn.Linear(5, 2)), other_opt, m, o, DistInfo())
+
+
+@pytest.mark.parametrize("requested, local, cuda, want", [
+    ("cuda", 3, True, "cuda:3"),  # --device cuda under torchrun: the process's own GPU (set_device needs an index)
+    ("cuda", 0, False, "cuda:0"),
+    ("cuda:1", 3, True, "cuda:1"),  # an explicit index is kept
+    (None, 2, True, "cuda:2"),
+    (None, 2, False, "cpu"),
+    ("cpu", 5, True, "cpu"),
+])
+def test_the_device_of_a_process_from_the_request_and_local_rank(requested, local, cuda, want):
+    got = dist.resolve_device(requested, local, cuda)
+    assert got == torch.device(want) and (got.type != "cuda" or got.index is not None)

@@ -62,3 +62,33 @@ def test_the_stream_dataset_sets_the_epoch_and_carries_the_seed():
     sample = ds[9]  # epoch 2, offset 1
     index, seed = SampleStream(4, seed=2)(9)
     assert sample == {"index": index, "epoch": 2, "_seed": seed}
+
+
+def test_validation_encodes_with_the_vae_outside_the_training_autocast(dataset, tmp_path, monkeypatch):
+    """The trainer's validation runs the loss and the sampler under its bf16 autocast (CUDA; here its CPU
+    counterpart stands in, no GPU exists), while every VAE encode (the loss's latents, the sampler's
+    conditioning) runs with autocast off, as the server's: the real tokenizer at micro size, a spy on its call."""
+    import torch
+
+    from sawam.data.samples import collate
+    from sawam.train import builder
+    from sawam.train.loop import Trainer
+    from tests.helpers import micro_config
+
+    cfg = micro_config(**{"train.val_fraction": 0.5, "train.val_batches": 1, "train.batch_size": 2,
+                          "diffusion.num_steps": 2})
+    source, stats = builder.load_data(dataset, cfg)
+    policy = builder.new_policy(cfg, stats)
+    train_set, val_set = builder.training_sets(cfg, source)
+    trainer = Trainer(policy, train_set, val_set, tmp_path / "run", collate, progress=False)
+    monkeypatch.setattr(Trainer, "_autocast", lambda self: torch.autocast("cpu", dtype=torch.bfloat16))
+    tok, calls, real = policy.tokenizer, [], policy.tokenizer.encode_images
+
+    def spy(images, *args, **kwargs):
+        calls.append(torch.is_autocast_enabled("cpu"))
+        return real(images, *args, **kwargs)
+
+    monkeypatch.setattr(tok, "encode_images", spy)
+    val = trainer.validate()
+    assert set(val) == {"val_loss", "val_action_l1", "val_action_mse"}
+    assert len(calls) >= 2 and not any(calls), calls  # the loss's encode and the sampler's, both autocast off
