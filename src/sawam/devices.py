@@ -32,6 +32,15 @@ def check_finite(x: torch.Tensor, what: str) -> None:
         raise ValueError(f"{what}: contains NaN or inf")
 
 
+def to_device(x: torch.Tensor, device: torch.device | str) -> torch.Tensor:
+    """``x`` (a CPU tensor made for one step: noise drawn by CPU generators, stacked text embeddings) on
+    ``device``: to CUDA through pinned memory, asynchronously (no pageable staging copy, no wait); else ``.to``."""
+    device = torch.device(device)
+    if device.type == "cuda" and x.device.type == "cpu":
+        return x.pin_memory().to(device, non_blocking=True)
+    return x.to(device)
+
+
 def no_autocast(device: torch.device | str) -> contextlib.AbstractContextManager:
     """A context with autocast off on ``device``'s type (the tokenizer encodes in its own dtype even inside a
     caller's autocast); nothing to turn off on a device type without autocast (``meta``)."""
@@ -65,4 +74,4 @@ def enable_tf32(device: torch.device | str) -> bool:
 
 
 __all__ = ["DTYPE_CHOICES", "DTYPE_NAMES", "check_finite", "enable_tf32", "has_values", "inference_dtype",
-           "no_autocast"]
+           "no_autocast", "to_device"]

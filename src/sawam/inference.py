@@ -30,7 +30,7 @@ from . import batch as K
 from .compiling import enable_cache as enable_compile_cache
 from .config import DiffusionConfig
 from .depth import DepthCodec
-from .devices import no_autocast
+from .devices import no_autocast, to_device
 from .diffusion import karras_sigmas, sample_2ab
 from .images import model_to_rgb
 from .layout import LatentLayout, SlotKind, tile
@@ -53,6 +53,13 @@ def compile_in_place(denoiser: nn.Module, vae: nn.Module | None = None, **kwargs
     if vae is not None:
         vae.encoder.compile(**kwargs)
         vae.decoder.compile(**kwargs)
+
+
+def generator_device(generator: Generators) -> torch.device:
+    """Where ``generator`` (one, one per sample, or None: the sampler's CPU stream) draws: its device."""
+    gens = [generator] if isinstance(generator, torch.Generator) else list(generator or [])
+    devices = {torch.device(g.device) for g in gens if isinstance(g, torch.Generator)}
+    return devices.pop() if len(devices) == 1 else torch.device("cpu")
 
 
 class InferenceBuffers:
@@ -90,11 +97,12 @@ class InferenceBuffers:
             buf = self._put(self._cond, batch, torch.zeros(batch, c, self.num_slots, h, w, device=self.device))
         return buf
 
-    def noise(self, shape: torch.Size) -> torch.Tensor:
-        """A CPU buffer for the sampling noise (the noise generators are CPU generators)."""
-        key = tuple(shape)
+    def noise(self, shape: torch.Size, device: torch.device | None = None) -> torch.Tensor:
+        """A buffer for the sampling noise on the generators' ``device`` (None: the CPU, the default streams')."""
+        device = torch.device("cpu") if device is None else torch.device(device)
+        key = (*shape, str(device))
         buf = self._noise.get(key)
-        return buf if buf is not None else self._put(self._noise, key, torch.empty(key))
+        return buf if buf is not None else self._put(self._noise, key, torch.empty(tuple(shape), device=device))
 
     def schedule(self, steps: int, batch: int) -> tuple[torch.Tensor, dict[float, torch.Tensor]]:
         """The Karras noise levels and, per level, the ``B`` sigma tensor the denoiser takes."""
@@ -155,9 +163,9 @@ class ChunkSampler:
         return torch.Generator().manual_seed(self.default_seed if seed is None else int(seed))
 
     def draw_noise(self, out: torch.Tensor, seed: int | None = None, generator: Generators = None) -> torch.Tensor:
-        """Fill the CPU tensor ``out: B,...`` with standard normal noise: from ``seed``, from ``generator`` (one
-        for the batch, or one per sample: sample ``i`` then draws exactly what it would draw alone from
-        ``generator[i]``), else from the sampler's own stream."""
+        """Fill ``out: B,...`` (on the generators' device) with standard normal noise: from ``seed``, from
+        ``generator`` (one for the batch, or one per sample: sample ``i`` then draws exactly what it would draw
+        alone from ``generator[i]``), else from the sampler's own stream."""
         if generator is None:
             return torch.randn(out.shape, generator=self.noise_stream(seed), out=out)
         if seed is not None:
@@ -233,13 +241,15 @@ class ChunkSampler:
 
         ``denoiser``: ``(x_sigma, sigma: B, cond, cond_frames: T, text) -> x0_hat``; ``pixels``, ``proprio``:
         as :meth:`conditioning` (on the device); ``text: B,L,D``. The noise on the denoised slots is drawn
-        on the CPU (:meth:`draw_noise`); ``num_steps``: sampler steps (default ``diffusion.num_steps``)."""
+        (:meth:`draw_noise`) where its generators are: on the CPU for ``seed`` and the policy's own stream (the
+        seeding contract: the same seed gives the same chunk on any device), then moved; on the device for
+        generators made there; ``num_steps``: sampler steps (default ``diffusion.num_steps``)."""
         device, b = proprio.device, proprio.shape[0]
         bufs = self.buffers(device)
         cond, raw = self.conditioning(pixels, proprio)
         cond_frames = bufs.cond_frames
-        noise = self.draw_noise(bufs.noise(cond.shape), seed, generator)
-        x = torch.where(cond_frames.view(1, 1, -1, 1, 1), cond, self.diffusion.sigma_max * noise.to(device))
+        noise = self.draw_noise(bufs.noise(cond.shape, generator_device(generator)), seed, generator)
+        x = torch.where(cond_frames.view(1, 1, -1, 1, 1), cond, self.diffusion.sigma_max * to_device(noise, device))
         sigmas, sigma_batch = bufs.schedule(num_steps or self.diffusion.num_steps, b)
 
         def denoise(x_t: torch.Tensor, sigma: float) -> torch.Tensor:

@@ -22,7 +22,7 @@ from torch import nn
 
 from . import batch as K
 from .config import DiffusionConfig
-from .devices import check_finite
+from .devices import check_finite, to_device
 from .diffusion import sample_training_sigma, weighted_x0_loss
 from .images import as_tensor
 from .layout import LatentLayout, tile
@@ -128,19 +128,22 @@ class ChunkLoss:
     def noise(self, shape: torch.Size, device: torch.device, generator: torch.Generator | None = None,
               sample_seeds: Sequence[int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Noise levels ``sigma: B`` and standard normal noise of ``shape`` (``B,...``), both on ``device``:
-        from ``generator`` (None: torch's global one), or with ``sample_seeds`` (one int per sample) from a
-        generator per sample, so a sample's draw does not depend on the batch it is in."""
+        from ``generator`` (None: torch's global CPU one; a generator on ``device`` draws there), or with
+        ``sample_seeds`` (one int per sample) from a CPU generator per sample, so a sample's draw does not depend
+        on the batch, the rank or the device it is on (the seeding contract: drawn on the CPU, moved through
+        pinned memory to CUDA; training never draws from the CUDA generator)."""
         cfg, frames = self.diffusion, len(self.layout)
         if sample_seeds is None:
-            sigma = sample_training_sigma(shape[0], cfg, frames, generator=generator)
-            noise = torch.randn(shape, generator=generator)
+            where = generator.device if generator is not None else torch.device("cpu")
+            sigma = sample_training_sigma(shape[0], cfg, frames, generator=generator, device=where)
+            noise = torch.randn(shape, generator=generator, device=where)
         else:
             if len(sample_seeds) != shape[0]:
                 raise ValueError(f"sample_seeds: expected {shape[0]} seeds, got {len(sample_seeds)}")
             gens = [torch.Generator().manual_seed(int(s)) for s in sample_seeds]
             sigma = torch.cat([sample_training_sigma(1, cfg, frames, generator=g) for g in gens])
             noise = torch.stack([torch.randn(shape[1:], generator=g) for g in gens])
-        return sigma.to(device), noise.to(device)
+        return to_device(sigma, device), to_device(noise, device)
 
     def noised(self, latents: torch.Tensor, vectors: Mapping[str, torch.Tensor], action_is_pad: Any | None = None,
                generator: torch.Generator | None = None, sample_seeds: Sequence[int] | None = None) -> NoisedBatch:

@@ -15,6 +15,7 @@ from typing import Any
 import torch
 from safetensors import safe_open
 
+from sawam.devices import to_device
 from sawam.io import read_safetensors, write_safetensors
 
 from .text import TextEncoder, _check_texts, build_text_encoder
@@ -276,7 +277,7 @@ class InstructionEmbedder:
 
     def __call__(self, texts: Sequence[str], device: str | torch.device) -> torch.Tensor:
         emb, _ = self.cache.get(texts)
-        return emb.to(device)
+        return to_device(emb, device)  # to CUDA through pinned memory (T5: ~2 MB a sample)
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the cached embeddings (nothing when empty)."""
