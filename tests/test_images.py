@@ -155,3 +155,14 @@ def test_warp_inputs_are_checked():
         apply_rgb(_rgb()[0, 0], Warp(), (4, 4))
     with pytest.raises(TypeError, match="depth: expected float metres, got torch.int64"):
         apply_depth(torch.zeros(2, 8, 8, dtype=torch.int64), Warp(), (4, 4))
+
+
+def test_the_crop_warp_makes_its_grid_masks_and_indices_on_the_inputs_device():
+    """On meta (which, as CUDA, refuses CPU operands): the grid, the in-image mask and the gather index of
+    the warp are made where the image is, for RGB and for depth."""
+    meta = torch.device("meta")
+    assert warp_grid(Warp.center(), (32, 32), (16, 16), meta).device == meta
+    rgb = center_crop(torch.zeros(2, 3, 40, 48, dtype=torch.uint8, device=meta), (32, 32))
+    depth = center_crop(torch.zeros(2, 40, 48, device=meta), (32, 32))
+    assert rgb.shape == (2, 3, 32, 32) and rgb.device == meta and rgb.dtype == torch.uint8
+    assert depth.shape == (2, 32, 32) and depth.device == meta
