@@ -152,3 +152,16 @@ def test_reading_a_batch_names_the_field(policy, batch):
                          policy.cfg.diffusion)
     vectors = no_value.batch_vectors({k: v for k, v in batch.items() if k != "value"}, 2, policy.input_transform, dev)
     assert set(vectors) == {"proprio", "future_proprio", "action"}
+
+
+def test_non_finite_fields_are_named_before_they_reach_the_device(policy, batch):
+    """The finite checks run on the batch as the data loader gives it (CPU), so a GPU step needs no device sync
+    for them; each names its field. The meta device (no values) proves no check reads the moved tensors."""
+    meta = torch.device("meta")
+    for key in ("actions", "proprio", "future_proprio"):
+        bad = {**batch, key: batch[key].clone()}
+        bad[key].view(-1)[3] = float("nan")
+        with pytest.raises(ValueError, match=f"{key}: contains NaN or inf"):
+            policy.chunk_loss.batch_vectors(bad, 2, policy.input_transform, meta)
+    vectors = policy.chunk_loss.batch_vectors(batch, 2, policy.input_transform, meta)
+    assert all(v.device == meta for v in vectors.values())
