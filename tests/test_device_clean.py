@@ -97,14 +97,13 @@ def test_the_servers_act_reaches_the_wire_with_device_tensors(on_meta, monkeypat
     from sawam.serve.protocol import MSGPACK, PROTOCOL_VERSION, pack
 
     policy, batch, _ = on_meta
-    handed = []
-    real = server._chunk_to_wire
+    handed, real = [], policy.predict_chunk
 
-    def wire(res, unit):  # the tensors the server hands to the wire encoding, then the boundary itself
-        handed.append(res)
-        return real(res, unit)
+    def predict_chunk(*args, **kwargs):  # the chunk the server gets from the policy, then encodes for the wire
+        handed.append(real(*args, **kwargs))
+        return handed[-1]
 
-    monkeypatch.setattr(server, "_chunk_to_wire", wire)
+    monkeypatch.setattr(policy, "predict_chunk", predict_chunk)
     obs = {**numpy_obs({k: batch[k] for k in OBS_KEYS}), "depth_unit": "m"}
     with TestClient(server.create_app(policy), raise_server_exceptions=False) as client:
         r = client.post("/act", content=pack({"v": PROTOCOL_VERSION, "obs": obs, "seed": 0}, MSGPACK),

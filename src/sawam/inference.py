@@ -78,7 +78,7 @@ class InferenceBuffers:
         self.cond_frames = ~layout.target_frames(device)
         self.encoder_memo: dict = {}  # SlotEncoder.encode_prefix's constants (a few tensors)
         self._cond: dict[int, torch.Tensor] = {}
-        self._noise: dict[tuple[int, ...], torch.Tensor] = {}
+        self._noise: dict[tuple, torch.Tensor] = {}  # (*shape, generators' device) -> buffer
         self._schedules: dict[tuple[int, int], tuple[torch.Tensor, dict[float, torch.Tensor]]] = {}
         self._text: OrderedDict[tuple, torch.Tensor] = OrderedDict()
 
