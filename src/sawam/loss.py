@@ -22,6 +22,7 @@ from torch import nn
 
 from . import batch as K
 from .config import DiffusionConfig
+from .devices import check_finite, to_device
 from .diffusion import sample_training_sigma, weighted_x0_loss
 from .images import as_tensor
 from .layout import LatentLayout, tile
@@ -29,15 +30,15 @@ from .transforms import PolicyInputs
 
 
 def batch_vector(batch: Mapping[str, Any], key: str, size: int, b: int, device: torch.device) -> torch.Tensor:
-    """``batch[key]`` as ``B,size`` float32 on ``device``, checked: present, of that shape, finite."""
+    """``batch[key]`` as ``B,size`` float32 on ``device``, checked: present, of that shape, finite (checked where
+    it comes from, before the move: a CPU batch costs no device sync)."""
     if key not in batch:
         raise KeyError(f"observation has no {key!r} (expected B,{size})")
-    v = as_tensor(batch[key], key).to(device, torch.float32)
+    v = as_tensor(batch[key], key).to(torch.float32)
     if v.shape != (b, size):
         raise ValueError(f"{key}: expected shape ({b}, {size}), got {tuple(v.shape)}")
-    if not torch.isfinite(v).all():
-        raise ValueError(f"{key}: contains NaN or inf")
-    return v
+    check_finite(v, key)
+    return v.to(device)
 
 
 def batch_instructions(batch: Mapping[str, Any], b: int) -> list[str]:
@@ -85,10 +86,12 @@ class ChunkLoss:
         """The vector slots of a batch of ``b`` samples, normalised by ``inputs``: ``proprio`` /
         ``future_proprio: B,P``, ``action: B,H,D`` and, with a value slot, ``value: B,1``."""
         lay = self.layout
-        actions = as_tensor(batch[K.ACTIONS], K.ACTIONS).to(device, torch.float32)
+        actions = as_tensor(batch[K.ACTIONS], K.ACTIONS).to(torch.float32)
         if actions.shape != (b, lay.action_horizon, lay.action_dim):
             raise ValueError(f"{K.ACTIONS}: expected ({b}, {lay.action_horizon}, {lay.action_dim}), "
                              f"got {tuple(actions.shape)}")
+        check_finite(actions, K.ACTIONS)  # before the move (the normaliser checks only CPU tensors)
+        actions = actions.to(device)
         vectors = {"proprio": inputs.proprio(batch_vector(batch, K.PROPRIO, lay.proprio_dim, b, device)),
                    "future_proprio": inputs.proprio(batch_vector(batch, K.FUTURE_PROPRIO, lay.proprio_dim, b, device)),
                    "action": inputs.actions(actions)}
@@ -125,19 +128,22 @@ class ChunkLoss:
     def noise(self, shape: torch.Size, device: torch.device, generator: torch.Generator | None = None,
               sample_seeds: Sequence[int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Noise levels ``sigma: B`` and standard normal noise of ``shape`` (``B,...``), both on ``device``:
-        from ``generator`` (None: torch's global one), or with ``sample_seeds`` (one int per sample) from a
-        generator per sample, so a sample's draw does not depend on the batch it is in."""
+        from ``generator`` (None: torch's global CPU one; a generator on ``device`` draws there), or with
+        ``sample_seeds`` (one int per sample) from a CPU generator per sample, so a sample's draw does not depend
+        on the batch, the rank or the device it is on (the seeding contract: drawn on the CPU, moved through
+        pinned memory to CUDA; training never draws from the CUDA generator)."""
         cfg, frames = self.diffusion, len(self.layout)
         if sample_seeds is None:
-            sigma = sample_training_sigma(shape[0], cfg, frames, generator=generator)
-            noise = torch.randn(shape, generator=generator)
+            where = generator.device if generator is not None else torch.device("cpu")
+            sigma = sample_training_sigma(shape[0], cfg, frames, generator=generator, device=where)
+            noise = torch.randn(shape, generator=generator, device=where)
         else:
             if len(sample_seeds) != shape[0]:
                 raise ValueError(f"sample_seeds: expected {shape[0]} seeds, got {len(sample_seeds)}")
             gens = [torch.Generator().manual_seed(int(s)) for s in sample_seeds]
             sigma = torch.cat([sample_training_sigma(1, cfg, frames, generator=g) for g in gens])
             noise = torch.stack([torch.randn(shape[1:], generator=g) for g in gens])
-        return sigma.to(device), noise.to(device)
+        return to_device(sigma, device), to_device(noise, device)
 
     def noised(self, latents: torch.Tensor, vectors: Mapping[str, torch.Tensor], action_is_pad: Any | None = None,
                generator: torch.Generator | None = None, sample_seeds: Sequence[int] | None = None) -> NoisedBatch:
