@@ -34,3 +34,23 @@ def test_tf32_is_left_alone_off_cuda_and_autocast_is_turned_off():
         assert torch.is_autocast_enabled("cpu")
     with no_autocast("meta"):  # no autocast on meta: nothing to turn off
         pass
+
+
+def test_one_tokenizer_precision_per_device_whatever_the_callers_autocast():
+    """bfloat16 on CUDA, float32 elsewhere (the rule is a function of the device type: no GPU needed to check
+    it); the context it gives overrides a caller's autocast either way (checked with CPU autocast)."""
+    import torch
+
+    from sawam.devices import encode_autocast, encode_dtype
+
+    assert (encode_dtype("cuda:3"), encode_dtype("cpu"), encode_dtype("meta")) == ("bfloat16", "float32", "float32")
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        with encode_autocast("cpu"):
+            assert not torch.is_autocast_enabled("cpu")
+            assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.float32
+    with encode_autocast("cpu", "bfloat16"):
+        assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.bfloat16
+    with encode_autocast("meta"):  # nothing to turn off on meta
+        pass
+    with pytest.raises(ValueError, match=r"encode dtype must be one of \['float32', 'bfloat16'\], got 'fp16'"):
+        encode_autocast("cpu", "fp16")

@@ -469,6 +469,9 @@ def reconfigurable_text() -> str:
 
 # --dtype of sawam serve / eval / predict: the DiT's inference precision (sawam.devices.inference_dtype)
 INFERENCE_DTYPE_CHOICES = ("auto", "bf16", "fp16", "fp32")
+# the tokenizer's encode precisions (sawam.devices.encode_dtype: bfloat16 on CUDA, float32 elsewhere; a latent
+# cache records its own)
+ENCODE_DTYPES = ("float32", "bfloat16")
 PRETRAINED_SETTINGS = {"dit": "dit_weights", "tokenizer": "tokenizer.weights"}
 _PUBLISHED = {"dit_weights": ("Cosmos-Predict2-2B DiT", "--set dit_weights=PATH: a diffusers folder of "
                               "Cosmos-Predict2-2B-Video2World or its original model .pt"),

@@ -8,6 +8,12 @@ are moved (:func:`check_finite` on the tensor as it comes from the data loader).
 Inference precision (``--dtype`` of ``sawam serve`` / ``eval`` / ``predict``): :func:`inference_dtype` maps
 ``auto | bf16 | fp16 | fp32`` and a device to the DiT's autocast dtype (``auto``: bfloat16 on CUDA, float32
 elsewhere); :func:`enable_tf32` lets CUDA float32 matmuls use TF32 (set once where a CUDA policy is placed).
+
+Tokenizer precision: one rule for every pixel -> latent encode (the latent cache, a training step without one,
+validation, the inference conditioning), so that training, validation and serving see the same tokenizer:
+:func:`encode_dtype` is bfloat16 (autocast) on CUDA and float32 elsewhere, whatever the DiT's own precision, and
+:func:`encode_autocast` is the context the tokenizer runs under (it overrides a caller's autocast). A latent cache
+records the precision it was encoded in; training refuses one of another precision.
 """
 from __future__ import annotations
 
@@ -15,6 +21,7 @@ import contextlib
 
 import torch
 
+from .config import ENCODE_DTYPES
 from .config import INFERENCE_DTYPE_CHOICES as DTYPE_CHOICES
 
 DTYPE_NAMES = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": torch.float32}
@@ -46,6 +53,23 @@ def no_autocast(device: torch.device | str) -> contextlib.AbstractContextManager
     caller's autocast); nothing to turn off on a device type without autocast (``meta``)."""
     kind = torch.device(device).type
     return torch.autocast(kind, enabled=False) if torch.amp.is_autocast_available(kind) else contextlib.nullcontext()
+
+
+def encode_dtype(device: torch.device | str) -> str:
+    """The precision the tokenizer encodes pixels in on ``device`` (module docstring): ``"bfloat16"`` on CUDA,
+    ``"float32"`` elsewhere."""
+    return "bfloat16" if torch.device(device).type == "cuda" else "float32"
+
+
+def encode_autocast(device: torch.device | str, dtype: str | None = None) -> contextlib.AbstractContextManager:
+    """The context the tokenizer encodes under on ``device``: bfloat16 autocast for ``"bfloat16"``, autocast off
+    for ``"float32"`` (also inside a caller's autocast); ``dtype`` None: :func:`encode_dtype` of ``device``."""
+    dtype = encode_dtype(device) if dtype is None else dtype
+    if dtype not in ENCODE_DTYPES:
+        raise ValueError(f"encode dtype must be one of {list(ENCODE_DTYPES)}, got {dtype!r}")
+    if dtype == "float32":
+        return no_autocast(device)
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
 
 
 def inference_dtype(name: str, device: torch.device | str) -> torch.dtype:

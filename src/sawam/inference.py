@@ -30,7 +30,7 @@ from . import batch as K
 from .compiling import enable_cache as enable_compile_cache
 from .config import DiffusionConfig
 from .depth import DepthCodec
-from .devices import no_autocast, to_device
+from .devices import encode_autocast, to_device
 from .diffusion import karras_sigmas, sample_2ab
 from .images import model_to_rgb
 from .layout import LatentLayout, SlotKind, tile
@@ -229,7 +229,7 @@ class ChunkSampler:
         lay, n = self.layout, self.layout.num_conditioning
         bufs = self.buffers(proprio.device)
         cond = bufs.cond(proprio.shape[0])
-        with no_autocast(proprio.device):  # the VAE in float32, as the server's, inside a caller's autocast too
+        with encode_autocast(proprio.device):  # the one encode precision (sawam.devices), whatever the DiT's
             raw = self.encoder.encode_prefix(pixels, n, out=cond[:, :, :n], memo=bufs.encoder_memo)
         cond[:, :, lay.index("proprio")] = tile(proprio, self.frame_shape)
         return cond, raw

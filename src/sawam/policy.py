@@ -178,7 +178,8 @@ class SAWAMPolicy(nn.Module):
         """``B,C,T,h,w`` tokenizer latents of every slot of a training batch (current and future images);
         vector slots hold placeholders. What a latent cache stores and ``batch["latents"]`` carries."""
         pix = {**self._pixels(batch, future=False), **self._pixels(batch, future=True)}
-        return self.encoder.encode_sequence(pix, len(self.layout))
+        with devices.encode_autocast(self.device):  # the one encode precision (sawam.devices), inside the step's autocast too
+            return self.encoder.encode_sequence(pix, len(self.layout))
 
     def pack_sequence(self, latents: torch.Tensor, vectors: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """Full ``B,C,T,h,w`` from raw latents (first slots) and normalised vectors; rest zero

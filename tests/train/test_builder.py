@@ -186,4 +186,5 @@ def test_training_refuses_a_latent_cache_encoded_in_another_precision(dataset, t
     with pytest.raises(ValueError, match=r"encoded in bfloat16, this run encodes in float32 .*--encode-dtype float32"):
         builder.open_cache(tmp_path / "bf", source, policy, device="cpu")
     assert builder.open_cache(tmp_path / "bf", source, policy, device="cuda").encode_dtype == "bfloat16"
-    assert builder.training_encode_dtype(cfg.replace(**{"train.bf16": False}), "cuda") == "float32"
+    fp32_steps = builder.new_policy(cfg.replace(**{"train.bf16": False}), stats)  # the DiT's precision is not the VAE's
+    assert builder.open_cache(tmp_path / "bf", source, fp32_steps, device="cuda").encode_dtype == "bfloat16"

@@ -323,7 +323,7 @@ def test_paper_presets_train_with_fsdp_bf16_and_activation_checkpointing():
         assert (t.strategy, t.grad_checkpointing, t.fsdp_param_dtype, t.fsdp_reduce_dtype) == \
             ("fsdp", True, "bfloat16", "float32"), name
     assert preset("tiny").train.strategy == "ddp"
-    with pytest.raises(ValueError, match=re.escape("train.fsdp_param_dtype must be bfloat16|float32, got 'float16'")):
+    with pytest.raises(ValueError, match=re.escape("train.fsdp_param_dtype: expected one of 'bfloat16', 'float32', got 'float16'")):
         preset("tiny").replace(**{"train.fsdp_param_dtype": "float16"})
     with pytest.raises(ValueError, match="train.fsdp_reduce_dtype"):
         preset("tiny").replace(**{"train.fsdp_reduce_dtype": "fp32"})

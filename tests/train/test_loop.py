@@ -87,10 +87,12 @@ def test_validation_in_micro_batches_equals_one_call_and_micro_batch_sets_the_ac
     assert (two.micro_batch, two.grad_accum) == (2, 2)
 
 
-def test_validation_encodes_with_the_vae_outside_the_training_autocast(dataset, tmp_path, monkeypatch):
+def test_validation_encodes_at_the_one_tokenizer_precision_inside_the_training_autocast(dataset, tmp_path,
+                                                                                        monkeypatch):
     """The trainer's validation runs the loss and the sampler under its bf16 autocast (CUDA; here its CPU
     counterpart stands in, no GPU exists), while every VAE encode (the loss's latents, the sampler's
-    conditioning) runs with autocast off, as the server's: the real tokenizer at micro size, a spy on its call."""
+    conditioning) runs at sawam.devices.encode_dtype of the device, float32 on the CPU (autocast off), as the latent
+    cache's and the server's: the real tokenizer at micro size, a spy on its call."""
     import torch
 
     from sawam.data.samples import collate

@@ -8,15 +8,14 @@ draws are flushed (so it never claims an episode not on disk). An interrupted sh
 episode; a ``.partial`` of another plan is restarted, saying so. When done, ``blank.npy`` and ``shard.json``
 (its episodes' success / instruction, largest |latent|) are written and the folder renamed to its final name.
 
-Dtypes: the tokenizer encodes in float32 or under bfloat16 autocast (:func:`encode_context`; default
-:func:`default_encode_dtype`: bfloat16 on CUDA, float32 elsewhere). :func:`to_storage` writes float16,
+Dtypes: the tokenizer encodes in float32 or under bfloat16 autocast (:func:`sawam.devices.encode_autocast`;
+default :func:`sawam.devices.encode_dtype`: bfloat16 on CUDA, float32 elsewhere, the precision of every encode). :func:`to_storage` writes float16,
 float32 or bfloat16 (its bits as uint16) and refuses a non-finite latent and, for float16, one beyond its
 range (|z| > 65504, which would saturate to inf) naming the episode and draw; :func:`from_storage` reads
 back float32, the training dtype.
 """
 from __future__ import annotations
 
-import contextlib
 import math
 import shutil
 import sys
@@ -27,10 +26,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..devices import encode_autocast
 from ..io import fsync_dir, read_json, write_json
 from ..transforms import ImageInputs
 from . import augment as A
-from .cache_plan import ENCODE_DTYPES, FLOAT16_MAX, StoragePlan, itemsize
+from .cache_plan import FLOAT16_MAX, StoragePlan, itemsize
 from .samples import future_index, transform_views
 
 SHARDS = "shards"
@@ -176,7 +176,7 @@ class ShardJob:
             pix = episode_inputs(ep, self.cfg, self.codec, par, self.frame_chunk)
             for s0 in range(0, ep.length, self.step):
                 steps = range(s0, min(ep.length, s0 + self.step))
-                with encode_context(dev, self.encode_dtype):
+                with encode_autocast(dev, self.encode_dtype):
                     z = self.enc.encode_cache_rows(pix, steps, [future_index(t, ep.length, horizon) for t in steps])
                 rows, top = to_storage(z, self.storage_dtype, f"{self.source.path}: episode {e}, draw {d}")
                 lat[d, off + s0: off + s0 + rows.shape[0]] = rows
@@ -184,7 +184,7 @@ class ShardJob:
         return peak
 
     def _finish(self, st: dict, dev) -> dict:
-        with encode_context(dev, self.encode_dtype):
+        with encode_autocast(dev, self.encode_dtype):
             blank = self.enc.cache_blank()
         if blank is not None:
             np.save(self.partial / "blank.npy", to_storage(blank, self.storage_dtype, f"{self.final.name}: blank")[0])
@@ -230,18 +230,6 @@ def from_storage(a: np.ndarray, dtype: str) -> torch.Tensor:
     return torch.from_numpy(np.array(a, dtype=np.float32))
 
 
-def default_encode_dtype(device: torch.device | str) -> str:
-    """bfloat16 (autocast) on CUDA, float32 elsewhere."""
-    return "bfloat16" if torch.device(device).type == "cuda" else "float32"
-
-
-def encode_context(device: torch.device | str, dtype: str) -> contextlib.AbstractContextManager:
-    """The context the tokenizer encodes under: none for float32, bfloat16 autocast on ``device`` otherwise."""
-    if dtype not in ENCODE_DTYPES:
-        raise ValueError(f"encode dtype must be one of {ENCODE_DTYPES}, got {dtype!r}")
-    if dtype == "float32":
-        return contextlib.nullcontext()
-    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
 
 
 def episode_inputs(ep, cfg, codec, params, chunk: int) -> dict[str, torch.Tensor]:

@@ -20,8 +20,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..config import ENCODE_DTYPES
+
 STORAGE_DTYPES = ("float16", "float32", "bfloat16")
-ENCODE_DTYPES = ("float32", "bfloat16")
 ITEMSIZE = {"float16": 2, "float32": 4, "bfloat16": 2}
 FLOAT16_MAX = 65504.0  # the largest finite float16
 

@@ -52,10 +52,11 @@ import numpy as np
 import torch
 
 from ..depth import DepthCodec
+from ..devices import encode_dtype as encode_dtype_of
 from ..io import read_json, write_json
 from ..models.slot_encoder import slot_encoder
 from . import augment as A
-from .cache_build import SHARDS, ShardJob, complete_shard, default_encode_dtype, from_storage, pending_note, shard_name
+from .cache_build import SHARDS, ShardJob, complete_shard, from_storage, pending_note, shard_name
 from .cache_plan import STORAGE_DTYPES, StoragePlan, check_disk, shard_ranges
 from .samples import build_vectors, future_index
 from .stats import dataset_fingerprint
@@ -244,7 +245,7 @@ class LatentCache:
         ``seed`` keys the draws (a ``TrainingDataset(seed=seed)`` reproduces them from pixels); ``batch_size``
         images per VAE call, or ``clips_per_call`` time steps per call (sequence mode: that many clips);
         ``storage_dtype`` of the stored latents (``cache_plan.STORAGE_DTYPES``); ``encode_dtype`` float32 or
-        bfloat16 autocast (None: ``default_encode_dtype`` of the tokenizer's device); ``text_cache`` (a
+        bfloat16 autocast (None: :func:`~sawam.devices.encode_dtype` of the tokenizer's device); ``text_cache`` (a
         ``TextEmbeddingCache``) gets every distinct instruction precomputed and saved as
         ``text_embeddings.safetensors`` by the call that writes the manifest. Prints the storage plan first
         (``progress``) and refuses (``NotEnoughDisk``) a shard past the free disk."""
@@ -277,7 +278,7 @@ class LatentCache:
         ranges = shard_ranges(lengths, n)
         plan = {"kind": enc.cache_kind, "n_draws": n_draws, "augment": bool(augment), "seed": seed,
                 "crop_area": crop_area, "storage_dtype": storage_dtype,
-                "encode_dtype": encode_dtype or default_encode_dtype(tok.device), "frame_slots": _frame_slots(cfg),
+                "encode_dtype": encode_dtype or encode_dtype_of(tok.device), "frame_slots": _frame_slots(cfg),
                 "row_shape": list(enc.cache_row_shape()), "shards": n,
                 "keys": _keys(source, tok, codec, cfg, enc.cache_kind)}
         plan_id = hashlib.sha256(json.dumps(plan, sort_keys=True).encode()).hexdigest()[:12]

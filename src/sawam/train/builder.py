@@ -34,6 +34,7 @@ from ..data.latent_cache import LatentCache
 from ..data.samples import TrainingDataset, collate
 from ..data.stats import DatasetStats, cached_stats, load_or_compute_stats, stats_path
 from ..depth_fit import depth_codec_for
+from ..devices import encode_dtype
 from ..formats.dataset import open_dataset
 from ..formats.episode import EpisodeSource
 from ..io import read_json, write_json
@@ -238,22 +239,16 @@ def _write_run_files(spec: RunSpec, policy: SAWAMPolicy, stats: DatasetStats, sa
 
 
 # ---------------------------------------------------------------- cache and datasets
-def training_encode_dtype(cfg: SAWAMConfig, device: torch.device | str) -> str:
-    """The precision the trainer's tokenizer encodes pixels in on ``device`` (the step's bf16 autocast on CUDA
-    with ``train.bf16``, else float32): what a latent cache it trains from must have been encoded in."""
-    return "bfloat16" if torch.device(device).type == "cuda" and cfg.train.bf16 else "float32"
-
-
 def open_cache(path: str | Path | None, source: EpisodeSource, policy: SAWAMPolicy, *, draws: int | None = None,
                device: torch.device | str = "cpu", progress: bool = True, log: Callable[[str], None] = _stderr
                ) -> LatentCache | None:
     """The latent cache at ``path`` for ``policy`` trained on ``device`` (None without a path). Absent, stale
-    or encoded in another precision (``training_encode_dtype``): refused (FileNotFoundError / ValueError naming
+    or encoded in another precision than :func:`~sawam.devices.encode_dtype` of ``device``: refused (FileNotFoundError / ValueError naming
     the difference), or with ``draws`` rebuilt there with that many augmented draws per frame (seeded by
     ``policy.cfg.seed``, stored float32)."""
     if path is None:
         return None
-    cfg, encode = policy.cfg, training_encode_dtype(policy.cfg, device)
+    cfg, encode = policy.cfg, encode_dtype(device)
     try:
         return LatentCache.open(path, source=source, tokenizer=policy.tokenizer, codec=policy.codec, cfg=cfg,
                                 encode_dtype=encode)

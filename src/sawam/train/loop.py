@@ -292,7 +292,7 @@ class Trainer:
         seeds = [sample_seed(self.cfg.seed + 1, i) for i in idx]
         noise = [torch.Generator().manual_seed(sample_seed(self.cfg.seed + 2, i)) for i in idx]
         batch = self.collate([self.val_set.get(i) for i in idx])
-        if "latents" not in batch:  # the VAE encodes outside the bf16 autocast, as the latent cache's and the server's
+        if "latents" not in batch:  # the VAE at the one encode precision (sawam.devices), as the cache's and the server's
             batch["latents"] = self.policy.encode_latents(batch)
         with self._autocast():
             loss = self.policy.compute_loss(batch, sample_seeds=seeds)[0].item()
