@@ -42,22 +42,45 @@ def instruction_embedder(text_cfg: Any, path: str | Path | None = None) -> Instr
     return embedder
 
 
-def initial_dit(cfg: SAWAMConfig) -> nn.Module:
+def initial_dit(cfg: SAWAMConfig, *, deferred_rank: int | None = None) -> nn.Module:
     """The DiT to start from: ``cfg.dit_weights`` (diffusers folder or original .pt; its architecture must be
     ``cfg.dit``), else a random init seeded ``cfg.seed`` (torch's global generator is left as it was).
-    In training mode."""
-    from .models.backbone import build_dit, load_dit_original, load_dit_pretrained  # diffusers
+    In training mode.
 
+    ``deferred_rank``: rank-0 loading under FSDP (this process's rank): the DiT is built on ``meta`` on every
+    rank and rank 0 alone reads its weights, lazily (``backbone.defer_weights``: the mmap'd original
+    checkpoint or the lazily read safetensors, nothing cast yet; without ``dit_weights``, rank 0's seeded
+    random init), which ``shard_dit`` broadcasts into the shards."""
+    from .models.backbone import (  # diffusers
+        build_dit,
+        defer_weights,
+        load_dit_original,
+        load_dit_pretrained,
+        read_dit_weights,
+    )
+
+    if deferred_rank is not None:
+        if deferred_rank != 0:
+            return defer_weights(build_dit(cfg.dit, device="meta"), None)
+        if cfg.dit_weights is None:
+            return defer_weights(build_dit(cfg.dit, device="meta"), initial_dit(cfg).state_dict())
+        dit, weights = read_dit_weights(cfg.dit_weights, cfg.dit)
+        _check_architecture(dit, cfg)
+        return defer_weights(dit.train(), weights.tensors)
     if cfg.dit_weights is None:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
             return build_dit(cfg.dit)
     path = Path(cfg.dit_weights)
     dit = load_dit_pretrained(path) if path.is_dir() else load_dit_original(path, cfg.dit)
+    _check_architecture(dit, cfg)
+    return dit.train()
+
+
+def _check_architecture(dit: nn.Module, cfg: SAWAMConfig) -> None:
     got = DiTConfig.from_diffusers_kwargs(dict(dit.config))
     if got != cfg.dit:
-        raise ValueError(f"DiT weights {str(path)!r} have architecture {got}, the config says {cfg.dit}")
-    return dit.train()
+        raise ValueError(f"DiT weights {str(cfg.dit_weights)!r} have architecture {got}, the config says {cfg.dit}")
 
 
 def check_codec(policy_cfg: PolicyConfig, codec: DepthCodec | None) -> DepthCodec | None:

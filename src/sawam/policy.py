@@ -65,17 +65,19 @@ class SAWAMPolicy(nn.Module):
     # ------------------------------------------------------------------ construction
     @classmethod
     def build(cls, cfg: SAWAMConfig, normalization: Normalization | None = None,
-              codec: DepthCodec | None = None, text_embeddings: str | Path | None = None) -> "SAWAMPolicy":
+              codec: DepthCodec | None = None, text_embeddings: str | Path | None = None, *,
+              deferred_rank: int | None = None) -> "SAWAMPolicy":
         """A policy with the tokenizer of ``cfg.tokenizer`` and the DiT of ``cfg.dit_weights`` (or a seeded
         random one). A part with the published architecture needs its published weights unless
         ``cfg.from_scratch`` (:meth:`SAWAMConfig.require_pretrained`). ``text_embeddings``: a
         ``text_embeddings.safetensors`` (``sawam cache``) to take instruction embeddings from
-        (:func:`instruction_embedder`)."""
+        (:func:`instruction_embedder`). ``deferred_rank``: rank-0 loading under FSDP, the DiT on ``meta``
+        (:func:`sawam.parts.initial_dit`)."""
         from .models.denoiser import Denoiser
         from .models.tokenizer import build_tokenizer
 
         cfg = cfg.validate().require_pretrained()
-        dit = initial_dit(cfg)
+        dit = initial_dit(cfg, deferred_rank=deferred_rank)
         norm = normalization or Normalization.identity(cfg.policy.action_dim, cfg.policy.proprio_dim)
         return cls(cfg, build_tokenizer(cfg.tokenizer), Denoiser(dit, cfg.diffusion), norm, codec,
                    instruction_embedder(cfg.text, text_embeddings))

@@ -5,7 +5,7 @@ import torch
 
 from sawam.config import DiTConfig
 from sawam.models.backbone import build_dit, dit_forward
-from sawam.models.fast_dit import supports_fused
+from sawam.models.fast_dit import BLOCK_METHOD, ROOT_METHOD, compile_blocks, install_module_calls, supports_fused
 
 # the tiny preset's block layout (learnable position embedding, a text projection) and the plain one
 WITH_EXTRAS = DiTConfig(num_layers=2, num_heads=2, head_dim=16, text_embed_dim=32, text_in_dim=24, adaln_lora_dim=8,
@@ -74,8 +74,8 @@ def test_fused_forward_under_bf16_autocast_stays_within_bf16_rounding():
 
 
 def test_unsupported_layouts_run_the_diffusers_forward():
-    """A padding-mask model is refused by dit_forward; a block replaced by a subclass (as FSDP's fully_shard
-    does) makes the whole forward fall back to diffusers' (whose module calls FSDP's hooks rely on)."""
+    """A padding-mask model is refused by dit_forward; a block replaced by a subclass (other than FSDP's
+    ``FSDP<Class>``, which install_module_calls serves) makes the whole forward fall back to diffusers'."""
     model = _model(PLAIN).eval()
     inputs = _inputs(PLAIN)
     block = model.transformer_blocks[1]
@@ -94,3 +94,36 @@ def test_rope_tables_made_under_inference_mode_are_not_reused_for_training():
         dit_forward(model, *inputs)
     dit_forward(model, *inputs).sum().backward()
     assert model.proj_out.weight.grad.abs().max() > 0
+
+
+@pytest.mark.parametrize("ckpt", [False, True], ids=["no-ckpt", "grad-ckpt"])
+def test_fused_forward_through_module_methods_equals_the_diffusers_forward(ckpt):
+    """install_module_calls (what FSDP needs: each block's part a method of that block, its modulations computed
+    there): the same outputs and gradients as the reference, and every block method runs once per forward (and
+    once more in the backward under checkpointing, the recompute)."""
+    model = _model(WITH_EXTRAS)
+    if ckpt:
+        model.enable_gradient_checkpointing()
+    inputs = _inputs(WITH_EXTRAS)
+    ref, ref_grads = _output_and_grads(model, inputs, reference=True)
+    install_module_calls(model)
+    calls = []
+    for i, block in enumerate(model.transformer_blocks):
+        method = getattr(block, BLOCK_METHOD)
+        setattr(block, BLOCK_METHOD, lambda *a, _m=method, _i=i: calls.append(_i) or _m(*a))
+    out, grads = _output_and_grads(model, inputs, reference=False)
+    assert sorted(calls) == ([0, 0, 1, 1] if ckpt else [0, 1])
+    assert hasattr(model, ROOT_METHOD) and _rel(out, ref) < 1e-5
+    for name, g in ref_grads.items():
+        assert _rel(grads[name], g) < 1e-4, name
+
+
+def test_compile_blocks_needs_module_calls_and_keeps_the_forward():
+    model = _model(PLAIN).eval()
+    with pytest.raises(ValueError, match="install_module_calls"):
+        compile_blocks(model)
+    inputs = _inputs(PLAIN)
+    with torch.no_grad():
+        ref = dit_forward(model, *inputs, reference=True)
+        compile_blocks(install_module_calls(model), backend="eager")  # the compile path, without inductor's minutes
+        assert _rel(dit_forward(model, *inputs), ref) < 1e-5

@@ -23,6 +23,8 @@ import torch.multiprocessing as mp
 from sawam import preset
 from sawam.formats.lerobot import LeRobotWriter
 from sawam.io import read_json, read_safetensors, write_json
+from sawam.models import fast_dit
+from sawam.models.backbone import dit_forward
 from sawam.policy import SAWAMPolicy
 from sawam.train import checkpoint as ckpt
 from sawam.train import fsdp
@@ -41,7 +43,8 @@ FSDP = ["train.strategy=fsdp", "train.fsdp_param_dtype=float32", "train.grad_che
 
 
 def _env():
-    return {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(REPO)}
+    return {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1",
+            "PYTHONPATH": os.pathsep.join([str(REPO / "src"), str(REPO)])}  # this checkout's sawam first
 
 
 def _train(dataset, run, procs=1, *extra, steps=STEPS, resume=False):
@@ -258,6 +261,14 @@ def test_sharded_save_and_load_round_trip_in_one_process(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- bf16
+def _dit_inputs(dit):
+    """``x B,C,T,h,w``, ``timestep B,T``, ``cond_mask B,1,T,h,w``, ``text B,L,D`` for ``dit`` (B=1)."""
+    c = dit.config
+    d_text = c.crossattn_proj_in_channels if c.use_crossattn_projection else c.text_embed_dim
+    return torch.randn(1, c.in_channels - 1, 2, 4, 4), torch.rand(1, 2), torch.zeros(1, 1, 2, 4, 4), \
+        torch.randn(1, 3, d_text)
+
+
 def _bf16_worker(rank: int, world: int, store: str, out: str) -> None:
     torch.set_num_threads(1)
     tdist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=world)
@@ -277,15 +288,16 @@ def _bf16_worker(rank: int, world: int, store: str, out: str) -> None:
         model = par.wrap(policy.denoiser)
         seen = {}
 
-        def block_hook(module, args):  # runs after FSDP's own pre-forward hook: the weights are all-gathered
-            seen["block_weight"] = str(module.ff.net[0].proj.weight.dtype)
+        block_part = fast_dit._block  # what each block's FSDP method runs, inside its all-gather
 
-        def dit_hook(module, args, output):
-            seen["dit_out"] = str(output[0].dtype)
+        def recording_block(block, *args):
+            seen["block_weight"] = str(block.ff.net[0].proj.weight.dtype)
+            return block_part(block, *args)
 
-        model.dit.transformer_blocks[0].register_forward_pre_hook(block_hook)
-        model.dit.register_forward_hook(dit_hook)
+        fast_dit._block = recording_block
         opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+        with torch.no_grad():
+            seen["dit_out"] = str(dit_forward(model.dit, *_dit_inputs(model.dit)).dtype)  # the DiT's own output
         loss, _ = policy.compute_loss(batch, sample_seeds=seeds, denoiser=model)
         loss.backward()
         w = model.dit.proj_out.weight

@@ -33,7 +33,8 @@ def _cmd(dataset, run, steps, *extra):
 
 
 def _env():
-    return {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(REPO)}
+    return {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1",
+            "PYTHONPATH": os.pathsep.join([str(REPO / "src"), str(REPO)])}  # this checkout's sawam first
 
 
 def _final_weights(run, step):

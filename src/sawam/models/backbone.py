@@ -17,6 +17,12 @@ fps: diffusers rescales the temporal RoPE whenever ``fps`` is given; the release
 :func:`dit_forward` always passes ``fps=None``.
 
 The checkpoint helpers at the top (reading torch/safetensors files, strict loading) are shared with tokenizer.py.
+
+Host memory: torch files are read with ``mmap`` (the tensors stay backed by the file until used; tensors
+already of the target dtype are loaded without a copy, copy-on-write), safetensors folders lazily
+(:class:`LazySafetensors`), and floats are cast tensor by tensor (:func:`cast_floats`), so a load never
+holds two full copies. :func:`read_dit_weights` gives a DiT on the ``meta`` device and its checked weights,
+unread, for rank-0 loading under FSDP (``sawam.train.fsdp.shard_dit``).
 """
 from __future__ import annotations
 
@@ -24,7 +30,8 @@ import io
 import logging
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +40,7 @@ from diffusers import CosmosTransformer3DModel
 from diffusers.loaders.single_file_utils import convert_cosmos_transformer_checkpoint_to_diffusers
 
 from sawam.config import DiTConfig
-from sawam.io import read_json, read_safetensors
+from sawam.io import read_json
 from sawam.models.fast_dit import fused_forward, supports_fused
 
 log = logging.getLogger(__name__)
@@ -55,7 +62,8 @@ _EXTRA_STATE_TYPES = (io.BytesIO, bytes, torch.Tensor, type(None))
 
 
 def read_torch_checkpoint(path: PathLike) -> dict[str, torch.Tensor]:
-    """``torch.load(weights_only=True)`` on CPU; flattens ``{"model": sd}`` / ``{"state_dict": sd}`` wrappers.
+    """``torch.load(weights_only=True, mmap=True)`` on CPU (a file of torch's legacy format, which cannot be
+    mapped, is read whole); flattens ``{"model": sd}`` / ``{"state_dict": sd}`` wrappers.
 
     Entries whose key ends in ``_extra_state`` (``io.BytesIO``, bytes, a tensor or None: module extra state,
     no weights) are dropped; any other non-tensor entry is an error naming the file and the keys.
@@ -64,8 +72,7 @@ def read_torch_checkpoint(path: PathLike) -> dict[str, torch.Tensor]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such checkpoint file")
     try:
-        with torch.serialization.safe_globals([io.BytesIO]):
-            obj = torch.load(path, map_location="cpu", weights_only=True)
+        obj = _torch_load(path)
     except Exception as e:  # truncated zip, pickle with disallowed objects, not a torch file, ...
         raise ValueError(f"{path}: not a readable torch checkpoint (truncated or corrupt, or it holds objects "
                          f"other than tensors, which weights_only loading refuses): {e}") from e
@@ -90,22 +97,81 @@ def read_torch_checkpoint(path: PathLike) -> dict[str, torch.Tensor]:
     return obj
 
 
+def _torch_load(path: Path) -> Any:
+    with torch.serialization.safe_globals([io.BytesIO]):
+        try:
+            return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        except RuntimeError as e:
+            if "mmap" not in str(e):  # only the legacy (not zip) format refuses to be mapped
+                raise
+            return torch.load(path, map_location="cpu", weights_only=True)
+
+
+class LazySafetensors(Mapping):
+    """Name -> tensor over safetensors files, each tensor read on access (``safe_open``); shapes and dtypes
+    from the headers (:meth:`shape`). Assigned tensors (``sd[k] = v``) take the place of the file's."""
+
+    def __init__(self, files: list[Path]) -> None:
+        from safetensors import safe_open  # as sawam.io: safetensors' torch part on first use
+
+        self._handles, self._where, self._set = [], {}, {}
+        for path in files:
+            try:
+                handle = safe_open(str(path), framework="pt", device="cpu")
+            except Exception as e:  # safetensors raises its own error types for truncated/corrupt headers
+                raise ValueError(f"{path}: not a readable safetensors file ({e})") from e
+            self._handles.append((path, handle))
+            self._where.update({k: len(self._handles) - 1 for k in handle.keys()})
+
+    def __getitem__(self, key: str) -> torch.Tensor:
+        if key in self._set:
+            return self._set[key]
+        return self._handles[self._where[key]][1].get_tensor(key)
+
+    def __setitem__(self, key: str, value: torch.Tensor) -> None:
+        self._set[key] = value
+        self._where.setdefault(key, -1)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._where)
+
+    def __len__(self) -> int:
+        return len(self._where)
+
+    def shape(self, key: str) -> tuple[int, ...]:
+        if key in self._set:
+            return tuple(self._set[key].shape)
+        return tuple(self._handles[self._where[key]][1].get_slice(key).get_shape())
+
+
+def _shape(state_dict: Mapping[str, torch.Tensor], key: str) -> tuple[int, ...]:
+    reader = getattr(state_dict, "shape", None)
+    return tuple(reader(key)) if callable(reader) else tuple(state_dict[key].shape)
+
+
+def check_state_dict(model: torch.nn.Module, state_dict: Mapping[str, torch.Tensor], source: Any) -> None:
+    """Missing keys, unexpected keys and shape mismatches of ``state_dict`` against ``model`` (which may live
+    on the meta device): one ValueError naming ``source`` and listing up to 10 of each. Reads no tensor of
+    a :class:`LazySafetensors`."""
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state_dict))
+    unexpected = sorted(set(state_dict) - set(expected))
+    shapes = [f"{k} {_shape(state_dict, k)} vs {tuple(expected[k].shape)}" for k in sorted(state_dict)
+              if k in expected and _shape(state_dict, k) != tuple(expected[k].shape)]
+    problems = [f"{len(names)} {what}: {_listing(names)}" for what, names in
+                (("missing key(s)", missing), ("unexpected key(s)", unexpected),
+                 ("shape mismatch(es) (checkpoint vs model)", shapes)) if names]
+    if problems:
+        raise ValueError(f"{source}: does not match {type(model).__name__}: " + "; ".join(problems))
+
+
 def load_strict(model: torch.nn.Module, state_dict: Mapping[str, torch.Tensor], source: Any) -> torch.nn.Module:
     """Load ``state_dict`` strictly (``assign=True``, so ``model`` may live on the meta device).
 
     Missing keys, unexpected keys and shape mismatches raise one ValueError naming ``source`` and listing up to 10
     of each; nothing of ``model`` may be left on the meta device afterwards.
     """
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(state_dict))
-    unexpected = sorted(set(state_dict) - set(expected))
-    shapes = [f"{k} {tuple(v.shape)} vs {tuple(expected[k].shape)}" for k, v in sorted(state_dict.items())
-              if k in expected and tuple(v.shape) != tuple(expected[k].shape)]
-    problems = [f"{len(names)} {what}: {_listing(names)}" for what, names in
-                (("missing key(s)", missing), ("unexpected key(s)", unexpected),
-                 ("shape mismatch(es) (checkpoint vs model)", shapes)) if names]
-    if problems:
-        raise ValueError(f"{source}: does not match {type(model).__name__}: " + "; ".join(problems))
+    check_state_dict(model, state_dict, source)
     model.load_state_dict(dict(state_dict), strict=True, assign=True)
     left = [n for n, t in [*model.named_parameters(), *model.named_buffers()] if t.is_meta]
     if left:
@@ -114,8 +180,14 @@ def load_strict(model: torch.nn.Module, state_dict: Mapping[str, torch.Tensor], 
 
 
 def cast_floats(state_dict: Mapping[str, torch.Tensor], dtype: torch.dtype) -> dict[str, torch.Tensor]:
-    """Floating tensors -> ``dtype`` (checkpoints may be stored in bf16/fp16); all made contiguous."""
-    return {k: (v.to(dtype) if v.is_floating_point() else v).contiguous() for k, v in state_dict.items()}
+    """Floating tensors -> ``dtype`` (checkpoints may be stored in bf16/fp16); all made contiguous. Tensor by
+    tensor: a ``dict`` given is emptied as it goes (each source tensor dropped once cast), so a cast never
+    holds two full copies; a tensor already of ``dtype`` and contiguous is kept as it is (no copy)."""
+    out = {}
+    for k in list(state_dict):
+        v = state_dict.pop(k) if isinstance(state_dict, dict) else state_dict[k]
+        out[k] = (v.to(dtype) if v.is_floating_point() else v).contiguous()
+    return out
 
 
 def read_config_kwargs(config: Mapping[str, Any] | PathLike) -> dict[str, Any]:
@@ -201,24 +273,71 @@ def _drop_padding_if_present(sd: dict[str, torch.Tensor], in_channels: int, patc
 
 
 # ---------------------------------------------------------------------------------------------- loaders
-def _read_diffusers_weights(folder: Path) -> dict[str, torch.Tensor]:
+def _read_diffusers_weights(folder: Path) -> LazySafetensors:
     single = folder / "diffusion_pytorch_model.safetensors"
     index = folder / "diffusion_pytorch_model.safetensors.index.json"
     if single.is_file():
-        return read_safetensors(single)
+        return LazySafetensors([single])
     if not index.is_file():
         raise FileNotFoundError(f"{folder}: no diffusion_pytorch_model.safetensors[.index.json] (pickled .bin "
                                 "weights are not loaded)")
     weight_map = read_json(index).get("weight_map")
     if not isinstance(weight_map, dict):
         raise ValueError(f"{index}: no 'weight_map' object")
-    sd: dict[str, torch.Tensor] = {}
-    for shard in sorted(set(weight_map.values())):
-        sd.update(read_safetensors(folder / shard))
+    shards = sorted(set(weight_map.values()))
+    absent_files = [s for s in shards if not (folder / s).is_file()]
+    if absent_files:
+        raise FileNotFoundError(f"{index}: shard file(s) not found: {_listing(absent_files)}")
+    sd = LazySafetensors([folder / s for s in shards])
     absent = sorted(set(weight_map) - set(sd))
     if absent:
         raise ValueError(f"{index}: keys listed but not found in the shards: {_listing(absent)}")
     return sd
+
+
+@dataclass(frozen=True)
+class DiTWeights:
+    """A DiT's checked weights, not yet read (``tensors``: name -> tensor, mmap-backed or lazy; floats in
+    the file's dtype) and where they come from (``source``, for messages)."""
+
+    tensors: Mapping[str, torch.Tensor]
+    source: str
+
+
+def _pretrained_weights(path: PathLike) -> tuple[CosmosTransformer3DModel, DiTWeights]:
+    folder = resolve_diffusers_folder(path, "transformer", "CosmosTransformer3DModel")
+    kwargs = {k: v for k, v in read_json(folder / "config.json").items() if not k.startswith("_")}
+    padded = kwargs.get("concat_padding_mask", True)  # diffusers' default is True
+    kwargs["concat_padding_mask"] = False
+    sd = _read_diffusers_weights(folder)
+    if padded:  # (the patch embedding is small: read here)
+        _drop_padding_if_present(sd, kwargs.get("in_channels", 16), kwargs.get("patch_size", (1, 2, 2)), folder)
+    with torch.device("meta"):
+        model = CosmosTransformer3DModel.from_config(kwargs)
+    check_state_dict(model, sd, folder)
+    return model, DiTWeights(sd, str(folder))
+
+
+def _original_weights(ckpt_path: PathLike, config) -> tuple[CosmosTransformer3DModel, DiTWeights]:
+    cfg = as_dit_config(config)
+    sd = _select_net(read_torch_checkpoint(ckpt_path), ckpt_path)
+    sd = convert_cosmos_transformer_checkpoint_to_diffusers(sd)  # renames only; note: empties its input dict
+    _drop_padding_if_present(sd, cfg.in_channels, cfg.patch_size, ckpt_path)
+    model = build_dit(cfg, device="meta")
+    check_state_dict(model, sd, ckpt_path)
+    return model, DiTWeights(sd, str(ckpt_path))
+
+
+def read_dit_weights(path: PathLike, config: DiTConfig | Mapping[str, Any] | PathLike | None = None
+                     ) -> tuple[CosmosTransformer3DModel, DiTWeights]:
+    """The DiT of ``path`` on the ``meta`` device (train mode) and its weights, checked against it (keys
+    and shapes) but not read: a diffusers folder (``config`` unused) or an original checkpoint (``config``
+    its architecture), read as :func:`load_dit_pretrained` / :func:`load_dit_original` read them."""
+    if Path(path).is_dir():
+        return _pretrained_weights(path)
+    if config is None:
+        raise ValueError(f"{path}: an original checkpoint needs its DiT config")
+    return _original_weights(path, config)
 
 
 def load_dit_pretrained(path: PathLike, *, dtype: torch.dtype | None = None) -> CosmosTransformer3DModel:
@@ -230,16 +349,8 @@ def load_dit_pretrained(path: PathLike, *, dtype: torch.dtype | None = None) -> 
     its padding-mask columns dropped. ``dtype`` None means float32. (diffusers' own ``from_pretrained`` refuses
     this class without ``accelerate`` installed, because of its ``_keep_in_fp32_modules``.)
     """
-    folder = resolve_diffusers_folder(path, "transformer", "CosmosTransformer3DModel")
-    kwargs = {k: v for k, v in read_json(folder / "config.json").items() if not k.startswith("_")}
-    padded = kwargs.get("concat_padding_mask", True)  # diffusers' default is True
-    kwargs["concat_padding_mask"] = False
-    sd = _read_diffusers_weights(folder)
-    if padded:
-        _drop_padding_if_present(sd, kwargs.get("in_channels", 16), kwargs.get("patch_size", (1, 2, 2)), folder)
-    with torch.device("meta"):
-        model = CosmosTransformer3DModel.from_config(kwargs)
-    return load_strict(model, cast_floats(sd, dtype or torch.float32), folder).eval()
+    model, weights = _pretrained_weights(path)
+    return load_strict(model, cast_floats(weights.tensors, dtype or torch.float32), weights.source).eval()
 
 
 def _select_net(sd: dict[str, torch.Tensor], source: Any) -> dict[str, torch.Tensor]:
@@ -265,12 +376,32 @@ def load_dit_original(ckpt_path: PathLike, config: DiTConfig | Mapping[str, Any]
     count), floats are cast to ``dtype`` (float32 by default, whatever the file stores) and loading is strict.
     ``config``: a DiTConfig, a dict of diffusers kwargs, or a path to a json holding them.
     """
-    cfg = as_dit_config(config)
-    sd = _select_net(read_torch_checkpoint(ckpt_path), ckpt_path)
-    sd = convert_cosmos_transformer_checkpoint_to_diffusers(sd)  # note: empties its input dict
-    _drop_padding_if_present(sd, cfg.in_channels, cfg.patch_size, ckpt_path)
-    model = build_dit(cfg, device="meta")
-    return load_strict(model, cast_floats(sd, dtype), ckpt_path).eval()
+    model, weights = _original_weights(ckpt_path, config)
+    return load_strict(model, cast_floats(weights.tensors, dtype), ckpt_path).eval()
+
+
+# ---------------------------------------------------------------------------------------------- rank-0 loading
+_DEFERRED = "sawam_deferred_weights"
+
+
+def on_meta(module: torch.nn.Module) -> bool:
+    """Whether any parameter or buffer of ``module`` is on the ``meta`` device."""
+    return any(t.is_meta for t in [*module.parameters(), *module.buffers()])
+
+
+def defer_weights(dit: torch.nn.Module, tensors: Mapping[str, torch.Tensor] | None, *,
+                  check: bool = True) -> torch.nn.Module:
+    """Mark a DiT built on ``meta`` to take its weights from ``tensors`` (rank 0: name -> full tensor, read
+    lazily, any float dtype; the other ranks: None) when ``sawam.train.fsdp.shard_dit`` shards it."""
+    if check and not on_meta(dit):
+        raise ValueError("defer_weights is for a DiT built on the meta device")
+    object.__setattr__(dit, _DEFERRED, tensors)  # a plain attribute: not a module, parameter or buffer
+    return dit
+
+
+def deferred_weights(dit: torch.nn.Module) -> Mapping[str, torch.Tensor] | None:
+    """What :func:`defer_weights` gave ``dit`` (None: nothing, or another rank than 0)."""
+    return getattr(dit, _DEFERRED, None)
 
 
 # ---------------------------------------------------------------------------------------------- forward

@@ -17,11 +17,21 @@ What differs from diffusers' forward (equal to float rounding; tests/models/test
 
 Shapes: as :func:`sawam.models.backbone.dit_forward` (``x: B,C,T,h,w``, ``timestep: B,T`` float32,
 ``cond_mask: B,1,T,h,w``, ``text: B,L,D``; all already on the model's device and dtype).
+
+Through modules (FSDP2, :func:`install_module_calls`): the fused forward then runs as a method of the DiT
+(``sawam_fused_forward``) and each block's part as a method of that block (``sawam_fused_block``), both
+registered with ``register_fsdp_forward_method``, so FSDP all-gathers a unit's parameters before its part
+runs and reshards and reduce-scatters it after, as for a module call. Each block then computes its own
+AdaLN-LoRA modulations (its parameters are only whole inside its call), and its part may be compiled
+alone (:func:`compile_blocks`: ``torch.compile`` per block, FSDP's hooks outside the compiled graph).
 """
 from __future__ import annotations
 
 import math
+import warnings
 from collections import OrderedDict
+from contextlib import contextmanager
+from types import MethodType
 
 import torch
 import torch.nn.functional as F
@@ -33,10 +43,19 @@ from diffusers.models.transformers.transformer_cosmos import (
     CosmosTransformerBlock,
 )
 from torch import nn
+from torch.distributed.fsdp import FSDPModule, register_fsdp_forward_method
 from torch.utils.checkpoint import checkpoint
 
 _ROPE_CACHE: OrderedDict[tuple, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
 _ROPE_CACHE_SIZE = 16
+ROOT_METHOD, BLOCK_METHOD = "sawam_fused_forward", "sawam_fused_block"  # see install_module_calls
+_COMPILED = "_sawam_compiled_block"
+
+
+def _unwrapped_type(module: nn.Module) -> type:
+    """The module's own class (FSDP2's ``fully_shard`` swaps in a subclass ``FSDP<Class>(FSDPModule, Class)``)."""
+    cls = type(module)
+    return cls.__bases__[-1] if isinstance(module, FSDPModule) else cls
 
 
 # ---------------------------------------------------------------------------------------- support
@@ -52,7 +71,7 @@ def _plain_attention(attn: nn.Module) -> bool:
 def _plain_block(block: nn.Module) -> bool:
     norms = (block.norm1, block.norm2, block.norm3)
     ff = block.ff.net
-    return (type(block) is CosmosTransformerBlock and block.before_proj is None and block.after_proj is None
+    return (_unwrapped_type(block) is CosmosTransformerBlock and block.before_proj is None and block.after_proj is None
             and all(type(n) is CosmosAdaLayerNormZero and isinstance(n.linear_1, nn.Linear) for n in norms)
             and _plain_attention(block.attn1) and _plain_attention(block.attn2)
             and len(ff) == 3 and getattr(ff[0], "approximate", None) == "none" and not ff[1].p)
@@ -105,26 +124,34 @@ def _learnable_position(model: nn.Module, grid: tuple[int, int, int], dtype: tor
     return (emb / norm).to(dtype)[None]
 
 
-def _modulations(model: nn.Module, temb: torch.Tensor, emb: torch.Tensor, batch: int
-                 ) -> tuple[list[tuple[torch.Tensor, ...]], tuple[torch.Tensor, torch.Tensor]]:
-    """Every AdaLN-LoRA modulation of the forward, per frame. ``temb: BT,3d``, ``emb: BT,d`` (the
-    embedded timestep). Returns per block ``(shift, 1+scale, gate) x 3`` and the output norm's
-    ``(shift, 1+scale)``, each ``B,T,1,d``."""
-    blocks = model.transformer_blocks
-    norms = [n for b in blocks for n in (b.norm1, b.norm2, b.norm3)]
+def _modulations(norms: list[nn.Module], temb: torch.Tensor, emb: torch.Tensor, batch: int
+                 ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """The AdaLN-LoRA modulations of ``norms`` (``CosmosAdaLayerNormZero``), per frame: their first LoRA
+    layers as one matmul (they share their input), the second ones as one batched matmul. ``temb: BT,3d``,
+    ``emb: BT,d`` (the embedded timestep). Returns per norm ``(shift, 1+scale, gate)``, each ``B,T,1,d``."""
     n, d = len(norms), emb.shape[-1]
     rank = norms[0].linear_1.out_features
-    lora = F.linear(F.silu(emb), torch.cat([m.linear_1.weight for m in norms] + [model.norm_out.linear_1.weight]))
+    lora = F.linear(F.silu(emb), torch.cat([m.linear_1.weight for m in norms]))
     one = torch.tensor([0.0, 1.0, 0.0], dtype=temb.dtype, device=temb.device).repeat_interleave(d)
-    z = lora[:, : n * rank].view(-1, n, rank).transpose(0, 1)  # n,BT,r
+    z = lora.view(-1, n, rank).transpose(0, 1)  # n,BT,r
     w2 = torch.stack([m.linear_2.weight for m in norms]).transpose(1, 2)  # n,r,3d
     mods = torch.baddbmm((temb + one)[None], z, w2).view(n, batch, -1, 1, 3 * d)
     shift, scale1, gate = mods.chunk(3, dim=-1)  # each n,B,T,1,d
-    per_block = [tuple(part[j] for j in range(3 * i, 3 * i + 3) for part in (shift, scale1, gate))
-                 for i in range(len(blocks))]
-    out = F.linear(lora[:, n * rank:], model.norm_out.linear_2.weight) + (temb[:, : 2 * d] + one[: 2 * d])
-    out_shift, out_scale1 = out.view(batch, -1, 1, 2 * d).chunk(2, dim=-1)
-    return per_block, (out_shift, out_scale1)
+    return [(shift[i], scale1[i], gate[i]) for i in range(n)]
+
+
+def _output_modulation(norm: nn.Module, temb: torch.Tensor, emb: torch.Tensor, batch: int
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The output norm's ``(shift, 1+scale)``, each ``B,T,1,d`` (``temb: BT,3d``, ``emb: BT,d``)."""
+    d = emb.shape[-1]
+    one = torch.tensor([0.0, 1.0], dtype=temb.dtype, device=temb.device).repeat_interleave(d)
+    out = F.linear(F.linear(F.silu(emb), norm.linear_1.weight), norm.linear_2.weight) + (temb[:, : 2 * d] + one)
+    shift, scale1 = out.view(batch, -1, 1, 2 * d).chunk(2, dim=-1)
+    return shift, scale1
+
+
+def _block_norms(block: nn.Module) -> list[nn.Module]:
+    return [block.norm1, block.norm2, block.norm3]
 
 
 # ---------------------------------------------------------------------------------------- block parts
@@ -184,9 +211,13 @@ def _mlp(ff: nn.Module, x: torch.Tensor) -> torch.Tensor:
     return F.linear(F.gelu(F.linear(x, up.weight, up.bias)), down.weight, down.bias)
 
 
-def _block(block: nn.Module, hs: torch.Tensor, mods: tuple[torch.Tensor, ...], context: torch.Tensor,
-           rope: tuple[torch.Tensor, torch.Tensor], position: torch.Tensor | None) -> torch.Tensor:
-    """One ``CosmosTransformerBlock``: ``hs B,L,d`` -> ``B,L,d``; ``mods``: its nine modulations."""
+def _block(block: nn.Module, hs: torch.Tensor, mods: tuple[torch.Tensor, ...] | None, temb: torch.Tensor,
+           emb: torch.Tensor, context: torch.Tensor, rope: tuple[torch.Tensor, torch.Tensor],
+           position: torch.Tensor | None) -> torch.Tensor:
+    """One ``CosmosTransformerBlock``: ``hs B,L,d`` -> ``B,L,d``; ``mods``: its nine modulations, or None to
+    compute them here from ``temb: BT,3d`` and ``emb: BT,d`` (inside the block's own call, under FSDP)."""
+    if mods is None:
+        mods = tuple(m for part in _modulations(_block_norms(block), temb, emb, hs.shape[0]) for m in part)
     if position is not None:
         hs = hs + position
     s1, c1, g1, s2, c2, g2, s3, c3, g3 = mods
@@ -195,12 +226,45 @@ def _block(block: nn.Module, hs: torch.Tensor, mods: tuple[torch.Tensor, ...], c
     return _gated(hs, g3, _mlp(block.ff, _modulate(hs, block.norm3.norm.eps, s3, c3)))
 
 
+def _block_call(block: nn.Module, *args) -> torch.Tensor:
+    """``block``'s part, through the block's registered method when installed (FSDP's hooks fire there)."""
+    method = getattr(block, BLOCK_METHOD, None)
+    if method is not None:
+        with _views_returned():
+            return method(*args)
+    return _block(block, *args)
+
+
+@contextmanager
+def _views_returned():
+    """FSDP2 warns when a unit returns a view (an in-place op on it would skip its pre-backward hook): the
+    fused parts return views of fresh tensors (``.view`` after ``addcmul``) and nothing modifies them in place."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="FSDP2-wrapped module .* returned a view tensor")
+        yield
+
+
+def _block_method(block: nn.Module, *args) -> torch.Tensor:
+    """What ``block.sawam_fused_block`` runs: the block's part, compiled when :func:`compile_blocks` asked."""
+    return getattr(block, _COMPILED, _block)(block, *args)
+
+
 # ---------------------------------------------------------------------------------------- forward
 def fused_forward(model: nn.Module, x: torch.Tensor, timestep: torch.Tensor, cond_mask: torch.Tensor,
                   text: torch.Tensor) -> torch.Tensor:
     """``B,out_channels,T,h,w``: what ``model(hidden_states=x, timestep=timestep.view(B,1,T,1,1),
     encoder_hidden_states=text, condition_mask=cond_mask, fps=None)`` returns, for a model where
-    :func:`supports_fused` holds. Honours ``model.gradient_checkpointing`` (per block, non-reentrant)."""
+    :func:`supports_fused` holds. Honours ``model.gradient_checkpointing`` (per block, non-reentrant).
+    Runs through the DiT's and the blocks' registered methods when installed (:func:`install_module_calls`)."""
+    method = getattr(model, ROOT_METHOD, None)
+    if method is not None:
+        with _views_returned():
+            return method(x, timestep, cond_mask, text)
+    return _forward(model, x, timestep, cond_mask, text)
+
+
+def _forward(model: nn.Module, x: torch.Tensor, timestep: torch.Tensor, cond_mask: torch.Tensor,
+             text: torch.Tensor) -> torch.Tensor:
     c = model.config
     b, _, t, h, w = x.shape
     pt, ph, pw = c.patch_size
@@ -209,17 +273,47 @@ def fused_forward(model: nn.Module, x: torch.Tensor, timestep: torch.Tensor, con
     rope = _rope_tables(model, grid, hs.device)
     position = _learnable_position(model, grid, x.dtype)
     temb, emb = model.time_embed(hs, timestep.flatten())  # BT,3d / BT,d
-    per_block, (shift, scale1) = _modulations(model, temb, emb, b)
+    blocks = model.transformer_blocks
+    per_block: list = [None] * len(blocks)  # through block calls: each block computes its own
+    if not hasattr(model, ROOT_METHOD):
+        mods = _modulations([n for blk in blocks for n in _block_norms(blk)], temb, emb, b)
+        per_block = [tuple(m for part in mods[3 * i: 3 * i + 3] for m in part) for i in range(len(blocks))]
+    shift, scale1 = _output_modulation(model.norm_out, temb, emb, b)
     context = model.crossattn_proj(text) if c.use_crossattn_projection else text
     ckpt = torch.is_grad_enabled() and model.gradient_checkpointing
-    for block, mods in zip(model.transformer_blocks, per_block):
-        if ckpt:
-            hs = checkpoint(_block, block, hs, mods, context, rope, position, use_reentrant=False)
-        else:
-            hs = _block(block, hs, mods, context, rope, position)
+    for block, mods in zip(blocks, per_block):
+        args = (block, hs, mods, temb, emb, context, rope, position)
+        hs = checkpoint(_block_call, *args, use_reentrant=False) if ckpt else _block_call(*args)
     hs = model.proj_out(_modulate(hs, model.norm_out.norm.eps, shift, scale1))
     hs = hs.unflatten(2, (ph, pw, pt, -1)).unflatten(1, grid)  # diffusers' unpatchify order
     return hs.permute(0, 7, 1, 6, 2, 4, 3, 5).flatten(6, 7).flatten(4, 5).flatten(2, 3)
 
 
-__all__ = ["fused_forward", "supports_fused"]
+# ---------------------------------------------------------------------------------------- module calls
+def install_module_calls(model: nn.Module) -> nn.Module:
+    """Run the fused forward through module methods: ``model.sawam_fused_forward`` and each block's
+    ``sawam_fused_block``, registered as FSDP forward methods (a no-op registration for an unsharded
+    module). Call it after ``fully_shard``; :func:`fused_forward` then takes this path. In place."""
+    if not supports_fused(model):
+        raise ValueError("the fused forward does not support this DiT (supports_fused is False)")
+    for block in model.transformer_blocks:
+        setattr(block, BLOCK_METHOD, MethodType(_block_method, block))
+        register_fsdp_forward_method(block, BLOCK_METHOD)
+    setattr(model, ROOT_METHOD, MethodType(_forward, model))
+    register_fsdp_forward_method(model, ROOT_METHOD)
+    return model
+
+
+def compile_blocks(model: nn.Module, **kwargs) -> nn.Module:
+    """``torch.compile`` each block's part of the fused forward (``dynamic=False`` unless given; FSDP's
+    hooks stay outside the compiled graph). Needs :func:`install_module_calls` first. In place."""
+    if not hasattr(model, ROOT_METHOD):
+        raise ValueError("compile_blocks needs install_module_calls(model) first")
+    compiled = torch.compile(_block, **{"dynamic": False, **kwargs})
+    for block in model.transformer_blocks:
+        setattr(block, _COMPILED, compiled)
+    return model
+
+
+__all__ = ["BLOCK_METHOD", "ROOT_METHOD", "compile_blocks", "fused_forward", "install_module_calls",
+           "supports_fused"]

@@ -37,7 +37,7 @@ from ..io import read_json, write_json
 from ..policy import SAWAMPolicy
 from . import checkpoint as ckpt
 from . import run as run_state
-from .distributed import DistInfo, barrier
+from .distributed import DistInfo, Parallel, barrier
 from .loop import TRAINER_STATE, Trainer
 
 # what a trained policy's config may change without touching its weights, tokenizer, layout, text encoder or
@@ -167,9 +167,14 @@ def load_data(data: str | Path, cfg: SAWAMConfig, info: DistInfo | None = None) 
     return source, load_or_compute_stats(source, depth_mode=cfg.policy.depth_mode)
 
 
-def new_policy(cfg: SAWAMConfig, stats: DatasetStats) -> SAWAMPolicy:
-    """A policy of ``cfg`` with fresh weights, the data's min-max normalisation and its depth codec."""
-    return SAWAMPolicy.build(cfg, normalization=stats.normalization(), codec=depth_codec_for(cfg, stats))
+def new_policy(cfg: SAWAMConfig, stats: DatasetStats, info: DistInfo | None = None) -> SAWAMPolicy:
+    """A policy of ``cfg`` with fresh weights, the data's min-max normalisation and its depth codec. Under FSDP
+    (torchrun) the DiT is built on ``meta`` and rank 0 alone reads its weights (rank-0 loading: the Trainer's
+    sharding fills every rank's shards from rank 0)."""
+    info = info or DistInfo()
+    deferred = info.rank if Parallel.from_config(cfg.train, info).rank0_loading else None
+    return SAWAMPolicy.build(cfg, normalization=stats.normalization(), codec=depth_codec_for(cfg, stats),
+                             deferred_rank=deferred)
 
 
 def init_policy(init_dir: str | Path, cfg: SAWAMConfig) -> SAWAMPolicy:
@@ -187,12 +192,12 @@ def resumed_policy(run_dir: Path, cfg: SAWAMConfig, stats: DatasetStats, data: s
     return SAWAMPolicy.build(cfg, normalization=norm, codec=codec), same
 
 
-def _policy(spec: RunSpec, stats: DatasetStats) -> tuple[SAWAMPolicy, bool]:
+def _policy(spec: RunSpec, stats: DatasetStats, info: DistInfo) -> tuple[SAWAMPolicy, bool]:
     if spec.resume is not None:
         return resumed_policy(spec.run_dir, spec.cfg, stats, spec.data, spec.allow_other_data)
     if spec.init is not None:
         return init_policy(spec.init, spec.cfg), True
-    return new_policy(spec.cfg, stats), True
+    return new_policy(spec.cfg, stats, info), True
 
 
 def _write_run_files(spec: RunSpec, policy: SAWAMPolicy, stats: DatasetStats, same_data: bool,
@@ -249,7 +254,7 @@ def build_run(spec: RunSpec, info: DistInfo | None = None, *, before_write: Call
     if spec.cache_draws is not None and info.world > 1:
         raise ValueError("building a latent cache under torchrun is not supported: build it first with sawam cache")
     source, stats = load_data(spec.data, spec.cfg, info)
-    policy, same = _policy(spec, stats)
+    policy, same = _policy(spec, stats, info)
     if info.is_main:
         if before_write is not None:
             before_write()

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
-from contextlib import nullcontext
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,6 +21,7 @@ import torch
 import torch.distributed as tdist
 from torch import nn
 from torch.distributed.checkpoint.state_dict import StateDictOptions, get_state_dict, set_state_dict
+from torch.distributed.fsdp import FSDPModule
 from torch.nn.parallel import DistributedDataParallel
 
 from ..config import TrainConfig
@@ -65,16 +66,32 @@ def wrap_model(model: nn.Module, info: DistInfo, strategy: str, param_dtype: str
     if not info.enabled:
         return model
     if strategy == "fsdp":
-        return fsdp.shard_dit(model, param_dtype, reduce_dtype)
+        return fsdp.shard_dit(model, param_dtype, reduce_dtype, device=info.device)
     ids = [info.device.index] if info.device.type == "cuda" else None
     return DistributedDataParallel(model, device_ids=ids)
 
 
 def no_sync(model: nn.Module, last_micro_step: bool):
-    """Skip the gradient all-reduce on all but the last accumulation micro-step (DDP)."""
-    if last_micro_step or not hasattr(model, "no_sync"):
+    """Skip the gradient sync on all but the last accumulation micro-step: DDP's all-reduce (``no_sync``) or
+    FSDP2's reduce-scatter (``set_requires_gradient_sync(False)`` on every FSDP unit in ``model``, back on
+    when the context ends; the units keep their unsharded gradients until the last micro-step)."""
+    if last_micro_step:
         return nullcontext()
-    return model.no_sync()
+    units = [m for m in model.modules() if isinstance(m, FSDPModule)]
+    if units:
+        return _gradient_sync_off(units)
+    return model.no_sync() if hasattr(model, "no_sync") else nullcontext()
+
+
+@contextmanager
+def _gradient_sync_off(units: list[FSDPModule]):
+    for unit in units:
+        unit.set_requires_gradient_sync(False, recurse=False)
+    try:
+        yield
+    finally:
+        for unit in units:
+            unit.set_requires_gradient_sync(True, recurse=False)
 
 
 def _inner(model: nn.Module) -> nn.Module:
@@ -134,6 +151,24 @@ class Parallel:
     @property
     def sharded(self) -> bool:
         return self.info.enabled and self.strategy == "fsdp"
+
+    @property
+    def rank0_loading(self) -> bool:
+        """Whether the DiT is built on ``meta`` on every rank and filled from rank 0 when sharded (FSDP)."""
+        return self.sharded
+
+    def place(self, policy: nn.Module) -> None:
+        """``policy.to(device)``; a DiT on ``meta`` (rank-0 loading) stays there until :meth:`wrap` shards it."""
+        denoiser = policy.denoiser
+        dit = denoiser.dit
+        if not fsdp.on_meta(dit):
+            policy.to(self.info.device)
+            return
+        denoiser.dit = None
+        try:
+            policy.to(self.info.device)
+        finally:
+            denoiser.dit = dit
 
     def wrap(self, model: nn.Module) -> nn.Module:
         return wrap_model(model, self.info, self.strategy, self.param_dtype, self.reduce_dtype)

@@ -6,8 +6,12 @@ the master weights AdamW updates, whose state is sharded and float32 too. A ``Mi
 all-gathers the parameters in ``param_dtype`` (bf16) for the forward and backward of each block and
 reduce-scatters the gradients in ``reduce_dtype`` (float32); the DiT's output is cast back to float32, so
 the preconditioning and the loss are float32. Activation checkpointing is diffusers' per-block recompute
-(``train.grad_checkpointing``), which runs inside each block's FSDP unit. A sharded DiT runs diffusers'
-forward (``Denoiser.reference_dit``): FSDP's hooks sit on the module calls sawam's fused forward skips.
+(``train.grad_checkpointing``), which runs inside each block's FSDP unit. A sharded DiT runs sawam's fused
+forward through per-module methods registered with FSDP (``fast_dit.install_module_calls``: each block's part
+is a forward method of that block, so its unit is all-gathered, resharded and reduce-scattered around it);
+``train.compile=on`` then compiles each block's part (``fast_dit.compile_blocks``). Gradient accumulation
+turns FSDP's gradient sync off on all but the last micro-step (``distributed.no_sync``:
+``set_requires_gradient_sync``), which keeps each rank's unsharded float32 gradients until that step.
 
 A sharded checkpoint (rank ``R`` writes ``shard-0000{R+1}-...``)::
 
@@ -39,11 +43,14 @@ from torch.distributed.checkpoint.state_dict import (
     StateDictOptions,
     get_model_state_dict,
     get_state_dict,
+    set_model_state_dict,
     set_state_dict,
 )
 from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
 
 from ..io import atomic_dir, write_json
+from ..models.backbone import defer_weights, deferred_weights, on_meta
+from ..models.fast_dit import install_module_calls, supports_fused
 from . import checkpoint as ckpt
 
 DTYPES = {"bfloat16": torch.bfloat16, "float32": torch.float32}
@@ -56,11 +63,14 @@ def _dtype(name: str, field: str) -> torch.dtype:
     return DTYPES[name]
 
 
-def shard_dit(model: nn.Module, param_dtype: str = "bfloat16", reduce_dtype: str = "float32") -> nn.Module:
+def shard_dit(model: nn.Module, param_dtype: str = "bfloat16", reduce_dtype: str = "float32",
+              device: torch.device | str = "cpu") -> nn.Module:
     """``fully_shard`` every block of ``model.dit`` then ``model.dit`` (in place; returns ``model``).
 
     ``model``: the Denoiser (all its parameters live in ``.dit``, whose ``transformer_blocks`` are the units).
-    Needs an initialised process group. Outputs of the DiT are float32 whatever ``param_dtype`` is.
+    Needs an initialised process group. Outputs of the DiT are float32 whatever ``param_dtype`` is. A DiT on
+    the ``meta`` device (rank-0 loading, ``backbone.defer_weights``) gets its shards allocated on ``device`` and
+    filled from rank 0's weights (:func:`load_from_rank0`).
     """
     dit = getattr(model, "dit", None)
     blocks = getattr(dit, "transformer_blocks", None)
@@ -74,10 +84,41 @@ def shard_dit(model: nn.Module, param_dtype: str = "bfloat16", reduce_dtype: str
         fully_shard(block, mp_policy=MixedPrecisionPolicy(param_dtype=param, reduce_dtype=reduce))
     fully_shard(dit, mp_policy=MixedPrecisionPolicy(param_dtype=param, reduce_dtype=reduce,
                                                     output_dtype=torch.float32))
-    # FSDP all-gathers a unit's parameters in hooks on its module call: the DiT must run through its
-    # modules (diffusers' forward), not sawam's fused forward, which calls no block module
-    model.reference_dit = True
+    # FSDP all-gathers a unit's parameters around its module's forward methods: the fused forward runs as
+    # registered methods of the DiT and of each block (fast_dit.install_module_calls); a DiT it does not
+    # support runs diffusers' forward, through the module calls
+    if supports_fused(dit):
+        install_module_calls(dit)
+    else:
+        model.reference_dit = True
+    if on_meta(dit):
+        load_from_rank0(dit, deferred_weights(dit), device)
     return model
+
+
+# ---------------------------------------------------------------------------------------------- rank-0 loading
+def _units(dit: nn.Module) -> list[tuple[nn.Module, str]]:
+    """The FSDP units of a DiT, each with its key prefix: every block, then the DiT's own parameters."""
+    return [(b, f"transformer_blocks.{i}.") for i, b in enumerate(dit.transformer_blocks)] + [(dit, "")]
+
+
+def load_from_rank0(dit: nn.Module, tensors: Mapping[str, torch.Tensor] | None, device: torch.device | str) -> None:
+    """Allocate a sharded DiT's (built on ``meta``) shards on ``device`` and fill them with rank 0's full
+    ``tensors`` (None on the other ranks), broadcast unit by unit (``set_model_state_dict`` with
+    ``broadcast_from_rank0``): rank 0 reads one unit's tensors at a time and every rank keeps only its
+    slices, cast into the float32 shards, so no rank ever holds the full model. Collective."""
+    rank = tdist.get_rank() if _distributed() else 0
+    if rank == 0 and tensors is None:
+        raise ValueError("rank-0 loading: rank 0 has no weights for the DiT built on the meta device")
+    dit.to_empty(device=device)
+    options = StateDictOptions(full_state_dict=True, broadcast_from_rank0=True, strict=False)
+    for unit, prefix in _units(dit):
+        part: dict[str, torch.Tensor] = {}
+        if rank == 0:
+            names = [k for k in tensors if k.startswith(prefix) and (prefix or not k.startswith("transformer_blocks."))]
+            part = {k[len(prefix):]: tensors[k] for k in names}
+        set_model_state_dict(unit, part, options=options)
+    defer_weights(dit, None, check=False)
 
 
 def full_model_state(model: nn.Module) -> dict[str, torch.Tensor]:

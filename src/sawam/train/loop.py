@@ -35,7 +35,9 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from ..compiling import compile_module
+from ..compiling import enable_cache as enable_compile_cache
 from ..config import SAWAMConfig
+from ..models.fast_dit import compile_blocks
 from . import checkpoint as ckpt
 from . import run as run_state
 from .distributed import (
@@ -161,10 +163,10 @@ class Trainer:
         _check_batch_split(cfg, self.info)
         self.train_set, self.val_set = train_set, val_set
         self.stream = SampleStream(len(train_set), cfg.seed)
-        policy.to(self.info.device)
+        self.parallel = Parallel.from_config(cfg.train, self.info)  # DDP/FSDP: places, wraps, saves, restores
+        self.parallel.place(policy)  # policy.to(device); a DiT on meta (rank-0 loading) is sharded in wrap
         if cfg.train.grad_checkpointing:
             policy.denoiser.dit.enable_gradient_checkpointing()
-        self.parallel = Parallel.from_config(cfg.train, self.info)  # DDP/FSDP: wraps, saves, restores
         self.model = self.parallel.wrap(policy.denoiser)
         t = cfg.train
         params = [p for p in self.model.parameters() if p.requires_grad]
@@ -228,10 +230,12 @@ class Trainer:
         return torch.autocast("cuda", dtype=torch.bfloat16, enabled=on_gpu)
 
     def _compiled(self) -> torch.nn.Module:
-        """The wrapped denoiser under ``torch.compile`` (forward + backward of the step; persistent cache)."""
+        """The wrapped denoiser under ``torch.compile`` (forward + backward of the step; persistent cache);
+        under FSDP each DiT block's part of the fused forward instead, FSDP's hooks outside the graphs."""
         if self.parallel.sharded:
-            raise ValueError("train.compile=on is not supported with FSDP (strategy fsdp under torchrun); "
-                             "set train.compile=off or auto")
+            enable_compile_cache()
+            compile_blocks(self.model.dit)
+            return self.model
         return compile_module(self.model)
 
     def train_step(self, micro_batches: Sequence[dict]) -> dict[str, torch.Tensor | float]:
