@@ -14,8 +14,14 @@ Phases, each with its peak memory (CUDA: ``max_memory_allocated``; CPU: the proc
 3. train: one step from cached latents (``compute_loss`` + backward + AdamW) on float32 master weights under
    bf16 autocast, with gradient checkpointing, at ``--train-batch``.
 4. fsdp: a 1-process group (NCCL on GPU, gloo on CPU), ``sawam.train.fsdp.shard_dit`` (per-block FSDP2, bf16
-   parameters, float32 reductions) on the same model, two AdamW steps: the loss must be finite and the
-   weights must change.
+   parameters, float32 reductions, the fused forward through the blocks' FSDP methods) on the same model,
+   two AdamW steps: the loss must be finite and the weights must change; then a sharded checkpoint (DCP)
+   saved, one step more, and the checkpoint loaded back: the weights must be the saved ones exactly.
+5. path (``gpu_path.py``; ``--skip-path`` leaves it out): ``sawam cache`` of a few clips, one ``torchrun``
+   (1 process, NCCL / gloo) ``sawam train --device`` of 2 steps and its ``--resume`` to step 3, ``sawam
+   serve`` of the trained policy with one ``/act`` request through ``sawam.client``; then the memory
+   planner's estimate (``sawam plan``, skipped with a note where the command is absent) next to the
+   measured peaks.
 
 MFU = model FLOPs (``sawam.perf.policy_dit_flops``) / time / peak, against the card's bf16 dense peak
 (``bench_mfu.SPEC_BF16_DENSE``) on a GPU and against the measured bf16 matmul peak otherwise. Results: a JSON
@@ -32,10 +38,12 @@ import os
 import resource
 import socket
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import common  # noqa: F401  (sys.path, offline hub)
+import gpu_path
 import torch
 import torch.distributed as tdist
 from bench_mfu import make_policy, spec_peak
@@ -170,11 +178,31 @@ def phase_fsdp(policy, batch, device: torch.device) -> dict:
             sync(device)
             times.append(time.perf_counter() - t0)
         _, after = _probe(policy.denoiser)
+        dcp = _dcp_round_trip(policy, batch, opt, device)
     finally:
         tdist.destroy_process_group()
-    return {"fsdp_step_s": times[-1], "all_s": times, "losses": losses, "probe": name,
-            "weights_changed": bool((after - before).abs().max() > 0),
-            "ok": all(math.isfinite(v) for v in losses) and bool((after - before).abs().max() > 0)}
+    changed = bool((after - before).abs().max() > 0)
+    return {"fsdp_step_s": times[-1], "all_s": times, "losses": losses, "probe": name, "weights_changed": changed,
+            "dcp": dcp, "ok": all(math.isfinite(v) for v in losses) and changed and dcp["restored"]}
+
+
+def _dcp_round_trip(policy, batch, opt, device: torch.device) -> dict:
+    """Save the sharded model and AdamW state (DCP), train one step more, load the save back: the weights
+    must be the saved ones again, exactly."""
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        path = fsdp.save_sharded(tmp, 2, policy.denoiser, opt, {"step": 2})
+        save_s = time.perf_counter() - t0
+        _, saved = _probe(policy.denoiser)
+        _train_step(policy, batch, opt, torch.autocast(device.type, enabled=False))
+        _, moved = _probe(policy.denoiser)
+        manifest = json.loads((path / "trainer.json").read_text())
+        t0 = time.perf_counter()
+        fsdp.load_sharded(path, manifest, policy.denoiser, opt)
+        load_s = time.perf_counter() - t0
+        _, back = _probe(policy.denoiser)
+    return {"save_s": save_s, "load_s": load_s, "moved": bool((moved - saved).abs().max() > 0),
+            "restored": bool(torch.equal(back, saved))}
 
 
 def run(args) -> dict:
@@ -201,6 +229,12 @@ def run(args) -> dict:
     policy.denoiser.zero_grad(set_to_none=True)
     mem.start()
     out["fsdp"] = {**phase_fsdp(policy, batch, device), "peak_gib": mem.peak_gib()}
+    if not args.skip_path:
+        with tempfile.TemporaryDirectory() as work:  # the user path through the commands (gpu_path.py)
+            t1 = time.perf_counter()
+            where = f"cuda:{device.index or 0}" if device.type == "cuda" else str(device)
+            out["path"] = {**gpu_path.run_path(Path(work), where, args.tiny), "s": time.perf_counter() - t1}
+    out["plan"] = gpu_path.plan()
     out["memory"] = mem.what
     f1, fb = policy_dit_flops(cfg, 1), policy_dit_flops(cfg, b)
     out["flops"] = {"chunk": f1.total * cfg.diffusion.num_steps, "step": f1.total, "train": fb.training_step,
@@ -236,6 +270,19 @@ def report(r: dict) -> str:
              f"Chunk compute limit (DiT FLOPs / peak): {limit * 1e3:.1f} ms. FSDP: losses "
              f"{', '.join(f'{v:.4f}' for v in r['fsdp']['losses'])}, weights changed: {r['fsdp']['weights_changed']} "
              f"-> {'ok' if r['fsdp']['ok'] else 'FAILED'}. Whole check {r['wall_s']:.0f} s."]
+    if "path" in r:
+        p = r["path"]
+        lines.append(
+            f"Path ({p['train']['backend']}, {p['s']:.0f} s): `sawam cache` of {p['cache']['frames']} frames "
+            f"{p['cache']['s']:.1f} s; `torchrun` (1 process) `sawam train` {len(p['train']['checkpoints'])} "
+            f"checkpoints {p['train']['s']:.1f} s, resumed {p['train']['resumed']} ({p['train']['resume_s']:.1f} s); "
+            f"`sawam serve` up in {p['serve']['start_s']:.1f} s, one /act {ms(p['serve']['act_s'])} ms -> actions "
+            f"{p['serve']['actions_shape']}. FSDP checkpoint (DCP) save {ms(r['fsdp']['dcp']['save_s'])} ms, load "
+            f"{ms(r['fsdp']['dcp']['load_s'])} ms, restored exactly: {r['fsdp']['dcp']['restored']}.")
+    plan = r["plan"]
+    measured = f"measured peak: training step {r['train']['peak_gib']:.2f} GiB, FSDP step {r['fsdp']['peak_gib']:.2f} GiB"
+    lines.append("Memory planner (`sawam plan --preset robocasa --gpus 1 --gpu-memory 80`): "
+                 + (f"\n\n```\n{plan['output']}\n```\n\n{measured}." if plan["ran"] else f"{plan['note']}; {measured}."))
     if r["device"].startswith("cuda") and not r["tiny"]:
         met = r["chunk"]["chunk_s"] <= GOAL_CHUNK_S
         lines.append(f"Goal (H100): chunk <= {GOAL_CHUNK_S * 1e3:.0f} ms: {'met' if met else 'NOT met'} "
@@ -253,6 +300,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="CPU threads (default: torch's)")
     ap.add_argument("--json", default=None, help="where the results go (see the module docstring)")
     ap.add_argument("--write", action="store_true", help="replace the gpu-check section of BENCHMARKS.md")
+    ap.add_argument("--skip-path", action="store_true", help="skip the cache / torchrun train / serve path")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -267,7 +315,8 @@ def main(argv=None) -> int:
     print(f"results: {path}", file=sys.stderr)
     if args.write:
         update_markdown("gpu-check", body)
-    return 0 if r["fsdp"]["ok"] and r["chunk"]["actions_finite"] else 1
+    path_ok = "path" not in r or (r["path"]["train"]["resumed"] and r["path"]["serve"]["actions_shape"][0] == 1)
+    return 0 if r["fsdp"]["ok"] and r["chunk"]["actions_finite"] and path_ok else 1
 
 
 if __name__ == "__main__":
