@@ -6,7 +6,7 @@ shards the DiT: peak RSS (``VmHWM``, reset just before the load) above the RSS b
         git archive dceba6d src | tar -x -C /tmp/before          #   (then --before-src /tmp/before/src)
     python benchmarks/bench_load_memory.py --write               # the section of BENCHMARKS.md
 
-A mid-size DiT (default 8 layers, 8 heads x 128: ~0.13 B parameters, 0.5 GB in float32) with random weights is
+A mid-size DiT (default 8 layers, 8 heads x 128, T5-width text: 0.17 B parameters, 0.63 GB in float32) with random weights is
 saved in the original format in bfloat16 (as the published checkpoint is: tests/models/original_format.py),
 then each code runs ``sawam.parts.initial_dit`` (after: with ``deferred_rank``, the DiT on ``meta`` and rank 0
 reading the mmap'd file) and ``sawam.train.fsdp.shard_dit`` in 2 processes. ``shard`` is each rank's float32
