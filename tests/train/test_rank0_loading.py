@@ -65,10 +65,11 @@ def test_rank0_loading_equals_the_one_process_load_within_one_bf16_copy_per_rank
     r0, r1 = (read_json(tmp_path / f"rank{r}.json") for r in range(2))
     assert r0["equal"] is True and r0["on_meta"] and r1["on_meta"]
     assert r0["shard"] + r1["shard"] == 2 * bf16_bytes  # float32 halves
-    # rank 0: the mapped file (one bf16 copy) and one unit's tensors at a time; rank 1: one unit at a time.
-    # Loading on every rank costs 2 bf16 copies beyond the shard on each (measured: 2.0 / 2.0; this: 1.04 / 0.09)
-    assert r0["load_bytes"] < 1.3 * bf16_bytes, r0["load_bytes"] / bf16_bytes
-    assert r1["load_bytes"] < 0.6 * bf16_bytes, r1["load_bytes"] / bf16_bytes
+    # rank 0: the mapped file (one bf16 copy) and one unit's tensors at a time; rank 1: one unit at a time, plus
+    # each process's fixed ~12 MB of bookkeeping. Loading on every rank costs 2 bf16 copies beyond the shard on
+    # each (BENCHMARKS.md load-memory). Measured at this size: 1.20 / 0.28 (at 165 M parameters: 1.04 / 0.09)
+    assert r0["load_bytes"] < 1.6 * bf16_bytes, r0["load_bytes"] / bf16_bytes
+    assert r1["load_bytes"] < 0.8 * bf16_bytes, r1["load_bytes"] / bf16_bytes
 
 
 def _mapped(path: Path) -> list[tuple[int, int]]:
