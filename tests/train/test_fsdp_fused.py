@@ -1,7 +1,8 @@
 """FSDP2 (2 gloo processes on CPU) with sawam's fused DiT forward: each block's part runs as a method of that
 block registered with FSDP (its unit all-gathered around it), the sharded forward and gradients equal the
-unsharded diffusers forward (the reference) to float rounding, and gradient accumulation reduce-scatters only on
-the last micro-step (``distributed.no_sync``: ``set_requires_gradient_sync``)."""
+unsharded diffusers forward (the reference) to float rounding, also with each block's part compiled
+(``compile_blocks``), and gradient accumulation reduce-scatters only on the last micro-step
+(``distributed.no_sync``: ``set_requires_gradient_sync``)."""
 import copy
 from pathlib import Path
 
@@ -11,7 +12,7 @@ import torch.multiprocessing as mp
 
 from sawam.io import read_json, write_json
 from sawam.models.backbone import dit_forward
-from sawam.models.fast_dit import BLOCK_METHOD, ROOT_METHOD
+from sawam.models.fast_dit import BLOCK_METHOD, ROOT_METHOD, compile_blocks
 from sawam.policy import SAWAMPolicy
 from sawam.train.distributed import DistInfo, Parallel, no_sync
 from tests.helpers import codec_for, micro_config, synthetic_batch
@@ -94,9 +95,13 @@ def _worker(rank: int, store: str, out: str) -> None:
         finally:
             tdist.reduce_scatter_single = real_scatter
         grads = {n: p.grad.full_tensor() for n, p in dit.named_parameters()}
+        seen_calls, sharded = dict(calls), type(dit.proj_out.weight).__name__
+        compile_blocks(dit, backend="eager")  # per-block torch.compile under FSDP (eager: no inductor minutes)
+        with torch.no_grad():
+            compiled_rel = _rel(dit_forward(dit, *inputs[0]), ref_out[0].detach())
         write_json(Path(out) / f"rank{rank}.json", {
-            "calls": calls, "micro": grads_none_after, "out_rel": outs, "root_method": hasattr(dit, ROOT_METHOD),
-            "reference_dit": bool(model.reference_dit), "sharded": type(dit.proj_out.weight).__name__,
+            "calls": seen_calls, "compiled_rel": compiled_rel, "micro": grads_none_after, "out_rel": outs, "root_method": hasattr(dit, ROOT_METHOD),
+            "reference_dit": bool(model.reference_dit), "sharded": sharded,
             "grad_rel": {n: _rel(grads[n], g) for n, g in ref_grads.items()},
             "grad_reached": {n: bool(g.abs().max() > 0) for n, g in ref_grads.items()}})
     finally:
@@ -111,7 +116,7 @@ def test_fsdp_runs_the_fused_forward_through_block_methods_and_syncs_on_the_last
         # forward + checkpointing's recompute per micro-step through the fused block methods, never diffusers'
         assert r["calls"] == {"fused_blocks": 2 * blocks * MICRO_STEPS, "diffusers_blocks": 0}, r["calls"]
         assert r["root_method"] and not r["reference_dit"] and r["sharded"] == "DTensor"
-        assert max(r["out_rel"]) < 1e-5, r["out_rel"]
+        assert max(r["out_rel"]) < 1e-5 and r["compiled_rel"] < 1e-5, (r["out_rel"], r["compiled_rel"])
         first, last = r["micro"]
         assert first == {"scatters": 0, "grads_none": True}, r["micro"]  # accumulated unsharded, not synced
         assert last["scatters"] > 0 and not last["grads_none"], r["micro"]
