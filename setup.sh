@@ -9,4 +9,7 @@ PY=${PYTHON:-python3}
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet "torch==2.13.0"
 .venv/bin/python -m pip install --quiet -e ".[all,dev]"
+# Meta-World pins mujoco==3.3.0; its scripted experts and envs run on robosuite's mujoco 3.3.7 (tests/sim/test_metaworld.py),
+# so it goes in without its own pins (its other needs, gymnasium and scipy, come with the sim extra)
+.venv/bin/python -m pip install --quiet --no-deps "metaworld==3.1.1"
 .venv/bin/python -c "import sawam, torch, diffusers; print('sawam', sawam.__version__, '| torch', torch.__version__, '| diffusers', diffusers.__version__)"

@@ -1,4 +1,4 @@
-"""Simulation: robosuite RGB-D environments (with segmentation masks), scripted experts, collection,
+"""Simulation: robosuite and Meta-World RGB-D environments (with segmentation masks), scripted experts, collection,
 closed-loop evaluation (with failure records and an early-failure monitor), sensor perturbations, RGB-D
 regeneration from recorded states, and the LIBERO / RoboCasa harness.
 
@@ -34,6 +34,7 @@ _LAZY = {
     "evaluate": "evaluate", "EvalConfig": "evaluate", "episode_seed": "evaluate",
     "Perturbation": "perturb", "parse_perturbations": "perturb",
     "regenerate": "regenerate", "FailureProbe": "probe", "MASK_LABELS": "env",
+    "MetaWorldEnv": "metaworld", "metaworld_task": "metaworld",
 }
 
 
@@ -44,5 +45,5 @@ def __getattr__(name: str):
 
 
 __all__ = ["GL_BACKEND", "CameraRenderer", "EpisodeSink", "EvalConfig", "ExpertPolicy", "FailureProbe", "Frame",
-           "MASK_LABELS", "Perturbation", "RandomPolicy", "RenderError", "RenderSettings", "SimEnv", "TASKS", "TaskSpec", "collect", "episode_seed",
-           "evaluate", "make_expert", "parse_perturbations", "regenerate", "task_spec"]
+           "MASK_LABELS", "MetaWorldEnv", "Perturbation", "RandomPolicy", "RenderError", "RenderSettings", "SimEnv", "TASKS", "TaskSpec", "collect", "episode_seed",
+           "evaluate", "make_expert", "metaworld_task", "parse_perturbations", "regenerate", "task_spec"]

@@ -114,7 +114,7 @@ EXPERT_TASKS = ("Lift", "Stack", "PickPlaceCan")
 PICK_PLACE_OBJECTS = ("can",)
 
 
-def _scripted_metadata(action_dim: int) -> PolicyMetadata:
+def scripted_metadata(action_dim: int) -> PolicyMetadata:
     """What the expert and the random policy declare: no images, no proprio, 1-step chunks of delta_eef."""
     return PolicyMetadata(cameras=(), image_size=None, action_dim=action_dim, proprio_dim=0, action_horizon=1,
                           n_exec=1, with_depth=False, action_space="delta_eef", uses_instruction=False)
@@ -137,7 +137,7 @@ class _TorchDraws:
         return low + (high - low) * x
 
 
-def _noise_sources(own: np.random.Generator, seed: int | None, generator: Any, batch: int, who: str) -> list:
+def noise_sources(own: np.random.Generator, seed: int | None, generator: Any, batch: int, who: str) -> list:
     """One noise source per sample for a ``predict_chunk`` call (the protocol's seeding contract): a fresh numpy
     stream from ``seed``; ``generator`` (a ``torch.Generator`` for the batch, or one per sample); else ``own``."""
     if seed is not None and generator is not None:
@@ -155,7 +155,7 @@ def _noise_sources(own: np.random.Generator, seed: int | None, generator: Any, b
     return [_TorchDraws(g) for g in gens]
 
 
-def _check_chunk_request(who: str, return_future: bool, num_steps: int | None) -> None:
+def check_chunk_request(who: str, return_future: bool, num_steps: int | None) -> None:
     if return_future:
         raise ValueError(f"{who}.predict_chunk: return_future=True, but a scripted policy predicts no future frames")
     if num_steps is not None:
@@ -168,7 +168,7 @@ class ExpertPolicy:
 
     needs_observation = False  # privileged: reads the simulator, never the cameras
     conditions_on_text = False  # the task is built in: the instruction is ignored
-    metadata = _scripted_metadata(7)
+    metadata = scripted_metadata(7)
 
     def __init__(self, task: str, noise: float = 0.05, seed: int = 0, gain: float = 1.5):
         self.task, self.noise, self.gain = task, float(noise), float(gain)
@@ -201,8 +201,8 @@ class ExpertPolicy:
     def predict_chunk(self, obs: Any = None, *, return_future: bool = False, seed: int | None = None,
                       generator: Any = None, num_steps: int | None = None) -> dict[str, np.ndarray]:
         """``{"actions": 1,1,7}``: the next action as a chunk of one (one simulator: batch 1)."""
-        _check_chunk_request("ExpertPolicy", return_future, num_steps)
-        (noise,) = _noise_sources(self.rng, seed, generator, 1, "ExpertPolicy")
+        check_chunk_request("ExpertPolicy", return_future, num_steps)
+        (noise,) = noise_sources(self.rng, seed, generator, 1, "ExpertPolicy")
         return {"actions": self._step(noise)[None, None]}
 
     def _step(self, noise) -> np.ndarray:
@@ -293,7 +293,7 @@ class RandomPolicy:
 
     def __init__(self, seed: int = 0, action_dim: int = 7):
         self.action_dim = action_dim
-        self.metadata = _scripted_metadata(action_dim)
+        self.metadata = scripted_metadata(action_dim)
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:
@@ -307,8 +307,8 @@ class RandomPolicy:
                       generator: Any = None, num_steps: int | None = None) -> dict[str, np.ndarray]:
         """``{"actions": B,1,D}``; ``B``: the observation's batch (1 without arrays). Sample ``i`` draws
         ``uniform(-1, 1, (1, D))`` from its source, so one generator per sample reproduces each alone."""
-        _check_chunk_request("RandomPolicy", return_future, num_steps)
-        sources = _noise_sources(self.rng, seed, generator, _batch_size(obs), "RandomPolicy")
+        check_chunk_request("RandomPolicy", return_future, num_steps)
+        sources = noise_sources(self.rng, seed, generator, _batch_size(obs), "RandomPolicy")
         return {"actions": np.stack([src.uniform(-1.0, 1.0, (1, self.action_dim)) for src in sources])}
 
 

@@ -45,7 +45,8 @@ class RenderError(RuntimeError):
 
 @dataclass(frozen=True)
 class RenderSettings:
-    """``tuned`` (default): no multisampling, shadows or reflections. ``RenderSettings.default()`` is
+    """``tuned`` (default): no multisampling, shadows or reflections; ``hidden_geom_groups``: the MuJoCo geom groups
+    not drawn (robosuite keeps collision geoms in group 0; Meta-World draws every visual group). ``RenderSettings.default()`` is
     MuJoCo's own look (4x MSAA, shadows, reflections), for comparison benchmarks."""
 
     multisamples: int = 0
@@ -53,6 +54,7 @@ class RenderSettings:
     reflections: bool = False
     skybox: bool = True
     max_geom: int = 3000
+    hidden_geom_groups: tuple[int, ...] = (0,)  # robosuite: group 0 holds collision geoms, group 1 the visual meshes
 
     @classmethod
     def default(cls) -> RenderSettings:
@@ -198,7 +200,8 @@ class CameraRenderer:
         self._scene.flags[flags.mjRND_REFLECTION] = int(settings.reflections)
         self._scene.flags[flags.mjRND_SKYBOX] = int(settings.skybox)
         self._opt = mujoco.MjvOption()
-        self._opt.geomgroup[0] = 0  # robosuite: group 0 holds collision geoms, group 1 the visual meshes
+        for group in settings.hidden_geom_groups:
+            self._opt.geomgroup[group] = 0
         self._pert = mujoco.MjvPerturb()
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED

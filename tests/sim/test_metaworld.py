@@ -1,0 +1,157 @@
+"""Meta-World v3 as an RGB-D source (sawam.sim.metaworld): task names, seeded object / goal draws that are the same
+in any env, rendered RGB-D with metric depth cut at the workspace, segmentation labels, the scripted expert solving
+a task, state save / restore for replay, and the 4-D action checks. Real Meta-World and MuJoCo at 64 px."""
+import numpy as np
+import pytest
+
+from sawam.sim.env import MASK_LABELS
+from sawam.sim.metaworld import GROUPS, INSTRUCTIONS, MetaWorldEnv, metaworld_task, task_names
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = MetaWorldEnv("peg-insert-side", cameras=("wrist", "agentview"), image_size=(64, 64))
+    yield e
+    e.close()
+
+
+def test_the_fifty_tasks_have_a_group_and_an_instruction():
+    names = task_names()
+    assert len(names) == len(set(names)) == 50
+    assert set(names) == set(INSTRUCTIONS)
+    assert [len(GROUPS[g]) for g in ("easy", "medium", "hard", "very_hard")] == [28, 11, 6, 5]
+    t = metaworld_task("peg-insert-side-v3")
+    assert (t.name, t.group, t.env_key) == ("peg-insert-side", "medium", "peg-insert-side-v3-goal-observable")
+    assert metaworld_task("stick-pull", horizon=200).horizon == 200
+
+
+def test_unknown_task_and_bad_horizon_are_named():
+    with pytest.raises(KeyError, match="did you mean peg-insert-side"):
+        metaworld_task("peg-insert-sid")
+    with pytest.raises(ValueError, match="horizon must be in 1..500"):
+        metaworld_task("reach", horizon=501)
+
+
+def test_a_seed_draws_the_same_object_and_goal_in_any_env(env):
+    other = MetaWorldEnv("peg-insert-side", cameras=None)
+    try:
+        a, b = env.reset(seed=7), other.reset(seed=7)
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(env.get_state(), other.get_state())
+        c = other.reset(seed=8)
+        assert np.linalg.norm(c[4:7] - a[4:7]) > 1e-3  # another peg position
+        assert np.linalg.norm(c[36:39] - a[36:39]) > 1e-3  # another goal
+    finally:
+        other.close()
+
+
+def test_frames_are_metric_rgbd_with_labels(env):
+    env.reset(seed=3)
+    f = env.observe(masks=True)
+    assert set(f.rgb) == {"wrist", "agentview"} and f.proprio.shape == (4,) and f.proprio.dtype == np.float32
+    for cam in ("wrist", "agentview"):
+        assert f.rgb[cam].shape == (64, 64, 3) and f.rgb[cam].dtype == np.uint8
+        d = f.depth[cam]
+        assert d.shape == (64, 64) and d.dtype == np.float32 and np.isfinite(d).all()
+        assert d.max() <= env.max_depth
+        assert f.rgb[cam].std() > 10  # not a blank image
+    assert (f.depth["wrist"] > 0).mean() > 0.9 and (f.depth["agentview"] > 0).mean() > 0.3  # floor / walls cut
+    # the wrist camera looks at the table from a few cm to ~0.3 m; the fixed one from ~1-2 m
+    assert np.median(f.depth["wrist"][f.depth["wrist"] > 0]) < 0.5 < np.median(f.depth["agentview"][f.depth["agentview"] > 0])
+    labels = np.concatenate([f.masks[c].ravel() for c in f.masks])
+    assert {MASK_LABELS["arm"], MASK_LABELS["gripper"], MASK_LABELS["target"]} <= set(np.unique(labels).tolist())
+    np.testing.assert_allclose(f.proprio[:3], env.raw_obs[:3], rtol=0, atol=1e-6)
+
+
+def test_far_depth_is_cut_at_the_workspace(env):
+    env.reset(seed=3)
+    near = MetaWorldEnv("peg-insert-side", cameras=("agentview",), image_size=(64, 64), max_depth=1.2)
+    try:
+        near.reset(seed=3)
+        cut, full = near.observe().depth["agentview"], env.observe().depth["agentview"]
+        assert cut.max() <= 1.2
+        assert (cut == 0).sum() > (full == 0).sum()
+        kept = cut > 0
+        np.testing.assert_allclose(cut[kept], full[kept], rtol=1e-6)
+    finally:
+        near.close()
+
+
+def test_the_expert_solves_peg_insert_side_and_success_is_kept(env):
+    env.reset(seed=1000)
+    steps = 0
+    while not env.success() and steps < 300:
+        env.step(env.expert_action())
+        steps += 1
+    assert env.success() and 40 < steps < 300
+    env.step(np.zeros(4))
+    assert env.success()  # once succeeded, the episode counts as a success
+    env.reset(seed=1000)
+    assert not env.success() and env.steps == 0
+
+
+def test_state_restore_replays_the_same_frame(env):
+    env.reset(seed=5)
+    for _ in range(10):
+        env.step(env.expert_action())
+    state, frame = env.get_state(), env.observe()
+    for _ in range(10):
+        env.step(np.array([1.0, -1.0, 1.0, 1.0]))
+    assert not np.array_equal(env.get_state(), state)
+    env.set_state(state)
+    again = env.observe()
+    np.testing.assert_array_equal(env.get_state(), state)
+    for cam in frame.rgb:
+        np.testing.assert_array_equal(again.rgb[cam], frame.rgb[cam])
+        np.testing.assert_allclose(again.depth[cam], frame.depth[cam], rtol=1e-6)
+    with pytest.raises(ValueError, match="a state has"):
+        env.set_state(state[:-1])
+
+
+def test_actions_are_checked(env):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="peg-insert-side: expected a 4-D action"):
+        env.step(np.zeros(7))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.array([0.0, np.nan, 0.0, 0.0]))
+    _, _, ok = env.step(np.array([5.0, 0.0, 0.0, 0.0]))  # clipped to [-1, 1], no error
+    assert ok is False
+
+
+def test_every_task_has_a_budget_within_metaworlds_limit():
+    from sawam.sim.metaworld import HORIZONS
+
+    assert set(HORIZONS) == set(task_names())
+    assert all(50 <= h <= 500 for h in HORIZONS.values())
+    assert metaworld_task("peg-insert-side").horizon == HORIZONS["peg-insert-side"]
+
+
+def test_the_expert_policy_follows_the_seeding_contract(env):
+    import torch
+
+    from sawam.protocols import Policy, SimulatorAware
+    from sawam.sim.metaworld import MetaWorldExpert
+
+    expert = MetaWorldExpert("peg-insert-side", noise=0.1)
+    assert isinstance(expert, Policy) and isinstance(expert, SimulatorAware)
+    assert expert.metadata.action_dim == 4 and not expert.needs_observation
+    with pytest.raises(RuntimeError, match="attach"):
+        expert.select_action()
+    env.reset(seed=11)
+    expert.attach(env)
+    clean = env.expert_action()
+    expert.reset(seed=3)
+    a = expert.select_action()
+    expert.reset(seed=3)
+    np.testing.assert_array_equal(expert.select_action(), a)  # reset(seed) restarts the stream
+    assert np.abs(a[:3] - np.clip(clean[:3], -1, 1)).max() > 0 and a[3] == np.clip(clean[3], -1, 1)  # noise on xyz only
+    chunk = expert.predict_chunk(generator=torch.Generator().manual_seed(5))["actions"]
+    again = expert.predict_chunk(generator=torch.Generator().manual_seed(5))["actions"]
+    assert chunk.shape == (1, 1, 4)
+    np.testing.assert_array_equal(chunk, again)
+    other = MetaWorldEnv("reach", cameras=None)
+    try:
+        with pytest.raises(ValueError, match="peg-insert-side expert was attached to a reach env"):
+            expert.attach(other)
+    finally:
+        other.close()
