@@ -44,11 +44,6 @@ from .env import MASK_LABELS, Frame
 from .experts import check_chunk_request, noise_sources, scripted_metadata
 from .render import CameraRenderer, RenderSettings, SceneHook
 
-# Meta-World's scripted policies warn on every step that their gains saturate the action (they are clipped to [-1, 1]
-# by design); the message says nothing a user can act on
-warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning,
-                        module="metaworld.policies.policy")
-
 ACTION_DIM = 4
 PROPRIO_DIM = 4
 CAMERA_ALIASES = {"wrist": "gripperPOV", "agentview": "corner2"}
@@ -238,7 +233,9 @@ class MetaWorldEnv:
         """Meta-World's scripted policy for this task on the current low-dim observation: 4 float32."""
         if self._obs is None:
             raise RuntimeError("call reset() first")
-        return np.asarray(self._expert.get_action(self._obs), dtype=np.float32)
+        with warnings.catch_warnings():  # its gains saturate the action by design, and it warns at every step
+            warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high", category=UserWarning)
+            return np.asarray(self._expert.get_action(self._obs), dtype=np.float32)
 
     @property
     def raw_obs(self) -> np.ndarray:
