@@ -128,3 +128,30 @@ def test_regenerate_action_replay(lift_dataset, tmp_path):
     report = regenerate(lift_dataset, tmp_path / "a", image_size=(32, 32), mode="actions", episodes=[0],
                         progress=False)
     assert report["episodes_out"] == 1, report
+
+
+def test_collect_metaworld_through_the_simulator_seam(tmp_path):
+    """The same collection writes Meta-World demonstrations: 4-D proprio and actions, the task's instruction, the
+    simulator named in every episode, only successful attempts kept and the dropped ones counted."""
+    from sawam.formats.lerobot import LeRobotDataset
+    from sawam.sim.collect import collect
+    from sawam.sim.metaworld import HORIZONS
+
+    root = tmp_path / "reach"
+    summary = collect("reach", root, episodes=2, sim="metaworld", cameras=("wrist", "agentview"), image_size=(32, 32),
+                      tail=2, progress=False, masks=True)
+    assert summary["sim"] == "metaworld" and summary["episodes"] == 2
+    assert summary["attempts"] == 2 + summary["failures"]
+    ds = LeRobotDataset(root)
+    ep = ds.episode(0)
+    t = ep.length
+    assert 10 < t <= HORIZONS["reach"]
+    assert ep.proprio.shape == (t, 4) and ep.actions.shape == (t, 4) and np.abs(ep.actions).max() <= 1.0
+    assert ep.rgb["agentview"].shape == (t, 32, 32, 3) and ep.depth["wrist"].shape == (t, 32, 32)
+    assert ep.depth["agentview"].max() <= 3.0 and ep.success and ep.instruction == "reach the goal"
+    assert ep.meta["sim"] == "metaworld" and ep.meta["cameras"] == {"wrist": "gripperPOV", "agentview": "corner2"}
+    assert ep.meta["action_names"] == ["dx", "dy", "dz", "gripper"] and ep.meta["fps"] == 80
+    assert (root / ep.meta["masks_file"]).is_file()
+    with pytest.raises(KeyError, match=r"it is a metaworld task \(--sim metaworld\)"):
+        collect("reach", tmp_path / "wrong", episodes=1, progress=False)
+    assert not (tmp_path / "wrong").exists()  # nothing written for a task of another simulator

@@ -1,15 +1,18 @@
 """Scripted-expert demonstrations -> a dataset (LeRobot v3 by default), resumable, with a progress bar.
 
     collect("Lift", "data/lift", episodes=50)      # or: sawam collect --task Lift --episodes 50 --out data/lift
+    collect("peg-insert-side", "data/peg", episodes=40, sim="metaworld")   # any simulator of sim.simulators
 
 Attempt ``a`` (0, 1, 2, ...) plays the expert from ``episode_seed(seed, a)``; only successful attempts
 are written (``keep_failures`` writes all), each ``tail`` steps past its first success so the final
 frames show the goal held. Every step is rendered (RGB-D, every camera) before its action.
 
 Episodes (see :class:`~sawam.formats.episode.Episode`): rgb ``T,H,W,3`` uint8, depth ``T,H,W`` float32
-metres, proprio ``T,9``, actions ``T,7`` (the noisy actions executed), intrinsics 3x3, extrinsics
-``T,4,4`` camera-to-world (OpenCV), states ``T,S`` (time, qpos, qvel) for :mod:`sawam.sim.regenerate`,
-and meta (task, seeds, camera map, model fingerprint, fps).
+metres, proprio ``T,P``, actions ``T,A`` (the noisy actions executed; robosuite P = 9, A = 7, Meta-World P = A = 4),
+intrinsics 3x3, extrinsics ``T,4,4`` camera-to-world (OpenCV), states ``T,S`` (the simulator's flattened state) for
+:mod:`sawam.sim.regenerate`, and meta (simulator, task, seeds, camera map, model fingerprint, fps, the names of
+the proprio and action dimensions: :meth:`Simulator.episode_meta <sawam.sim.simulators.Simulator.episode_meta>`).
+The environment and the expert come from the simulator named by ``sim`` (:mod:`sawam.sim.simulators`).
 
 Masks (``masks=True``, ``sawam collect --masks``): every step is also rendered with segmentation
 (:meth:`SimEnv.observe`), and the episode's label maps (``T,H,W`` uint8 per camera: 0 background, 1 arm,
@@ -38,13 +41,11 @@ from tqdm import tqdm
 from ..formats.episode import Episode
 from ..formats.lerobot import LeRobotWriter
 from ..formats.masks import masks_root, write_episode_masks
-from .env import MASK_LABELS, SimEnv
+from .env import MASK_LABELS
 from .evaluate import episode_seed
-from .experts import make_expert
+from .simulators import Simulator, simulator
 
 PROGRESS_FILE = "collect_progress.json"
-PROPRIO_NAMES = ["gripper_qpos_0", "gripper_qpos_1", "eef_x", "eef_y", "eef_z", "eef_qx", "eef_qy", "eef_qz", "eef_qw"]
-ACTION_NAMES = ["dx", "dy", "dz", "dax", "day", "daz", "gripper"]
 
 
 class EpisodeSink(Protocol):
@@ -96,13 +97,6 @@ def to_episode(env, record: dict, success: bool, meta: dict):
     return ep.validate(f"{env.spec.name} episode")
 
 
-def episode_meta(env, **extra) -> dict:
-    return {"task": env.spec.name, "env_name": env.spec.env_name, "robot": "Panda", "controller": "OSC_POSE",
-            "cameras": dict(env.cameras), "image_size": list(env.image_size), "fps": int(env.env.control_freq),
-            "model_fingerprint": env.model_fingerprint(), "proprio_names": PROPRIO_NAMES,
-            "action_names": ACTION_NAMES, **extra}
-
-
 def _write_masks(root: Path, index: int, env, record: dict, **info) -> dict:
     """Write episode ``index``'s segmentation labels beside the dataset; returns the meta that names them."""
     labels = {c: np.stack([f.masks[c] for f in record["frames"]]) for c in env.cameras}
@@ -126,17 +120,20 @@ def collect(task: str, out: str | os.PathLike, episodes: int = 50, *, cameras: S
             image_size: tuple[int, int] = (128, 128), seed: int = 0, noise: float = 0.05, tail: int = 10,
             keep_failures: bool = False, max_attempts: int | None = None, resume: bool = False,
             rgb_storage: str = "video", sink: EpisodeSink | None = None, progress: bool = True,
-            masks: bool = False) -> dict:
-    """Write ``episodes`` expert episodes of ``task`` to ``out``; returns a summary dict."""
+            masks: bool = False, sim: str | Simulator = "robosuite") -> dict:
+    """Write ``episodes`` expert episodes of ``task`` (a task of simulator ``sim``) to ``out``; returns a summary."""
     root = Path(out)
-    env = SimEnv(task, cameras=cameras, image_size=image_size)
-    expert = make_expert(task, noise=noise)
+    sim = simulator(sim)
+    sim.check_task(task)
+    env = sim.make_env(task, cameras=cameras, image_size=image_size)
+    expert = sim.make_expert(task, noise=noise)
     if sink is None:
-        sink = LeRobotWriter(root, fps=int(env.env.control_freq), robot_type="panda", rgb_storage=rgb_storage,
-                             resume=resume)
+        sink = LeRobotWriter(root, fps=sim.fps, robot_type=sim.robot.lower(), rgb_storage=rgb_storage, resume=resume)
     root.mkdir(parents=True, exist_ok=True)
     settings = {"task": task, "seed": seed, "noise": noise, "tail": tail, "cameras": dict(env.cameras),
                 "image_size": list(image_size), "keep_failures": keep_failures}
+    if sim.name != "robosuite":  # only for the others, so progress files of earlier runs still match
+        settings["sim"] = sim.name
     if masks:  # only when on, so progress files of earlier runs still match
         settings["masks"] = True
     state = _read_progress(root) if resume else {}
@@ -162,7 +159,7 @@ def collect(task: str, out: str | os.PathLike, episodes: int = 50, *, cameras: S
                     unrecorded -= 1
                     written += 1
                 else:
-                    meta = episode_meta(env, seed=seed, attempt=attempt, episode_seed=s, noise=noise)
+                    meta = sim.episode_meta(env, seed=seed, attempt=attempt, episode_seed=s, noise=noise)
                     if masks:
                         meta.update(_write_masks(root, sink.num_episodes, env, record, attempt=attempt,
                                                  episode_seed=s))
@@ -185,5 +182,5 @@ def collect(task: str, out: str | os.PathLike, episodes: int = 50, *, cameras: S
     if sink.num_episodes < episodes:
         raise RuntimeError(f"{task}: only {sink.num_episodes}/{episodes} successful episodes after {attempt} "
                            f"attempts ({failures} failures)")
-    return {"task": task, "out": str(root), "episodes": sink.num_episodes, "attempts": attempt,
+    return {"sim": sim.name, "task": task, "out": str(root), "episodes": sink.num_episodes, "attempts": attempt,
             "failures": failures, "wall_s": time.perf_counter() - t0}

@@ -126,11 +126,11 @@ def simulator(name: str | Simulator) -> Simulator:
 
 
 register(Simulator(
-    "robosuite", SimEnv, ExpertPolicy, lambda: list(TASKS), robot="panda", controller="OSC_POSE", fps=20,
+    "robosuite", SimEnv, ExpertPolicy, lambda: list(TASKS), robot="Panda", controller="OSC_POSE", fps=20,
     proprio_names=("gripper_qpos_0", "gripper_qpos_1", "eef_x", "eef_y", "eef_z", "eef_qx", "eef_qy", "eef_qz",
                    "eef_qw"),
     action_names=("dx", "dy", "dz", "dax", "day", "daz", "gripper"), env_name=lambda task: task_spec(task).env_name))
 register(Simulator(
-    "metaworld", MetaWorldEnv, MetaWorldExpert, task_names, robot="sawyer", controller="mocap_xyz", fps=80,
+    "metaworld", MetaWorldEnv, MetaWorldExpert, task_names, robot="Sawyer", controller="mocap_xyz", fps=80,
     proprio_names=("hand_x", "hand_y", "hand_z", "gripper_open"), action_names=("dx", "dy", "dz", "gripper"),
     env_name=lambda task: f"{task}-v3"))
