@@ -16,6 +16,7 @@ a failing command stops the check with its output.
 """
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -23,8 +24,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 # the tiny preset at the size of tests/helpers.MICRO: seconds per command on a CPU
@@ -131,7 +130,7 @@ def run_path(work: Path, device: str, tiny: bool) -> dict:
     cache = work / "cache"
     _, cache_s = _run(_sawam("cache", "--preset", "tiny", *_sets(sets), "--data", str(data), "--out", str(cache),
                              "--draws", "1"), "sawam cache")
-    frames = int(np.load(cache / "latents.npy", mmap_mode="r").shape[1])  # D,N,S,C,h,w
+    frames = int(sum(json.loads((cache / "manifest.json").read_text())["episodes"]["lengths"]))  # steps cached
     run = work / "run"
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "1", "-m",
                 "sawam.cli", "train"]

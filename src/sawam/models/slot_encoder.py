@@ -266,9 +266,19 @@ class SequenceEncoder(SlotEncoder):
 ENCODERS: dict[str, type[SlotEncoder]] = {"independent": IndependentEncoder, "sequence": SequenceEncoder}
 
 
+def frames_per_sample(cfg: SAWAMConfig) -> int:
+    """How many image frames the VAE encodes for one training sample in ``cfg.tokenizer.mode`` (the memory
+    planner's encode working set): one per image slot (``independent``), or the causal clip of the blank frame and
+    every slot repeated 4x (``sequence``)."""
+    mode, layout = cfg.tokenizer.mode, cfg.layout()
+    if mode not in ENCODERS:
+        raise ValueError(f"tokenizer.mode must be one of {sorted(ENCODERS)}, got {mode!r}")
+    return 1 + 4 * len(layout) if ENCODERS[mode] is SequenceEncoder else sum(1 for s in layout.slots if s.is_image)
+
+
 def slot_encoder(cfg: SAWAMConfig, tokenizer: Any, layout: LatentLayout | None = None) -> SlotEncoder:
-    """The encoder of ``cfg.tokenizer.mode`` over ``tokenizer`` and ``layout`` (default ``cfg.layout()``):
-    the only reader of the mode outside the config."""
+    """The encoder of ``cfg.tokenizer.mode`` over ``tokenizer`` and ``layout`` (default ``cfg.layout()``): with
+    :func:`frames_per_sample`, the only reader of the mode outside the config."""
     mode = cfg.tokenizer.mode
     if mode not in ENCODERS:
         raise ValueError(f"tokenizer.mode must be one of {sorted(ENCODERS)}, got {mode!r}")
@@ -278,4 +288,4 @@ def slot_encoder(cfg: SAWAMConfig, tokenizer: Any, layout: LatentLayout | None =
                           blank_value=cfg.tokenizer.blank_value)
 
 
-__all__ = ["ENCODERS", "IndependentEncoder", "SequenceEncoder", "SlotEncoder", "slot_encoder"]
+__all__ = ["ENCODERS", "IndependentEncoder", "SequenceEncoder", "SlotEncoder", "frames_per_sample", "slot_encoder"]

@@ -46,6 +46,7 @@ import math
 from dataclasses import dataclass
 
 from ..config import DiTConfig, SAWAMConfig, VAEConfig
+from ..models.slot_encoder import frames_per_sample
 
 GiB = 2 ** 30
 DTYPE_BYTES = {"float32": 4, "bfloat16": 2}
@@ -297,8 +298,7 @@ def vae_encode_per_sample(cfg: SAWAMConfig) -> int:
     """Estimated bytes of a no-grad VAE encode per sample (validation from pixels): its input frames in float32
     and ``VAE_FEATURE_MAPS`` full-resolution feature maps of ``base_dim`` channels for ``VAE_ENCODE_FRAMES``."""
     h, w = cfg.policy.image_size
-    images = sum(1 for s in cfg.layout().slots if s.is_image)
-    frames = 1 + 4 * len(cfg.layout()) if cfg.tokenizer.mode == "sequence" else images
+    frames = frames_per_sample(cfg)
     per_frame = VAE_FEATURE_MAPS * cfg.tokenizer.vae.base_dim * h * w * 4
     return frames * 3 * h * w * 4 + min(frames, VAE_ENCODE_FRAMES) * per_frame
 
