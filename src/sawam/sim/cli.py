@@ -26,7 +26,7 @@ import sys
 from pathlib import Path
 
 from ..config import INFERENCE_DTYPE_CHOICES
-from .tasks import task_spec
+from .simulators import SIMULATORS, simulator
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -98,12 +98,18 @@ def _parser(subparsers, name: str, help: str):
     return subparsers.add_parser(name, help=help, description=help, formatter_class=_Help)
 
 
+def _sim_flag(p) -> None:
+    p.add_argument("--sim", choices=tuple(SIMULATORS), default="robosuite",
+                   help="the simulator of --task (sawam.sim.simulators)")
+
+
 def cmd_collect(args) -> int:
     from .collect import collect
 
-    task_spec(args.task)  # an unknown task before any folder or simulator
+    simulator(args.sim).check_task(args.task)  # an unknown task before any folder or simulator
 
-    summary = collect(args.task, args.out or f"data/{args.task}", episodes=args.episodes, cameras=_cams(args.cameras),
+    summary = collect(args.task, args.out or f"data/{args.task}", sim=args.sim, episodes=args.episodes,
+                      cameras=_cams(args.cameras),
                       image_size=args.image_size, seed=args.seed, noise=args.noise, tail=args.tail,
                       keep_failures=args.keep_failures, resume=args.resume, rgb_storage=args.rgb_storage,
                       progress=not args.quiet, masks=args.masks)
@@ -118,10 +124,10 @@ def cmd_eval(args) -> int:
         raise ValueError(f"--videos {args.videos} needs --out DIR (the folder for videos/ and eval_TASK.json)")
     out_dir = Path(args.out) if args.out else None
     for task in args.task.split(","):
-        task_spec(task)  # every task named before any policy or simulator
+        simulator(args.sim).check_task(task)  # every task named before any policy or simulator
     reports = []
     for task in args.task.split(","):
-        cfg = EvalConfig(task=task, episodes=args.episodes, seeds=args.seeds, cameras=_cams(args.cameras),
+        cfg = EvalConfig(task=task, sim=args.sim, episodes=args.episodes, seeds=args.seeds, cameras=_cams(args.cameras),
                          image_size=args.image_size, allow_resize=args.allow_resize, horizon=args.horizon,
                          n_exec=args.n_exec, workers=args.workers, batch=args.batch, threads=args.threads,
                          perturb=args.perturb, video_dir=str(out_dir / "videos") if out_dir and args.videos else None,
@@ -239,13 +245,16 @@ def cmd_robustness(args) -> int:
     return 0
 
 
-CAMERA_HELP = ("comma-separated cameras: wrist (robot0_eye_in_hand), agentview, side (sideview; frontview for "
-               "PickPlace), any robosuite camera name, or NAME=ROBOSUITE_CAMERA")
+CAMERA_HELP = ("comma-separated cameras: robosuite wrist (robot0_eye_in_hand), agentview, side (sideview; frontview "
+               "for PickPlace); metaworld wrist (gripperPOV), agentview (corner2); any camera of the simulator's "
+               "model by name, or NAME=CAMERA")
 
 
 def register(subparsers) -> None:
     p = _parser(subparsers, "collect", "scripted-expert demonstrations -> a LeRobot v3 dataset (RGB-D)")
-    p.add_argument("--task", required=True, help="robosuite task, e.g. Lift, Stack, PickPlaceCan")
+    _sim_flag(p)
+    p.add_argument("--task", required=True, help="a task of --sim: robosuite Lift, Stack, PickPlaceCan; "
+                                                  "metaworld peg-insert-side, pick-place, ... (its 50 v3 tasks)")
     p.add_argument("--episodes", type=_positive, default=50, help="successful episodes to write")
     p.add_argument("--out", help="dataset folder (default: data/TASK)")
     p.add_argument("--cameras", default="wrist,agentview", help=CAMERA_HELP)
@@ -262,7 +271,8 @@ def register(subparsers) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(fn=cmd_collect)
 
-    p = _parser(subparsers, "eval", "closed-loop evaluation in robosuite (success per seed, videos, JSON)")
+    p = _parser(subparsers, "eval", "closed-loop evaluation in a simulator (success per seed, videos, JSON)")
+    _sim_flag(p)
     p.add_argument("--policy", required=True, help="policy folder (RUN/policy), http(s)://server, expert[:NOISE] "
                                                    "or random")
     p.add_argument("--task", required=True, help="task name (comma-separated for several)")

@@ -24,9 +24,9 @@ import numpy as np
 from ..batch import to_numpy
 from ..observation import Observation
 from ..protocols import Closable, Policy, SimulatorAware, check_policy
-from .env import SimEnv
-from .experts import ExpertPolicy, RandomPolicy
+from .experts import RandomPolicy
 from .perturb import Perturbation, PerturbationSpec
+from .simulators import simulator
 from .video import RolloutVideo
 
 
@@ -46,13 +46,14 @@ def episode_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
 
 
-def load_policy(spec: Any, task: str) -> Policy:
+def load_policy(spec: Any, task: str, sim: str = "robosuite") -> Policy:
     """The :class:`~sawam.protocols.Policy` a spec names: a Policy itself; a factory (a class or a function of no
-    arguments) that returns one; or a string: ``"random"``, ``"expert"`` / ``"expert:NOISE"`` (the scripted
-    expert of ``task``, arm noise std NOISE, default 0.05), an ``http(s)://`` policy server, else a policy
-    folder. Anything else, or a factory's result that is no Policy, is a ``TypeError`` naming what it lacks."""
+    arguments) that returns one; or a string: ``"random"`` (uniform actions of simulator ``sim``'s size),
+    ``"expert"`` / ``"expert:NOISE"`` (``sim``'s scripted expert of ``task``, action noise std NOISE, default
+    0.05), an ``http(s)://`` policy server, else a policy folder. Anything else, or a factory's result that is no
+    Policy, is a ``TypeError`` naming what it lacks."""
     if isinstance(spec, (str, os.PathLike)):
-        return check_policy(_named_policy(str(spec), task), f"policy {str(spec)!r}")
+        return check_policy(_named_policy(str(spec), task, sim), f"policy {str(spec)!r}")
     if not isinstance(spec, type) and isinstance(spec, Policy):
         return check_policy(spec)
     if callable(spec):
@@ -60,12 +61,12 @@ def load_policy(spec: Any, task: str) -> Policy:
     return check_policy(spec)
 
 
-def _named_policy(spec: str, task: str) -> Any:
+def _named_policy(spec: str, task: str, sim: str) -> Any:
     """The policy a string spec names (see :func:`load_policy`)."""
     if spec == "random":
-        return RandomPolicy()
+        return RandomPolicy(action_dim=simulator(sim).action_dim)
     if spec == "expert" or spec.startswith("expert:"):
-        return ExpertPolicy(task, noise=float(spec.partition(":")[2] or 0.05))
+        return simulator(sim).make_expert(task, noise=float(spec.partition(":")[2] or 0.05))
     if spec.startswith(("http://", "https://")):
         from ..client import PolicyClient
 
@@ -114,10 +115,10 @@ def check_fits(info: dict[str, Any], cfg: "EvalConfig") -> None:  # noqa: F821
 
 
 def policy_env(task: str, info: dict[str, Any], cameras: Sequence[str] | None = None,
-               image_size: tuple[int, int] | None = None, horizon: int | None = None):
-    """The :class:`~sawam.sim.env.SimEnv` a policy acts in: ``cameras`` / ``image_size`` when given, else the
-    policy's (``policy_info``), else wrist + agentview at 128 px."""
-    return SimEnv(task, cameras=cameras or info["cameras"] or ("wrist", "agentview"),
+               image_size: tuple[int, int] | None = None, horizon: int | None = None, sim: str = "robosuite"):
+    """The environment of simulator ``sim`` (:mod:`sawam.sim.simulators`) a policy acts in: ``cameras`` /
+    ``image_size`` when given, else the policy's (``policy_info``), else wrist + agentview at 128 px."""
+    return simulator(sim).make_env(task, cameras=cameras or info["cameras"] or ("wrist", "agentview"),
                   image_size=tuple(image_size or info["image_size"] or (128, 128)), horizon=horizon)
 
 
@@ -163,12 +164,12 @@ class EpisodeRunner:
         """``cfg``: a :class:`~sawam.sim.evaluate.EvalConfig`; ``policy_spec``: what :func:`load_policy` takes;
         ``policy``: an already loaded policy to share (``policy_spec`` then only names it in failure records)."""
         self.cfg = cfg
-        self.policy = check_policy(policy) if policy is not None else load_policy(policy_spec, cfg.task)
+        self.policy = check_policy(policy) if policy is not None else load_policy(policy_spec, cfg.task, cfg.sim)
         info = policy_info(self.policy)
         check_fits(info, cfg)
         self.n_exec = cfg.n_exec or info["n_exec"]
         self.needs_obs = self.policy.needs_observation
-        self.env = policy_env(cfg.task, info, cfg.cameras, cfg.image_size, cfg.horizon)
+        self.env = policy_env(cfg.task, info, cfg.cameras, cfg.image_size, cfg.horizon, cfg.sim)
         self.depth_ranges = video_depth_ranges(self.policy) if cfg.video_dir and cfg.videos else {}
         self.probe = None
         if cfg.failure_records or cfg.monitor is not None:

@@ -54,6 +54,7 @@ from ..protocols import Closable, Policy
 from .episode import EpisodeRunner, check_fits, episode_seed, load_policy, policy_env, policy_info, torch_threads
 from .lockstep import play_lockstep
 from .perturb import PerturbationSpec, parse_perturbations
+from .simulators import simulator
 
 WORKER_POLL_S = 2.0  # how often a waiting evaluation checks that its workers are alive
 
@@ -67,7 +68,8 @@ class EvalConfig:
     ``action_horizon``; only policies without a world model may set another); ``monitor``: threshold (m)
     of the online early-failure monitor (None: off). ``workers``: spawned processes (<= 1: this one);
     ``batch``: environments stepped in lockstep per process, their chunks predicted as one batch.
-    ``allow_resize``: let ``image_size`` differ from the policy's (the policy resizes every frame); else refused."""
+    ``allow_resize``: let ``image_size`` differ from the policy's (the policy resizes every frame); else refused.
+    ``sim``: the simulator ``task`` belongs to (:mod:`sawam.sim.simulators`: ``robosuite``, ``metaworld``)."""
 
     task: str
     episodes: int = 50
@@ -90,10 +92,13 @@ class EvalConfig:
     failure_horizon: int | None = None
     monitor: float | None = None
     extra: dict = field(default_factory=dict)
+    sim: str = "robosuite"
 
     def __post_init__(self) -> None:
         if isinstance(self.perturb, str) or self.perturb is None:
             self.perturb = parse_perturbations(self.perturb)
+        simulator(self.sim).check_task(self.task)
+        simulator(self.sim).check_perturbations(list(self.perturb.to_dict()))
         self.seeds = tuple(int(s) for s in self.seeds)
         if self.episodes < 1 or not self.seeds:
             raise ValueError("need episodes >= 1 and at least one seed")
@@ -141,7 +146,7 @@ def _checked_policy(policy: Any, cfg: EvalConfig) -> Policy | None:
     """Load ``policy`` here and check ``cfg`` against it (:func:`check_fits`) before any simulator or progress
     bar. Returns the loaded policy to play with in this process (``cfg.workers <= 1``), else None (a policy this
     made is closed again: each worker loads its own)."""
-    loaded = load_policy(policy, cfg.task)
+    loaded = load_policy(policy, cfg.task, cfg.sim)
     check_fits(policy_info(loaded), cfg)
     if cfg.workers <= 1:
         return loaded

@@ -11,9 +11,8 @@ Adding a simulator is one new module with its env and expert, and one :func:`reg
 """
 from __future__ import annotations
 
-import difflib
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -21,7 +20,8 @@ import numpy as np
 from ..protocols import Policy
 from .env import Frame, SimEnv
 from .experts import ExpertPolicy
-from .metaworld import MetaWorldEnv, MetaWorldExpert, task_names
+from .metaworld import MetaWorldEnv, MetaWorldExpert, metaworld_task, task_names
+from .perturb import PerturbationSpec
 from .tasks import TASKS, task_spec
 
 
@@ -62,8 +62,10 @@ class RGBDEnv(Protocol):
 @dataclass(frozen=True)
 class Simulator:
     """One simulator: ``make_env(task, cameras=, image_size=, horizon=)``, ``make_expert(task, noise=, seed=)``,
-    ``tasks()``; the data it writes: ``robot``, ``controller``, ``fps`` (control steps per second),
-    ``proprio_names`` / ``action_names`` (one per dimension), ``env_name(task)`` (the simulator's own name of it)."""
+    ``tasks()``, ``spec(task)`` (the task's spec; an unknown name raises the simulator's own error, with its close
+    matches); the data it writes: ``robot``, ``controller``, ``fps`` (control steps per second), ``proprio_names``
+    / ``action_names`` (one per dimension), ``env_name(task)`` (the simulator's own name of it); ``perturbations``:
+    the :class:`~sawam.sim.perturb.PerturbationSpec` axes its environments support."""
 
     name: str
     make_env: Callable[..., RGBDEnv]
@@ -75,6 +77,8 @@ class Simulator:
     proprio_names: tuple[str, ...]
     action_names: tuple[str, ...]
     env_name: Callable[[str], str]
+    spec: Callable[[str], Any]
+    perturbations: tuple[str, ...]
     cameras: tuple[str, ...] = ("wrist", "agentview")
 
     @property
@@ -86,17 +90,22 @@ class Simulator:
         return len(self.proprio_names)
 
     def check_task(self, task: str) -> str:
-        """``task`` if this simulator has it, else a ``KeyError`` with the close names, here or in another one."""
-        names = list(self.tasks())
-        if task in names:
+        """``task`` if this simulator has it; a task of another simulator is a ``KeyError`` naming its ``--sim``,
+        any other name the simulator's own error (``spec``), with the close names."""
+        if task in self.tasks():
             return task
         elsewhere = [s.name for s in SIMULATORS.values() if s is not self and task in s.tasks()]
         if elsewhere:
             raise KeyError(f"{self.name} has no task {task!r}; it is a {elsewhere[0]} task (--sim {elsewhere[0]})")
-        close = difflib.get_close_matches(task, names, n=3, cutoff=0.6)
-        close += [n for n in names if n.lower() == task.lower() and n not in close]
-        hint = f"; did you mean {', '.join(close)}?" if close else f"; its tasks: {', '.join(names)}"
-        raise KeyError(f"{self.name} has no task {task!r}{hint}")
+        self.spec(task)
+        raise KeyError(f"{self.name} has no task {task!r}")  # a spec that resolves a name tasks() does not list
+
+    def check_perturbations(self, axes: Sequence[str]) -> None:
+        """Refuse perturbation axes this simulator's environments do not support, naming those they do."""
+        unsupported = [a for a in axes if a not in self.perturbations]
+        if unsupported:
+            raise ValueError(f"{self.name} supports the perturbation axes {list(self.perturbations)}, not "
+                             f"{unsupported}")
 
     def episode_meta(self, env: RGBDEnv, **extra: Any) -> dict:
         """What every collected episode records about where it came from (``Episode.meta``)."""
@@ -129,8 +138,11 @@ register(Simulator(
     "robosuite", SimEnv, ExpertPolicy, lambda: list(TASKS), robot="Panda", controller="OSC_POSE", fps=20,
     proprio_names=("gripper_qpos_0", "gripper_qpos_1", "eef_x", "eef_y", "eef_z", "eef_qx", "eef_qy", "eef_qz",
                    "eef_qw"),
-    action_names=("dx", "dy", "dz", "dax", "day", "daz", "gripper"), env_name=lambda task: task_spec(task).env_name))
+    action_names=("dx", "dy", "dz", "dax", "day", "daz", "gripper"), env_name=lambda task: task_spec(task).env_name,
+    spec=task_spec, perturbations=tuple(f.name for f in fields(PerturbationSpec))))
 register(Simulator(
     "metaworld", MetaWorldEnv, MetaWorldExpert, task_names, robot="Sawyer", controller="mocap_xyz", fps=80,
     proprio_names=("hand_x", "hand_y", "hand_z", "gripper_open"), action_names=("dx", "dy", "dz", "gripper"),
-    env_name=lambda task: f"{task}-v3"))
+    env_name=lambda task: f"{task}-v3", spec=metaworld_task,
+    # what acts on pixels and the GL scene; appearance, robot_init, layout and language need per-task knowledge
+    perturbations=("rgb_noise", "depth_noise", "depth_holes", "camera_pos", "camera_rot", "light")))
