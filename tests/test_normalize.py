@@ -29,5 +29,5 @@ def test_persistence_and_errors():
         n.action.normalize(torch.zeros(2, 6))
     with pytest.raises(ValueError, match="proprio: input contains NaN"):
         n.proprio.normalize(torch.full((1, 9), float("nan")))
-    with pytest.raises(ValueError, match="action normalisation has 7 dims, the model expects 8"):
+    with pytest.raises(ValueError, match=r"action normalisation has 7 dims, the model expects 8 \(for data with 7-D actions: --set policy.action_dim=7\)"):
         n.check_dims(8, 9)

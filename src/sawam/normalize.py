@@ -107,5 +107,6 @@ class Normalization:
     def check_dims(self, action_dim: int, proprio_dim: int, where: str = "") -> None:
         for norm, want in ((self.action, action_dim), (self.proprio, proprio_dim)):
             if norm.dim != want:
-                raise ValueError(f"{where}{norm.name} normalisation has {norm.dim} dims, the model expects {want}")
+                raise ValueError(f"{where}{norm.name} normalisation has {norm.dim} dims, the model expects {want} "
+                                 f"(for data with {norm.dim}-D {norm.name}s: --set policy.{norm.name}_dim={norm.dim})")
 

@@ -60,6 +60,7 @@ from ..sim.evaluate import (
     wilson_interval,
 )
 from ..sim.perturb import AXES, parse_perturbations
+from ..sim.simulators import simulator
 from .runs import group_comparisons, groups_markdown
 
 FORMAT = "sawam-robustness-v1"
@@ -73,7 +74,8 @@ class RobustnessConfig:
     perturbation string, overriding or adding axes; ``episodes`` per cell, from run seed ``seed``;
     ``horizon``: step budget (None: the task's); ``threads``: torch threads (same value: identical results);
     ``failure_records``: also write the failure-probe records of every evaluated cell (module docstring);
-    ``groups``: group name -> two or more policy names, training runs of one recipe (module docstring)."""
+    ``groups``: group name -> two or more policy names, training runs of one recipe (module docstring);
+    ``sim``: the simulator of ``task`` (:mod:`sawam.sim.simulators`); by default only the axes it supports."""
 
     task: str
     policies: Mapping[str, Any]
@@ -89,6 +91,7 @@ class RobustnessConfig:
     progress: bool = True
     failure_records: bool = False
     groups: Mapping[str, Sequence[str]] = field(default_factory=dict)
+    sim: str = "robosuite"
 
     def __post_init__(self) -> None:
         if not self.policies:
@@ -105,7 +108,10 @@ class RobustnessConfig:
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
         known = {**AXES, **dict(self.axis_specs)}
-        axes = list(self.axes) if self.axes is not None else list(known)
+        sim = simulator(self.sim)
+        sim.check_task(self.task)
+        supported = [a for a in known if all(k in sim.perturbations for k in parse_perturbations(known[a]).to_dict())]
+        axes = list(self.axes) if self.axes is not None else supported
         unknown = [a for a in axes if a not in known]
         if unknown:
             raise ValueError(f"unknown robustness axes {unknown}; known: {sorted(known)} (add one with axis_specs)")
@@ -115,6 +121,8 @@ class RobustnessConfig:
         for a in self.axes:  # fail now, not after an hour of rollouts
             if not parse_perturbations(known[a]).active:
                 raise ValueError(f"axis {a!r}: perturbation {known[a]!r} perturbs nothing")
+            if a not in supported:
+                raise ValueError(f"axis {a!r} ({known[a]}): {self.sim} supports only the axes {supported}")
 
     def axis_table(self) -> dict[str, dict[str, float]]:
         """Axis name -> perturbation (``{}`` for nominal), in evaluation order."""
@@ -133,9 +141,10 @@ def _spec_name(spec: Any) -> str:
 
 
 def _cell_key(cfg: RobustnessConfig, policy: str, axis: str, perturb: Mapping[str, float]) -> dict[str, Any]:
-    return {"task": cfg.task, "policy": policy, "spec": _spec_name(cfg.policies[policy]), "axis": axis,
-            "perturbations": dict(perturb), "episodes": cfg.episodes, "seed": cfg.seed, "horizon": cfg.horizon,
-            "threads": cfg.threads}
+    key = {"task": cfg.task, "policy": policy, "spec": _spec_name(cfg.policies[policy]), "axis": axis,
+           "perturbations": dict(perturb), "episodes": cfg.episodes, "seed": cfg.seed, "horizon": cfg.horizon,
+           "threads": cfg.threads}
+    return key if cfg.sim == "robosuite" else {**key, "sim": cfg.sim}  # robosuite cells stored before keep their key
 
 
 def _write_json(path: Path, data: Any) -> None:
@@ -214,7 +223,7 @@ def _policy_cells(cfg: RobustnessConfig, name: str, axes: Mapping[str, Mapping[s
     if None not in stored.values() and len(flags) == 1 and None not in flags:
         # every cell is stored with what the policy reads: nothing to play, so the checkpoint is not needed
         return {"spec": _spec_name(spec), "conditions_on_text": flags.pop()}, stored, len(stored)
-    policy = load_policy(spec, cfg.task)  # once: what it reads, and (one worker) the object that plays
+    policy = load_policy(spec, cfg.task, cfg.sim)  # once: what it reads, and (one worker) the object that plays
     text = conditions_on_text(policy)
     info = {"spec": _spec_name(spec), "conditions_on_text": text}
     cells: dict[str, dict[str, Any]] = {}
@@ -239,7 +248,7 @@ def _policy_cells(cfg: RobustnessConfig, name: str, axes: Mapping[str, Mapping[s
             print(f"robustness {cfg.task}: {name} / {axis}: {_cell_text(cells[axis])}{note}", flush=True)
 
     if todo:
-        ecfg = EvalConfig(task=cfg.task, episodes=cfg.episodes, seeds=(cfg.seed,), horizon=cfg.horizon,
+        ecfg = EvalConfig(task=cfg.task, sim=cfg.sim, episodes=cfg.episodes, seeds=(cfg.seed,), horizon=cfg.horizon,
                           workers=cfg.workers, batch=cfg.batch, threads=cfg.threads, progress=cfg.progress)
         if not cfg.failure_records:
             evaluate_perturbations(policy if cfg.workers <= 1 else spec, ecfg, todo, on_report=finished)

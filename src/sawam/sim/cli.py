@@ -232,7 +232,7 @@ def _groups(values: list[str]) -> dict[str, list[str]]:
 def cmd_robustness(args) -> int:
     from ..analysis.robustness import RobustnessConfig, markdown_table, run_robustness_seeds
 
-    cfg = RobustnessConfig(task=args.task, policies=_named_policies(args.policy), out=args.out,
+    cfg = RobustnessConfig(task=args.task, sim=args.sim, policies=_named_policies(args.policy), out=args.out,
                            axes=_cams(args.axes), axis_specs=_axis_specs(args.axis), episodes=args.episodes,
                            seed=args.seed, horizon=args.horizon, threads=args.threads, workers=args.workers,
                            batch=args.batch,
@@ -329,6 +329,7 @@ def register(subparsers) -> None:
 
     p = _parser(subparsers, "robustness", "policies x perturbation axes (LIBERO-Plus style) on the same "
                                           "episodes: success table (markdown, JSON) and bar plot")
+    _sim_flag(p)
     p.add_argument("--policy", action="append", required=True, metavar="[NAME=]SPEC",
                    help="policy folder, expert[:NOISE], random or http://server; repeat for several")
     p.add_argument("--task", required=True, help="robosuite task, e.g. Lift")
@@ -336,8 +337,9 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=100, help="run seed of the episodes (disjoint from collection's 0)")
     p.add_argument("--seeds", type=_seeds, help="several run seeds (S,S,... or FIRST-LAST, e.g. 200-202): one "
                                                 "sub-folder OUT/seed-S each, pooled into one table; overrides --seed")
-    p.add_argument("--axes", help="comma-separated axes besides nominal (default: all: camera, lighting, "
-                                  "appearance, sensor, robot_init, layout, language)")
+    p.add_argument("--axes", help="comma-separated axes besides nominal (default: all the simulator supports; "
+                                  "robosuite: camera, lighting, appearance, sensor, robot_init, layout, language; "
+                                  "metaworld: camera, lighting, sensor)")
     p.add_argument("--axis", action="append", default=[], metavar="NAME:SPEC",
                    help="define or override an axis, e.g. camera:camera_pos=0.05,camera_rot=5")
     p.add_argument("--horizon", type=_positive, help="max steps (default: the task's)")
