@@ -98,7 +98,62 @@ def controller_config() -> dict:
     return cfg
 
 
-class SimEnv:
+class CameraEnv:
+    """What every sawam simulator env shares: its cameras (``cameras``: sawam name -> model camera, ``image_size``,
+    ``settings``), one :class:`CameraRenderer` made on first use, and :meth:`observe`. A subclass has ``model`` /
+    ``data`` (MuJoCo's), ``proprio()``, ``get_state()``, ``geom_labels()`` (the :data:`MASK_LABELS` class of every
+    geom) and may post-process depth (:meth:`depth_of`)."""
+
+    cameras: dict[str, str]
+    image_size: tuple[int, int]
+    settings: RenderSettings
+    _renderer: CameraRenderer | None = None
+
+    @property
+    def renderer(self) -> CameraRenderer:
+        if self._renderer is None:
+            if not self.cameras:
+                raise RuntimeError(f"this {type(self).__name__} has no cameras")
+            h, w = self.image_size
+            self._renderer = CameraRenderer(self.model, max_size=(max(h, 256), max(w, 256)), settings=self.settings)
+        return self._renderer
+
+    def intrinsics(self, size: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
+        """``{camera: 3x3 K}`` at ``size`` (default: the env's image size)."""
+        size = size or self.image_size
+        return {c: self.renderer.intrinsics(rc, size) for c, rc in self.cameras.items()}
+
+    def depth_of(self, depth: np.ndarray) -> np.ndarray:
+        """The depth a frame reports for a rendered ``H,W`` metric depth map (here: as rendered)."""
+        return depth
+
+    def observe(self, scene_hook: SceneHook | None = None, size: tuple[int, int] | None = None,
+                masks: bool = False) -> Frame:
+        """Render every camera now (validated frames) and read proprio and the simulator state; ``masks``:
+        also the segmentation labels (one more render pass per camera; RGB-D are the same either way);
+        ``scene_hook(scene, camera)`` edits the GL scene of each camera (sensor perturbations)."""
+        size = size or self.image_size
+        names = {rc: c for c, rc in self.cameras.items()}
+        hook = None if scene_hook is None else (lambda scene, rc: scene_hook(scene, names[rc]))
+        frames = self.renderer.render(self.data, list(self.cameras.values()), size, scene_hook=hook,
+                                      segmentation=masks)
+        rgb = {c: frames[rc][0] for c, rc in self.cameras.items()}
+        depth = {c: self.depth_of(frames[rc][1]) for c, rc in self.cameras.items()}
+        ext = {c: self.renderer.extrinsics(self.data, rc) for c, rc in self.cameras.items()}
+        labels = {}
+        if masks:
+            lut = self.geom_labels()
+            labels = {c: np.where(frames[rc][2] >= 0, lut[np.maximum(frames[rc][2], 0)], 0).astype(np.uint8)
+                      for c, rc in self.cameras.items()}
+        return Frame(rgb, depth, ext, self.proprio(), self.get_state(), masks=labels)
+
+    def close_renderer(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class SimEnv(CameraEnv):
     """``cameras``: sawam names / ``name=robosuite_cam`` / a mapping (see :meth:`TaskSpec.camera_map`);
     ``image_size`` (H, W); ``settings``: tuned rendering by default. No camera -> no GL context."""
 
@@ -205,40 +260,6 @@ class SimEnv:
         self.env.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
         self.env.sim.forward()
         self._obs = self.env._get_observations(force_update=True)
-
-    # ------------------------------------------------------------------ rendering
-    @property
-    def renderer(self) -> CameraRenderer:
-        if self._renderer is None:
-            if not self.cameras:
-                raise RuntimeError("this SimEnv has no cameras")
-            h, w = self.image_size
-            self._renderer = CameraRenderer(self.model, max_size=(max(h, 256), max(w, 256)), settings=self.settings)
-        return self._renderer
-
-    def intrinsics(self, size: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
-        """``{camera: 3x3 K}`` at ``size`` (default: the env's image size)."""
-        size = size or self.image_size
-        return {c: self.renderer.intrinsics(rc, size) for c, rc in self.cameras.items()}
-
-    def observe(self, scene_hook: SceneHook | None = None, size: tuple[int, int] | None = None,
-                masks: bool = False) -> Frame:
-        """Render every camera now (validated frames) and read proprio and the simulator state; ``masks``:
-        also the segmentation labels (one more render pass per camera; RGB-D are the same either way)."""
-        size = size or self.image_size
-        names = {rc: c for c, rc in self.cameras.items()}
-        hook = None if scene_hook is None else (lambda scene, rc: scene_hook(scene, names[rc]))
-        frames = self.renderer.render(self.data, list(self.cameras.values()), size, scene_hook=hook,
-                                      segmentation=masks)
-        rgb = {c: frames[rc][0] for c, rc in self.cameras.items()}
-        depth = {c: frames[rc][1] for c, rc in self.cameras.items()}
-        ext = {c: self.renderer.extrinsics(self.data, rc) for c, rc in self.cameras.items()}
-        labels = {}
-        if masks:
-            lut = self.geom_labels()
-            labels = {c: np.where(frames[rc][2] >= 0, lut[np.maximum(frames[rc][2], 0)], 0).astype(np.uint8)
-                      for c, rc in self.cameras.items()}
-        return Frame(rgb, depth, ext, self.proprio(), self.get_state(), masks=labels)
 
     # ------------------------------------------------------------------ initial-state perturbations
     def arm_qpos(self) -> np.ndarray:
@@ -378,7 +399,5 @@ class SimEnv:
         return self._labels
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        self.close_renderer()
         self.env.close()

@@ -40,9 +40,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import GL_BACKEND  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from .env import MASK_LABELS, Frame
+from .env import MASK_LABELS, CameraEnv
 from .experts import check_chunk_request, noise_sources, scripted_metadata
-from .render import CameraRenderer, RenderSettings, SceneHook
+from .render import RenderSettings
 
 ACTION_DIM = 4
 PROPRIO_DIM = 4
@@ -151,7 +151,7 @@ def metaworld_task(name: str, horizon: int | None = None) -> MetaWorldTask:
     return MetaWorldTask(base, INSTRUCTIONS[base], group, h)
 
 
-class MetaWorldEnv:
+class MetaWorldEnv(CameraEnv):
     """``cameras``: see the module docstring; ``image_size`` (H, W); ``max_depth`` metres (beyond: a hole)."""
 
     def __init__(self, task: str | MetaWorldTask, cameras: Sequence[str] | Mapping[str, str] | None = ("wrist", "agentview"),
@@ -173,7 +173,6 @@ class MetaWorldEnv:
             raise ValueError(f"max_depth must be > 0 metres, got {max_depth}")
         self.max_depth = float(max_depth)
         self.settings = settings or RenderSettings(hidden_geom_groups=(), skybox=False)
-        self._renderer: CameraRenderer | None = None
         self._obs: np.ndarray | None = None
         self._success = False
         self._labels: np.ndarray | None = None
@@ -268,39 +267,9 @@ class MetaWorldEnv:
         mujoco.mj_forward(m, d)
 
     # ------------------------------------------------------------------ rendering
-    @property
-    def renderer(self) -> CameraRenderer:
-        if self._renderer is None:
-            if not self.cameras:
-                raise RuntimeError("this MetaWorldEnv has no cameras")
-            h, w = self.image_size
-            self._renderer = CameraRenderer(self.model, max_size=(max(h, 256), max(w, 256)), settings=self.settings)
-        return self._renderer
-
-    def intrinsics(self, size: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
-        """``{camera: 3x3 K}`` at ``size`` (default: the env's image size)."""
-        size = size or self.image_size
-        return {c: self.renderer.intrinsics(rc, size) for c, rc in self.cameras.items()}
-
-    def observe(self, scene_hook: SceneHook | None = None, size: tuple[int, int] | None = None,
-                masks: bool = False) -> Frame:
-        """Render every camera now (validated frames, far depth cut at ``max_depth``), proprio and the state;
-        ``scene_hook(scene, camera)`` as :meth:`SimEnv.observe <sawam.sim.env.SimEnv.observe>`'s."""
-        size = size or self.image_size
-        names = {rc: c for c, rc in self.cameras.items()}
-        hook = None if scene_hook is None else (lambda scene, rc: scene_hook(scene, names[rc]))
-        frames = self.renderer.render(self.data, list(self.cameras.values()), size, scene_hook=hook,
-                                      segmentation=masks)
-        rgb = {c: frames[rc][0] for c, rc in self.cameras.items()}
-        depth = {c: np.where(frames[rc][1] <= self.max_depth, frames[rc][1], 0.0).astype(np.float32)
-                 for c, rc in self.cameras.items()}
-        ext = {c: self.renderer.extrinsics(self.data, rc) for c, rc in self.cameras.items()}
-        labels = {}
-        if masks:
-            lut = self.geom_labels()
-            labels = {c: np.where(frames[rc][2] >= 0, lut[np.maximum(frames[rc][2], 0)], 0).astype(np.uint8)
-                      for c, rc in self.cameras.items()}
-        return Frame(rgb, depth, ext, self.proprio(), self.get_state(), masks=labels)
+    def depth_of(self, depth: np.ndarray) -> np.ndarray:
+        """Metric depth with everything beyond ``max_depth`` a hole (0): the workspace, not the room."""
+        return np.where(depth <= self.max_depth, depth, 0.0).astype(np.float32)
 
     def geom_labels(self) -> np.ndarray:
         """``ngeom`` uint8: the :data:`MASK_LABELS` class of every model geom (the model never changes)."""
@@ -320,9 +289,7 @@ class MetaWorldEnv:
         return self._labels
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        self.close_renderer()
         self.env.close()
 
 
