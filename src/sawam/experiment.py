@@ -148,14 +148,24 @@ def _int_at_least(text: str, low: int) -> int:
 
 
 def seed_list(text: str) -> tuple[int, ...]:
-    """``"0,1,2"`` -> ``(0, 1, 2)``: distinct integers (an ``argparse`` type)."""
+    """A list of seeds (an ``argparse`` type): ``100`` -> seed 100; ``0,1,2`` -> those; ``0-2`` -> 0, 1, 2 (an inclusive range);
+    ``0-2,10`` -> 0, 1, 2, 10. Seeds are distinct non-negative integers."""
+    seeds: list[int] = []
     try:
-        seeds = tuple(int(x) for x in text.split(",") if x.strip())
+        for part in (p.strip() for p in str(text).split(",")):
+            if not part:
+                continue
+            lo, sep, hi = part.partition("-")
+            first, last = (int(lo), int(hi)) if sep else (int(part), int(part))
+            if first < 0 or last < first:
+                raise ValueError
+            seeds += range(first, last + 1)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+        seeds = []
     if not seeds or len(set(seeds)) != len(seeds):
-        raise argparse.ArgumentTypeError(f"expected distinct seeds, got {text!r}")
-    return seeds
+        raise argparse.ArgumentTypeError(f"expected distinct non-negative seeds as S, S,S,... or FIRST-LAST "
+                                         f"(e.g. 100, 0,1,2 or 0-2), got {text!r}")
+    return tuple(seeds)
 
 
 def protocol_config(a, **kw) -> DemoConfig:

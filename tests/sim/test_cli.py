@@ -8,7 +8,8 @@ import sys
 import pytest
 
 from sawam.cli import main as sawam
-from sawam.sim.cli import _seeds, _size, build_parser, main
+from sawam.experiment import seed_list as _seeds
+from sawam.sim.cli import _size, build_parser, main
 from sawam.sim.evaluate import episode_count, episode_rows
 
 SIM_COMMANDS = ("collect", "eval", "regenerate", "robustness", "libero-eval")
@@ -43,8 +44,8 @@ def test_help_shows_one_line_and_the_default_of_every_flag(capsys):
             sawam([name, "--help"])
         assert e.value.code == 0
     text = " ".join(capsys.readouterr().out.split())
-    assert "--cameras CAMERAS comma-separated cameras: wrist (robot0_eye_in_hand), agentview, side (sideview; " \
-           "frontview for PickPlace)" in text
+    assert "--cameras CAMERAS comma-separated cameras: robosuite wrist (robot0_eye_in_hand), agentview, side " \
+           "(sideview; frontview for PickPlace); metaworld wrist (gripperPOV), agentview (corner2)" in text
     assert "(default: wrist,agentview)" in text and "(default: 64)" in text and "(default: 50)" in text
     assert "episodes per seed" in text and "(default: 0,1,2)" in text and "global sawam --threads" in text
 

@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 from ..config import INFERENCE_DTYPE_CHOICES
+from ..experiment import count, positive_int, seed_list
 from .simulators import SIMULATORS, simulator
 
 
@@ -40,47 +41,6 @@ def _size(text: str) -> tuple[int, int]:
 
 def _cams(text: str | None):
     return None if not text else tuple(c.strip() for c in text.split(",") if c.strip())
-
-
-def _seeds(text: str) -> tuple[int, ...]:
-    """A list of seeds: ``100`` -> seed 100; ``0,1,2`` -> those; ``0-2`` -> 0, 1, 2 (an inclusive range);
-    ``0-2,10`` -> 0, 1, 2, 10. Seeds are distinct non-negative integers."""
-    seeds: list[int] = []
-    try:
-        for part in (p.strip() for p in str(text).split(",")):
-            if not part:
-                continue
-            lo, sep, hi = part.partition("-")
-            first, last = (int(lo), int(hi)) if sep else (int(part), int(part))
-            if first < 0 or last < first:
-                raise ValueError
-            seeds += range(first, last + 1)
-    except ValueError:
-        seeds = []
-    if not seeds or len(set(seeds)) != len(seeds):
-        raise argparse.ArgumentTypeError(f"expected distinct non-negative seeds as S, S,S,... or FIRST-LAST "
-                                         f"(e.g. 100, 0,1,2 or 0-2), got {text!r}")
-    return tuple(seeds)
-
-
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
-    return value
-
-
-def _count(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
-    return value
 
 
 class _Help(argparse.ArgumentDefaultsHelpFormatter):
@@ -255,14 +215,14 @@ def register(subparsers) -> None:
     _sim_flag(p)
     p.add_argument("--task", required=True, help="a task of --sim: robosuite Lift, Stack, PickPlaceCan; "
                                                   "metaworld peg-insert-side, pick-place, ... (its 50 v3 tasks)")
-    p.add_argument("--episodes", type=_positive, default=50, help="successful episodes to write")
+    p.add_argument("--episodes", type=positive_int, default=50, help="successful episodes to write")
     p.add_argument("--out", help="dataset folder (default: data/TASK)")
     p.add_argument("--cameras", default="wrist,agentview", help=CAMERA_HELP)
     p.add_argument("--image-size", type=_size, default="64", metavar="N|HxW",
                    help="pixels of every camera (the tiny preset's and the demo's: 64)")
     p.add_argument("--seed", type=int, default=0, help="collection seed (attempt a plays episode_seed(SEED, a))")
     p.add_argument("--noise", type=float, default=0.05, help="expert action noise std")
-    p.add_argument("--tail", type=_count, default=10, help="steps recorded after the first success")
+    p.add_argument("--tail", type=count, default=10, help="steps recorded after the first success")
     p.add_argument("--keep-failures", action="store_true", help="also write the failed attempts")
     p.add_argument("--resume", action="store_true", help="continue an interrupted collection in --out")
     p.add_argument("--rgb-storage", choices=("video", "image"), default="video", help="how RGB frames are stored")
@@ -276,23 +236,23 @@ def register(subparsers) -> None:
     p.add_argument("--policy", required=True, help="policy folder (RUN/policy), http(s)://server, expert[:NOISE] "
                                                    "or random")
     p.add_argument("--task", required=True, help="task name (comma-separated for several)")
-    p.add_argument("--episodes", type=_positive, default=50,
+    p.add_argument("--episodes", type=positive_int, default=50,
                    help="episodes per seed (in all: episodes x number of seeds)")
-    p.add_argument("--seeds", type=_seeds, default="0,1,2",
+    p.add_argument("--seeds", type=seed_list, default="0,1,2",
                    help="run seeds: S (one seed), S,S,... or FIRST-LAST (0-2 = seeds 0, 1, 2)")
     p.add_argument("--cameras", help="cameras to render (default: the policy's); " + CAMERA_HELP)
     p.add_argument("--image-size", type=_size, default=None, metavar="N|HxW",
                    help="rendered pixels (default: the policy's; another size needs --allow-resize)")
     p.add_argument("--allow-resize", action="store_true",
                    help="let --image-size differ from the policy's (the policy resizes every frame)")
-    p.add_argument("--horizon", type=_positive, help="max steps (default: the task's)")
-    p.add_argument("--n-exec", type=_positive, help="actions executed per chunk (default: the policy's)")
-    p.add_argument("--workers", type=_count, default=1, help="parallel episode processes (0 or 1: this one)")
-    p.add_argument("--batch", type=_positive, default=1,
+    p.add_argument("--horizon", type=positive_int, help="max steps (default: the task's)")
+    p.add_argument("--n-exec", type=positive_int, help="actions executed per chunk (default: the policy's)")
+    p.add_argument("--workers", type=count, default=1, help="parallel episode processes (0 or 1: this one)")
+    p.add_argument("--batch", type=positive_int, default=1,
                    help="environments stepped in lockstep per process, their chunks predicted in one batched call "
                         "(sawam policies): the same episodes, seeds and noise; the chunks equal batch 1's up to "
                         "float rounding, which may make a trajectory diverge (docs/simulation.md, Lockstep)")
-    p.add_argument("--threads", type=_positive,
+    p.add_argument("--threads", type=positive_int,
                    help="torch threads of each episode runner (default: 1 per worker process with --workers > 1, "
                         "else the global sawam --threads); the same value gives identical results for any "
                         "--workers")
@@ -302,13 +262,13 @@ def register(subparsers) -> None:
     p.add_argument("--perturb", help="e.g. depth_holes=0.05,rgb_noise=0.02,depth_noise=0.01,camera_pos=0.01,"
                                      "camera_rot=2,light=0.5,appearance=0.6,robot_init=0.15,layout=0.06,language=1 "
                                      "(docs/simulation.md, Perturbations)")
-    p.add_argument("--videos", type=_count, default=0,
+    p.add_argument("--videos", type=count, default=0,
                    help="rollout videos of the first N episodes of each seed, into OUT/videos/ (needs --out)")
     p.add_argument("--out", help="folder for eval_TASK.json and videos/ (default: the report is only printed)")
     p.add_argument("--failure-records", metavar="DIR",
                    help="write one sawam-rollout-v1 record per rollout (grasp-time object error) for sawam failure")
     p.add_argument("--failure-camera", default="wrist", help="camera of the failure records / monitor")
-    p.add_argument("--failure-horizon", type=_positive,
+    p.add_argument("--failure-horizon", type=positive_int,
                    help="steps from the evaluated chunk to the compared frame (default: the policy's action_horizon)")
     p.add_argument("--monitor", type=float, metavar="THRESHOLD",
                    help="online early-failure monitor: flag a chunk whose object error exceeds THRESHOLD metres")
@@ -333,20 +293,20 @@ def register(subparsers) -> None:
     p.add_argument("--policy", action="append", required=True, metavar="[NAME=]SPEC",
                    help="policy folder, expert[:NOISE], random or http://server; repeat for several")
     p.add_argument("--task", required=True, help="robosuite task, e.g. Lift")
-    p.add_argument("--episodes", type=_positive, default=10, help="episodes per (axis, policy) cell and seed")
+    p.add_argument("--episodes", type=positive_int, default=10, help="episodes per (axis, policy) cell and seed")
     p.add_argument("--seed", type=int, default=100, help="run seed of the episodes (disjoint from collection's 0)")
-    p.add_argument("--seeds", type=_seeds, help="several run seeds (S,S,... or FIRST-LAST, e.g. 200-202): one "
+    p.add_argument("--seeds", type=seed_list, help="several run seeds (S,S,... or FIRST-LAST, e.g. 200-202): one "
                                                 "sub-folder OUT/seed-S each, pooled into one table; overrides --seed")
     p.add_argument("--axes", help="comma-separated axes besides nominal (default: all the simulator supports; "
                                   "robosuite: camera, lighting, appearance, sensor, robot_init, layout, language; "
                                   "metaworld: camera, lighting, sensor)")
     p.add_argument("--axis", action="append", default=[], metavar="NAME:SPEC",
                    help="define or override an axis, e.g. camera:camera_pos=0.05,camera_rot=5")
-    p.add_argument("--horizon", type=_positive, help="max steps (default: the task's)")
-    p.add_argument("--threads", type=_positive, default=1, help="torch threads per episode runner (the same value: "
+    p.add_argument("--horizon", type=positive_int, help="max steps (default: the task's)")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch threads per episode runner (the same value: "
                                                                 "identical results for any --workers)")
-    p.add_argument("--workers", type=_count, default=1, help="parallel episode processes per cell")
-    p.add_argument("--batch", type=_positive, default=1,
+    p.add_argument("--workers", type=count, default=1, help="parallel episode processes per cell")
+    p.add_argument("--batch", type=positive_int, default=1,
                    help="environments in lockstep per process (as sawam eval --batch)")
     p.add_argument("--out", required=True, help="folder for robustness.json/.md/.png and cells/")
     p.add_argument("--failure-records", action="store_true", help="also write each episode's failure record "
@@ -361,7 +321,7 @@ def register(subparsers) -> None:
     p.add_argument("--suite", required=True, help="libero_spatial | libero_object | libero_goal | libero_10")
     p.add_argument("--policy-url", default="http://127.0.0.1:8777", help="the policy server (sawam serve)")
     p.add_argument("--libero-python", help="python of the LIBERO environment (default: $SAWAM_LIBERO_PYTHON)")
-    p.add_argument("--trials", type=_positive, default=50, help="episodes per task and seed")
+    p.add_argument("--trials", type=positive_int, default=50, help="episodes per task and seed")
     p.add_argument("--seeds", default="195,196,197", help="comma-separated run seeds")
     p.add_argument("--tasks", help="task indices, e.g. 0,1 (default: all 10)")
     p.add_argument("--out", default="results/libero", help="results folder")
