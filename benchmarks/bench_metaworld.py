@@ -24,6 +24,7 @@ import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+from sawam.experiment import seed_list  # noqa: E402
 from sawam.sim.metaworld import MAX_PATH_LENGTH, MetaWorldEnv, task_names  # noqa: E402
 from sawam.sim.render import RenderSettings  # noqa: E402
 
@@ -81,11 +82,6 @@ def bench_experts(tasks: list[str], seeds: list[int]) -> dict:
     return out
 
 
-def _seeds(text: str) -> list[int]:
-    lo, _, hi = text.partition("-")
-    return list(range(int(lo), int(hi) + 1)) if hi else [int(s) for s in text.split(",")]
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="mode", required=True)
@@ -103,7 +99,7 @@ def main(argv=None) -> int:
         res = bench_render(a.task, a.steps, a.repeats)
         print(json.dumps(res["median_steps_per_s"]))
     else:
-        res = bench_experts(task_names() if a.tasks == "all" else a.tasks.split(","), _seeds(a.seeds))
+        res = bench_experts(task_names() if a.tasks == "all" else a.tasks.split(","), seed_list(a.seeds))
     if a.json:
         with open(a.json, "w") as f:
             json.dump(res, f, indent=1)

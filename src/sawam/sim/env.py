@@ -100,14 +100,29 @@ def controller_config() -> dict:
 
 class CameraEnv:
     """What every sawam simulator env shares: its cameras (``cameras``: sawam name -> model camera, ``image_size``,
-    ``settings``), one :class:`CameraRenderer` made on first use, and :meth:`observe`. A subclass has ``model`` /
-    ``data`` (MuJoCo's), ``proprio()``, ``get_state()``, ``geom_labels()`` (the :data:`MASK_LABELS` class of every
-    geom) and may post-process depth (:meth:`depth_of`)."""
+    ``settings``), one :class:`CameraRenderer` made on first use, :meth:`observe`, the task's instruction and the
+    model's fingerprint. A subclass has ``spec`` (with ``instruction``), ``model`` / ``data`` (MuJoCo's),
+    ``proprio()``, ``get_state()``, ``geom_labels()`` (the :data:`MASK_LABELS` class of every geom) and may
+    post-process depth (:meth:`depth_of`)."""
 
     cameras: dict[str, str]
     image_size: tuple[int, int]
     settings: RenderSettings
+    spec: Any
     _renderer: CameraRenderer | None = None
+
+    @property
+    def instruction(self) -> str:
+        return self.spec.instruction
+
+    def model_fingerprint(self) -> str:
+        """Hash of the model's sizes and geometry: a replayed state needs the same model."""
+        m = self.model
+        h = hashlib.sha256()
+        for arr in (m.geom_size, m.body_pos, m.geom_rgba, m.body_mass):
+            h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+        h.update(f"{m.nq},{m.nv},{m.nu},{m.ngeom}".encode())
+        return h.hexdigest()[:16]
 
     @property
     def renderer(self) -> CameraRenderer:
@@ -184,25 +199,12 @@ class SimEnv(CameraEnv):
 
     # ------------------------------------------------------------------ simulation
     @property
-    def instruction(self) -> str:
-        return self.spec.instruction
-
-    @property
     def model(self):
         return self.env.sim.model._model
 
     @property
     def data(self):
         return self.env.sim.data._data
-
-    def model_fingerprint(self) -> str:
-        """Hash of the model's sizes and geometry: a replayed state needs the same model."""
-        m = self.model
-        h = hashlib.sha256()
-        for arr in (m.geom_size, m.body_pos, m.geom_rgba, m.body_mass):
-            h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
-        h.update(f"{m.nq},{m.nv},{m.nu},{m.ngeom}".encode())
-        return h.hexdigest()[:16]
 
     def reset(self, seed: int | None = None, joint_offset: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Reset to a seeded initial state (None: continue robosuite's generator). ``joint_offset`` (radians,

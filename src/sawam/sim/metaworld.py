@@ -32,7 +32,6 @@ rest.
 """
 from __future__ import annotations
 
-import hashlib
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -180,25 +179,12 @@ class MetaWorldEnv(CameraEnv):
 
     # ------------------------------------------------------------------ simulation
     @property
-    def instruction(self) -> str:
-        return self.spec.instruction
-
-    @property
     def model(self):
         return self.env.model
 
     @property
     def data(self):
         return self.env.data
-
-    def model_fingerprint(self) -> str:
-        """Hash of the model's sizes and geometry: a replayed state needs the same model."""
-        m = self.model
-        h = hashlib.sha256()
-        for arr in (m.geom_size, m.body_pos, m.geom_rgba, m.body_mass):
-            h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
-        h.update(f"{m.nq},{m.nv},{m.nu},{m.ngeom}".encode())
-        return h.hexdigest()[:16]
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         """Reset with the object and goal drawn by ``seed`` (None: continue the env's generator); the 39-D
