@@ -9,7 +9,16 @@ import torch
 from sklearn.metrics import roc_auc_score
 
 from sawam.images import center_crop
-from sawam.sim.failure import FailureMonitor, backproject, object_error, pixel_rays, roc_report, view_intrinsics
+from sawam.sim.failure import (
+    FailureMonitor,
+    backproject,
+    bootstrap_auc,
+    held_out_threshold,
+    object_error,
+    pixel_rays,
+    roc_report,
+    view_intrinsics,
+)
 from sawam.sim.records import iter_records, read_record, write_record
 
 K = np.array([[30.0, 0.0, 15.5], [0.0, 28.0, 11.5], [0.0, 0.0, 1.0]])
@@ -155,3 +164,88 @@ def test_failure_cli_report(tmp_path, capsys):
     res = json.loads((rep / "results.json").read_text())
     assert len(res["rollouts"]) == 12 and res["rollouts"][0]["task"] == "PnP"
     assert "AUC" in (rep / "summary.md").read_text()
+
+
+def test_bootstrap_auc_covers_the_binormal_auc():
+    """Failures' errors N(1, 1), successes' N(0, 1): the AUC is Phi(1 / sqrt 2) = 0.7602; the bootstrap
+    interval holds it and is as wide as the Hanley-McNeil standard error says (+-1.96 SE)."""
+    rng = np.random.default_rng(7)
+    n = 400
+    errors = np.concatenate([rng.normal(1.0, 1.0, n), rng.normal(0.0, 1.0, n), [np.nan] * 5])
+    success = np.concatenate([np.zeros(n, bool), np.ones(n, bool), np.ones(5, bool)])
+    b = bootstrap_auc(errors, success, n=500, seed=3)
+    truth = 0.5 * math.erfc(-1 / 2)  # Phi(1/sqrt 2)
+    a = b["auc"]
+    q1, q2 = a / (2 - a), 2 * a * a / (1 + a)
+    se = math.sqrt((a * (1 - a) + (n - 1) * (q1 - a * a) + (n - 1) * (q2 - a * a)) / (n * n))
+    assert b["ci"][0] < truth < b["ci"][1] and b["ci"][0] < a < b["ci"][1]
+    assert b["ci"][1] - b["ci"][0] == pytest.approx(2 * 1.96 * se, rel=0.2)
+    assert b["resamples"] == 500 and b["skipped"] == 0 and b["p_value"] < 1e-20
+    assert bootstrap_auc(errors, success, n=500, seed=3) == b  # seeded
+    assert bootstrap_auc(errors, success, n=500, seed=4)["ci"] != b["ci"]
+
+
+def test_bootstrap_auc_of_separated_classes_and_its_p_value():
+    """Perfect separation: every resample has AUC 1. The p-value is the Mann-Whitney test's (scipy)."""
+    from scipy.stats import mannwhitneyu
+
+    b = bootstrap_auc([0.1, 0.2, 0.3, 0.8, 0.9], [True, True, True, False, False], n=200, seed=0)
+    assert b["auc"] == 1.0 and b["ci"] == [1.0, 1.0] and b["skipped"] > 0 and b["resamples"] + b["skipped"] == 200
+    rng = np.random.default_rng(1)
+    e, s = rng.normal(0, 1, 60), rng.random(60) < 0.5
+    e[~s] += 0.6
+    ref = mannwhitneyu(e[~s], e[s], alternative="two-sided", method="asymptotic", use_continuity=False).pvalue
+    assert bootstrap_auc(e, s, n=10)["p_value"] == pytest.approx(ref, rel=1e-9)
+    with pytest.raises(ValueError, match="both successes and failures"):
+        bootstrap_auc([0.1, 0.2], [True, True])
+
+
+def test_held_out_threshold_counts_the_other_rollouts():
+    """Choosing side: successes 0.1-0.4 (one at 0.9), failures 0.5-0.8; at target FPR 0.2 the threshold is
+    0.5 (flags 4/4 failures and 1/5 successes). Scored side: failures 0.45, 0.6, 0.7 and successes 0.2, 0.55,
+    0.3, 0.35 -> 2/3 detected, 1/4 false positives."""
+    choose_e = [0.1, 0.2, 0.3, 0.4, 0.9, 0.5, 0.6, 0.7, 0.8]
+    choose_s = [True] * 5 + [False] * 4
+    score_e = [0.45, 0.6, 0.7, 0.2, 0.55, 0.3, 0.35, math.nan]
+    score_s = [False, False, False, True, True, True, True, False]
+    h = held_out_threshold(choose_e + score_e, choose_s + score_s, [True] * 9 + [False] * 8, fpr=0.2)
+    assert h["threshold"] == pytest.approx(0.5) and h["chosen_on"]["tpr"] == 1.0
+    assert h["chosen_on"]["fpr"] == pytest.approx(0.2)
+    assert h["tpr"] == pytest.approx(2 / 3) and h["fpr"] == pytest.approx(0.25)
+    assert (h["n_failure"], h["n_success"]) == (3, 4)
+    with pytest.raises(ValueError, match="scored rollouts need both"):
+        held_out_threshold([0.1, 0.9, 0.2], [True, False, True], [True, True, False])
+
+
+def test_failure_cli_reanalyses_a_stored_report(tmp_path, capsys):
+    """A report's results.json (per-rollout errors with run seeds, no arrays) is re-read: the bootstrap and
+    the cross-seed threshold come from it; another --method than the stored one is refused."""
+    from sawam.analysis.cli import register
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for seed in (300, 301):
+        for i in range(40):
+            ok = i % 3 != 0
+            rows.append({"success": ok, "error": float(rng.normal(0.03 if ok else 0.06, 0.01)), "seed": seed})
+    rows.append({"success": False, "error": None, "seed": 301})
+    stored = tmp_path / "results.json"
+    stored.write_text(json.dumps({"method": "pixel", "reduce": "mean", "rollouts": rows}))
+    parser = argparse.ArgumentParser(prog="sawam")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["failure", "--rollouts", str(stored), "--out", str(tmp_path / "rep"),
+                              "--bootstrap", "300", "--threshold-from", "300"])
+    assert args.fn(args) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-2])
+    e = [r["error"] for r in rows[:-1]]
+    s = [r["success"] for r in rows[:-1]]
+    assert out["auc"] == pytest.approx(roc_auc_score([not x for x in s], e))
+    assert out["auc_bootstrap"] == bootstrap_auc(e, s, n=300, seed=0)
+    split = out["held_out_threshold"]
+    assert [x["chosen_on_seeds"] for x in split] == [[300], [301]]
+    assert split[0]["tpr"] == held_out_threshold(e, s, [r["seed"] == 300 for r in rows[:-1]])["tpr"]
+    assert "Threshold chosen on other rollouts" in (tmp_path / "rep" / "summary.md").read_text()
+    for bad in (["--method", "chamfer"], ["--threshold-from", "300,301"], ["--threshold-from", "5"]):
+        args = parser.parse_args(["failure", "--rollouts", str(stored), "--out", str(tmp_path / "r2"), *bad])
+        with pytest.raises(ValueError, match="--method|--threshold-from"):
+            args.fn(args)

@@ -5,6 +5,7 @@
     sawam worldmodel --policy DIR [--policy DIR2 ...] --data DATASET --out DIR [--samples 64]
                      [--episodes 3,7] [--lpips-backbone alexnet-owt-*.pth --lpips-linear alex.pth]
     sawam failure --rollouts DIR_OR_FILE [...] --out DIR [--fpr 0.13] [--method pixel|chamfer|centroid]
+                  [--bootstrap 2000 [--bootstrap-seed 0]] [--threshold-from 300]
     sawam attribution --policy DIR --task Lift --out DIR [--episodes 8] [--seed 100] [--steps 0,8,16]
     sawam ablate --out runs/ablate --steps 1000 --eval-episodes 20 [--data DATASET] [--variants rgb_only,log]
                  [--train-seeds 0,1,2]
@@ -185,6 +186,11 @@ def cmd_failure(args) -> int:
     records = list(iter_records(*args.rollouts))
     if not records:
         raise ValueError(f"no rollout records (*.npz, *.json) in {args.rollouts}")
+    for r in records:
+        stored = {k: r.meta[k] for k in ("method", "reduce") if r.pred_depth is None and k in r.meta}
+        if stored and stored != {k: getattr(args, k) for k in stored}:
+            raise ValueError(f"{r.path}: its error was scored with {stored}; pass the same --method / --reduce "
+                             f"(only records with arrays can be re-scored)")
     errors = [r.error(args.method, args.reduce, args.min_pixels) for r in records]
     success = [r.success for r in records]
     finite = [s for s, e in zip(success, errors) if math.isfinite(e)]
@@ -200,6 +206,9 @@ def cmd_failure(args) -> int:
                f"{'successes' if finite and all(finite) else 'failures'} (ROC needs both outcomes); "
                f"{len(records) - len(finite)} rollouts have no valid object pixels or no grasp attempt.")
         rep.section("Failure detection", why + "\n")
+    extra = _failure_uncertainty(args, records, errors, success) if roc is not None else {}
+    for title, body in extra.pop("_sections", []):
+        rep.section(title, body)
     rep.image(plots.plot_error_box(errors, success, rep.path("box.png")), "object-region 3D error: success vs failure")
     if roc is not None:
         rep.image(plots.plot_roc(roc, rep.path("roc.png")), "ROC of failure detection")
@@ -221,7 +230,7 @@ def cmd_failure(args) -> int:
            for r, e in zip(records, errors)]
     out = rep.write({"method": args.method, "reduce": args.reduce, "roc": roc, "auc": roc and roc["auc"],
                      "auc_unavailable": why, "n": len(records), "n_success": sum(success),
-                     "n_finite": len(finite), "rollouts": per})
+                     "n_finite": len(finite), **extra, "rollouts": per})
     if roc is None:
         print(why)
         print(json.dumps({"auc": None, "reason": why}))
@@ -229,9 +238,51 @@ def cmd_failure(args) -> int:
         print(markdown_roc(roc))
         op = roc["operating_point"]
         print(json.dumps({"auc": roc["auc"], "detection_at_fpr": op["tpr"], "fpr": op["fpr"],
-                          "threshold": op["threshold"]}))
+                          "threshold": op["threshold"], **extra}))
     print(f"report: {out}")
     return 0
+
+
+def _failure_uncertainty(args, records, errors, success) -> dict:
+    """``--bootstrap N``: the AUC's percentile interval over resampled rollouts; ``--threshold-from SEEDS``: the
+    operating point chosen on the rollouts of those run seeds, scored on the others, and the other way round."""
+    from ..sim.failure import bootstrap_auc, held_out_threshold
+
+    out, sections = {}, []
+    if args.bootstrap:
+        b = bootstrap_auc(errors, success, n=args.bootstrap, seed=args.bootstrap_seed)
+        out["auc_bootstrap"] = b
+        sections.append(("AUC interval", f"AUC {b['auc']:.3f}, {b['level']:.0%} percentile bootstrap interval "
+                         f"[{b['ci'][0]:.3f}, {b['ci'][1]:.3f}] ({b['resamples']} resamples of the scored rollouts "
+                         f"with replacement, seed {b['seed']}; {b['skipped']} without both outcomes skipped); AUC = 0.5 "
+                         f"rejected at p = {b['p_value']:.2g} (Mann-Whitney, normal approximation).\n"))
+    if args.threshold_from:
+        seeds = [r.meta.get("seed") for r in records]
+        if any(s is None for s in seeds):
+            raise ValueError("--threshold-from needs each rollout record's run seed (meta 'seed'); "
+                             f"{sum(s is None for s in seeds)} records have none")
+        chosen = set(args.threshold_from)
+        missing = chosen - set(seeds)
+        if missing or chosen >= set(seeds):
+            raise ValueError(f"--threshold-from {sorted(chosen)}: the records' run seeds are {sorted(set(seeds))}; "
+                             "name some of them, not all")
+        rows, splits = [], []
+        for choose in ([s in chosen for s in seeds], [s not in chosen for s in seeds]):
+            h = held_out_threshold(errors, success, choose, fpr=args.fpr)
+            on = sorted({s for s, c in zip(seeds, choose) if c})
+            scored = sorted({s for s, c in zip(seeds, choose) if not c})
+            splits.append({"chosen_on_seeds": on, "scored_on_seeds": scored, **h})
+            rows.append(f"| {', '.join(map(str, on))} | {h['threshold']:.4g} m | {h['chosen_on']['tpr']:.1%} @ "
+                        f"{h['chosen_on']['fpr']:.1%} | {', '.join(map(str, scored))} | {h['n_failure']} / "
+                        f"{h['n_success']} | {h['tpr']:.1%} | {h['fpr']:.1%} |")
+        out["held_out_threshold"] = splits
+        sections.append(("Threshold chosen on other rollouts", "Threshold at target FPR "
+                         f"{args.fpr:.1%} chosen on one set of run seeds, detection and false positives counted on "
+                         "the other (flag when error >= threshold).\n\n| chosen on seeds | threshold | there | "
+                         "scored on seeds | failures / successes | detected | false positives |\n"
+                         "|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n"))
+    out["_sections"] = sections
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- attribution
@@ -349,6 +400,12 @@ def register(subparsers) -> None:
                    help="fewer valid object pixels: NaN error, left out" + DEFAULT)
     p.add_argument("--examples", type=count, default=4,
                    help="lowest / highest error rollouts shown in the example figure" + DEFAULT)
+    p.add_argument("--bootstrap", type=count, default=0, metavar="N",
+                   help="percentile bootstrap interval of the AUC from N resamples of the rollouts (0: none)" + DEFAULT)
+    p.add_argument("--bootstrap-seed", type=int, default=0, help="seed of the bootstrap resamples" + DEFAULT)
+    p.add_argument("--threshold-from", type=seed_list, metavar="SEEDS",
+                   help="choose the operating point on the rollouts of these run seeds (comma list) and count "
+                        "detection / false positives on the others, then the other way round")
     p.set_defaults(fn=cmd_failure)
 
     p = _command(subparsers, "attribution", "which inputs (cameras, depth, proprio) move the predicted actions")

@@ -19,7 +19,9 @@ callers can pass world-frame records unchanged). The predicted depth must be in 
 mask and ``K`` describe: :func:`view_intrinsics` gives ``K`` after the policy's resize / centre crop.
 
 Detection (:func:`roc_report`): a failure is the positive class and the error the score, so "flag the
-rollout when error >= threshold"; scikit-learn's ``roc_curve`` / ``roc_auc_score``.
+rollout when error >= threshold"; scikit-learn's ``roc_curve`` / ``roc_auc_score``. Its uncertainty:
+:func:`bootstrap_auc` (percentile bootstrap over rollouts); an operating point scored on rollouts it was not
+chosen on: :func:`held_out_threshold`.
 """
 from __future__ import annotations
 
@@ -160,6 +162,63 @@ def roc_report(errors: Sequence[float], success: Sequence[bool], fpr: float = 0.
             "detection_at_fpr": float(t[i]), "n": int(len(e)), "n_success": int(s.sum()),
             "n_failure": int((~s).sum()), "dropped": int((~keep).sum()),
             "success_error": stats(e[s]), "failure_error": stats(e[~s])}
+
+
+def bootstrap_auc(errors: Sequence[float], success: Sequence[bool], n: int = 2000, seed: int = 0,
+                  level: float = 0.95) -> dict[str, Any]:
+    """Percentile bootstrap interval of the failure-detection AUC (:func:`roc_report`): the rollouts with a
+    finite error are resampled with replacement ``n`` times (``numpy.random.default_rng(seed)``), the AUC
+    recomputed on each, and the ``(1 - level) / 2`` and ``(1 + level) / 2`` percentiles taken. A resample
+    without both outcomes has no AUC and is skipped (``skipped``). Returns ``auc`` (on all rollouts), ``ci``,
+    ``resamples``, ``skipped``, ``seed``, ``level`` and ``p_value``: the two-sided p of AUC = 0.5 (the
+    Mann-Whitney U test, normal approximation without tie correction: ``z = (AUC - 1/2) / sqrt((n1 + n0 + 1) /
+    (12 n1 n0))``)."""
+    from sklearn.metrics import roc_auc_score
+
+    if not (isinstance(n, int) and n >= 1) or not 0 < level < 1:
+        raise ValueError(f"bootstrap_auc: needs n >= 1 resamples and 0 < level < 1, got n={n!r}, level={level!r}")
+    e, s = np.asarray(errors, np.float64), np.asarray(success, bool)
+    if e.shape != s.shape or e.ndim != 1:
+        raise ValueError(f"errors {e.shape} and success {s.shape} must be equal-length 1-D sequences")
+    keep = np.isfinite(e)
+    y, e = (~s[keep]).astype(int), e[keep]
+    if y.all() or not y.any():
+        raise ValueError(f"bootstrap_auc needs both successes and failures with a finite error; got "
+                         f"{int((y == 0).sum())} successes and {int(y.sum())} failures")
+    rng, aucs = np.random.default_rng(seed), []
+    for _ in range(n):
+        i = rng.integers(0, len(e), len(e))
+        if 0 < y[i].sum() < len(i):
+            aucs.append(roc_auc_score(y[i], e[i]))
+    if not aucs:
+        raise ValueError(f"bootstrap_auc: none of the {n} resamples had both outcomes")
+    lo, hi = np.percentile(aucs, [50 * (1 - level), 50 * (1 + level)])
+    auc, n1, n0 = float(roc_auc_score(y, e)), int(y.sum()), int((y == 0).sum())
+    z = (auc - 0.5) / math.sqrt((n1 + n0 + 1) / (12 * n1 * n0))
+    return {"auc": auc, "ci": [float(lo), float(hi)], "resamples": len(aucs), "skipped": n - len(aucs),
+            "seed": seed, "level": level, "p_value": math.erfc(abs(z) / math.sqrt(2))}
+
+
+def held_out_threshold(errors: Sequence[float], success: Sequence[bool], choose: Sequence[bool],
+                       fpr: float = 0.13) -> dict[str, Any]:
+    """The operating point chosen on some rollouts and scored on the others: the threshold of
+    :func:`roc_report` at target ``fpr`` over the rollouts where ``choose`` is True, then, on the rollouts where
+    it is False, the share of failures flagged (``tpr``: error >= threshold) and of successes flagged
+    (``fpr``). Rollouts with a NaN error are left out of both sides. Returns ``threshold``,
+    ``chosen_on`` (the operating point on the choosing rollouts), ``tpr``, ``fpr``, ``n_failure``,
+    ``n_success`` (scored side)."""
+    e, s, c = (np.asarray(errors, np.float64), np.asarray(success, bool), np.asarray(choose, bool))
+    if not (e.shape == s.shape == c.shape) or e.ndim != 1:
+        raise ValueError(f"errors {e.shape}, success {s.shape} and choose {c.shape} must be equal-length 1-D")
+    op = roc_report(e[c], s[c], fpr=fpr)["operating_point"]
+    keep = ~c & np.isfinite(e)
+    e, s = e[keep], s[keep]
+    if s.all() or (~s).all():
+        raise ValueError(f"held_out_threshold: the scored rollouts need both outcomes with a finite error; got "
+                         f"{int(s.sum())} successes and {int((~s).sum())} failures")
+    flag = e >= op["threshold"]
+    return {"threshold": op["threshold"], "chosen_on": op, "tpr": float(flag[~s].mean()),
+            "fpr": float(flag[s].mean()), "n_failure": int((~s).sum()), "n_success": int(s.sum())}
 
 
 def markdown_roc(rep: Mapping[str, Any], unit: str = "m") -> str:

@@ -19,7 +19,9 @@ One file per closed-loop rollout, written by the evaluator, read by ``sawam fail
 
 ``<name>.json``: an error computed online (e.g. by :class:`~sawam.sim.failure.FailureMonitor`):
 ``{"format": "sawam-rollout-v1", "success": bool, "object_error": float | null, ...meta}``, or a list of
-such objects (or ``{"rollouts": [...]}``) in one file.
+such objects (or ``{"rollouts": [...]}``) in one file. A ``sawam failure`` report's ``results.json`` is such a
+file (its rollouts carry ``error``, scored with its top-level ``method`` / ``reduce``, kept in each record's
+``meta``), so a report can be re-analysed without the arrays.
 """
 from __future__ import annotations
 
@@ -144,12 +146,13 @@ def read_record(path: str | os.PathLike) -> list[RolloutRecord]:
     if path.suffix == ".json":
         data = json.loads(path.read_text())
         items = data.get("rollouts", [data]) if isinstance(data, dict) else data
+        scored = {k: data[k] for k in ("method", "reduce") if isinstance(data, dict) and "rollouts" in data and k in data}
         out = []
         for i, item in enumerate(items):
             if "success" not in item:
                 raise ValueError(f"{path}: rollout {i} has no 'success'")
-            meta = {k: v for k, v in item.items() if k not in ("success", "object_error")}
-            err = item.get("object_error")
+            meta = {**{k: v for k, v in item.items() if k not in ("success", "object_error", "error")}, **scored}
+            err = item.get("object_error", item.get("error"))
             out.append(RolloutRecord(bool(item["success"]), object_error=math.nan if err is None else float(err),
                                      meta=meta, path=f"{path}#{i}"))
         return out
