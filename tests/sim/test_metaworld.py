@@ -155,3 +155,30 @@ def test_the_expert_policy_follows_the_seeding_contract(env):
             expert.attach(other)
     finally:
         other.close()
+
+
+def test_every_fixed_camera_renders_upright_and_consistent_with_its_extrinsics():
+    """Meta-World's corner cameras are defined upside down; after the turn, every camera's image-down axis points
+    down in the world (or is level), and the hand's world position projects, through the frame's own intrinsics
+    and extrinsics, onto pixels the segmentation labels as the gripper: image and camera model agree."""
+    from sawam.sim.render import project
+
+    cams = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper")
+    env = MetaWorldEnv("reach", cameras=cams, image_size=(64, 64))
+    try:
+        assert set(env.turned) == {"corner", "corner2", "corner3", "corner4"}
+        env.reset(seed=2)
+        f = env.observe(masks=True)
+        k = env.intrinsics()
+        hand = env.raw_obs[:3]
+        for cam in cams:
+            assert f.extrinsics[cam][2, 1] < 0.1, cam  # image rows run downwards in the world
+            if cam == "topview":
+                continue  # looks straight down: rows run along the table
+            (uv,), (z,) = project(hand[None], k[cam], f.extrinsics[cam])
+            u, v = np.round(uv).astype(int)
+            assert z > 0 and 0 <= u < 64 and 0 <= v < 64, (cam, uv)
+            window = f.masks[cam][max(v - 3, 0):v + 4, max(u - 3, 0):u + 4]
+            assert (window == MASK_LABELS["gripper"]).any(), (cam, uv)
+    finally:
+        env.close()

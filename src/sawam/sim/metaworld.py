@@ -22,7 +22,9 @@ opening (1, 0 closed .. 1 open; Meta-World's normalised claw distance).
 
 Cameras: sawam names ``wrist`` (MuJoCo ``gripperPOV``) and ``agentview`` (``corner2``, a fixed third-person view of
 the table), or any MuJoCo camera of the model by name (``corner``, ``corner3``, ``corner4``, ``topview``,
-``behindGripper``, ``gripperPOV``), or ``name=mujoco_camera``. The floor and walls (geom group 0) are drawn, unlike
+``behindGripper``, ``gripperPOV``), or ``name=mujoco_camera``. Meta-World defines its ``corner`` cameras upside down
+(their image-up axis points below the horizon): :func:`upright_cameras` turns them by 180 degrees about the
+optical axis, so every image is upright (``env.turned`` names them). The floor and walls (geom group 0) are drawn, unlike
 robosuite's collision geoms; the skybox is not (it would draw the sky at ~75 m). Depth beyond ``max_depth`` (default 3 m: the workspace is within ~2 m of every fixed
 camera) is reported as a hole (0), so the depth codec's bounds describe the workspace, not the room.
 
@@ -150,6 +152,30 @@ def metaworld_task(name: str, horizon: int | None = None) -> MetaWorldTask:
     return MetaWorldTask(base, INSTRUCTIONS[base], group, h)
 
 
+def upright_cameras(model, data, names) -> list[str]:
+    """Turn each named camera whose image would be upside down (its image-up axis pointing below the horizon:
+    Meta-World's ``corner`` cameras are defined so) by 180 degrees about its optical axis, in ``model``: the
+    images come out upright and the intrinsics and extrinsics stay consistent with them. Returns the names
+    turned. Cameras looking straight down (``topview``) or moving with the hand are left as they are."""
+    import mujoco
+
+    mujoco.mj_kinematics(model, data)
+    turned, half_turn = [], np.array([0.0, 0.0, 0.0, 1.0])  # w, x, y, z: 180 degrees about the camera's z
+    for name in dict.fromkeys(names):
+        cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
+        if cid < 0:
+            continue  # the renderer names a missing camera with the model's list
+        up = np.asarray(data.cam_xmat[cid]).reshape(3, 3)[:, 1]
+        if up[2] < -0.1:
+            q = np.empty(4)
+            mujoco.mju_mulQuat(q, np.array(model.cam_quat[cid], dtype=np.float64), half_turn)
+            model.cam_quat[cid] = q
+            turned.append(name)
+    if turned:
+        mujoco.mj_kinematics(model, data)
+    return turned
+
+
 class MetaWorldEnv(CameraEnv):
     """``cameras``: see the module docstring; ``image_size`` (H, W); ``max_depth`` metres (beyond: a hole)."""
 
@@ -167,6 +193,7 @@ class MetaWorldEnv(CameraEnv):
         self.env.max_path_length = MAX_PATH_LENGTH
         self._expert = ENV_POLICY_MAP[f"{self.spec.name}-v3"]()
         self.cameras = self.spec.camera_map(cameras) if cameras is not None and len(cameras) else {}
+        self.turned = upright_cameras(self.model, self.data, self.cameras.values())
         self.image_size = (int(image_size[0]), int(image_size[1]))
         if not max_depth > 0:
             raise ValueError(f"max_depth must be > 0 metres, got {max_depth}")
