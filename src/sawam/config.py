@@ -276,6 +276,9 @@ class TrainConfig:
     betas: tuple[float, float] = (0.9, 0.99)
     eps: float = 1e-8
     grad_clip: float = 1.0
+    # exponential moving average of the weights (sawam.train.ema): the exported policy and validation use it, the
+    # checkpoints keep the raw weights too; 0 = off (no preset turns it on until it is measured to help)
+    ema_decay: float = 0.0
     warmup_steps: int = 1000
     decay_until: int = 30000
     min_factor: float = 0.3
@@ -309,6 +312,7 @@ class TrainConfig:
     def validate(self) -> None:
         _check(self.lr > 0 and self.eps > 0 and self.grad_clip >= 0, "train: lr, eps must be > 0, grad_clip >= 0")
         _check(all(0 <= b < 1 for b in self.betas), "train.betas must lie in [0,1)")
+        _check(0 <= self.ema_decay < 1, f"train.ema_decay must lie in [0,1) (0: off), got {self.ema_decay!r}")
         _check(0 <= self.min_factor <= 1 and self.final_drop >= 1,
                f"train: need 0 <= min_factor <= 1 and final_drop >= 1, got min_factor={self.min_factor!r}, "
                f"final_drop={self.final_drop!r}")

@@ -157,6 +157,26 @@ def test_two_process_fsdp_matches_one_process(runs):
     assert all(torch.equal(exported[k], full[k]) for k in full)  # policy/ holds the gathered weights
 
 
+def test_the_weights_average_under_fsdp_equals_one_process(tmp_path):
+    """train.ema_decay with 2 FSDP processes: the average kept sharded in the optimizer state, gathered into the
+    exported policy and into the sharded checkpoint, equals the one-process run's (checkpoints keep raw weights)."""
+    ema, data = ["--set", "train.ema_decay=0.5"], tmp_path / "lift"
+    with LeRobotWriter(data, fps=20, rgb_storage="image") as w:
+        for ep in make_episodes(4, steps=12, size=32):
+            w.add_episode(ep)
+    one, two = tmp_path / "one", tmp_path / "two"
+    _run(_train(data, one, 1, *ema, steps=2))
+    _run(_train(data, two, 2, *ema, steps=2))
+    a = SAWAMPolicy.from_pretrained(one / "policy").denoiser.state_dict()
+    b = SAWAMPolicy.from_pretrained(two / "policy").denoiser.state_dict()
+    assert _worst(b, a) < 1e-5
+    raw = _sharded_model(two, 2)
+    assert _worst(raw, read_safetensors(_step_dir(one, 2) / "model.safetensors")) < 1e-5
+    assert any(not torch.allclose(b[k], raw[k], atol=1e-7) for k in raw)  # the policy is not the raw weights
+    state = fsdp.read_sharded(_step_dir(two, 2))
+    assert any(k.endswith("ema") for k in state), sorted(state)[:8]  # the average rides in the optimizer shards
+
+
 def test_fsdp_sigkill_then_resume_continues_exactly(runs):
     assert "resumed" in runs["resumed"]
     a, b = fsdp.read_sharded(_step_dir(runs["two"], STEPS)), fsdp.read_sharded(_step_dir(runs["killed"], STEPS))

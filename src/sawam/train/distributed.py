@@ -20,7 +20,12 @@ from typing import Any
 import torch
 import torch.distributed as tdist
 from torch import nn
-from torch.distributed.checkpoint.state_dict import StateDictOptions, get_state_dict, set_state_dict
+from torch.distributed.checkpoint.state_dict import (
+    StateDictOptions,
+    get_model_state_dict,
+    get_state_dict,
+    set_state_dict,
+)
 from torch.distributed.fsdp import FSDPModule
 from torch.nn.parallel import DistributedDataParallel
 
@@ -111,6 +116,14 @@ def full_state(model: nn.Module, optimizer: torch.optim.Optimizer, info: DistInf
     if not info.enabled:
         return model.state_dict(), optimizer.state_dict()
     return get_state_dict(_inner(model), optimizer, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
+
+
+def full_weights(model: nn.Module, info: DistInfo) -> dict[str, torch.Tensor]:
+    """Unsharded copies of the trainable module's weights (collective when distributed; ``{}`` off rank 0 under
+    FSDP): what it holds now, kept when its parameters change afterwards."""
+    if not info.enabled:
+        return {k: v.detach().clone() for k, v in model.state_dict().items()}
+    return get_model_state_dict(_inner(model), options=StateDictOptions(full_state_dict=True, cpu_offload=True))
 
 
 def _by_name(optim_state: dict, model: nn.Module, optimizer: torch.optim.Optimizer) -> dict:

@@ -26,6 +26,7 @@ import math
 import time
 import warnings
 from collections.abc import Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,12 +40,14 @@ from ..compiling import enable_cache as enable_compile_cache
 from ..config import SAWAMConfig
 from ..models.fast_dit import compile_blocks
 from . import checkpoint as ckpt
+from . import ema
 from . import run as run_state
 from .distributed import (
     DistInfo,
     Parallel,
     all_mean,
     barrier,
+    full_weights,
     gather_objects,
     init_distributed,
     no_sync,
@@ -223,6 +226,9 @@ class Trainer:
         path, model_state = self.parallel.save(  # collective; model_state: the full weights on rank 0
             self.run_dir, self.step, self.model, self.optimizer,
             {"step": self.step, "scheduler": self.scheduler.state_dict(), "rng": rngs}, self.cfg.train.keep_last)
+        if self.cfg.train.ema_decay:  # the policy is the average; the checkpoint keeps the raw weights as well
+            with ema.swapped(self.optimizer):
+                model_state = full_weights(self.model, self.info)
         if self.info.is_main:
             dit = {k[len("dit."):]: v for k, v in model_state.items() if k.startswith("dit.")}
             run_state.export_policy(self.run_dir, self.policy, dit, self.step, path)
@@ -263,6 +269,8 @@ class Trainer:
         clip = self.cfg.train.grad_clip
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), clip) if clip > 0 else torch.tensor(0.0)
         self.optimizer.step()
+        if self.cfg.train.ema_decay:
+            ema.update(self.optimizer, self.cfg.train.ema_decay, self.step + 1)
         self.scheduler.step()
         self.optimizer.zero_grad(set_to_none=True)
         self.step += 1
@@ -274,9 +282,14 @@ class Trainer:
     def validate(self) -> dict[str, float]:
         """Diffusion loss (fixed seeds) and action L1/MSE of sampled chunks on held-out samples: ``val_batches``
         per-rank batches, each run in micro-batches of ``micro_batch`` (noise seeded per sample, so the
-        metrics do not depend on the split)."""
+        metrics do not depend on the split); of the weights' average when ``train.ema_decay`` is on (what
+        the exported policy holds)."""
         if self.val_set is None or len(self.val_set) == 0:
             return {}
+        with ema.swapped(self.optimizer) if self.cfg.train.ema_decay else nullcontext():
+            return self._validate_batches()
+
+    def _validate_batches(self) -> dict[str, float]:
         t, n = self.cfg.train, len(self.val_set)
         per = max(1, t.batch_size // t.grad_accum // self.info.world)
         losses, l1, mse = [], [], []

@@ -1,0 +1,69 @@
+"""The weights' exponential moving average (train.ema_decay, sawam.train.ema) with real tiny trainings (the micro
+config of tests.train.test_train, a checkpoint every step): the exported policy holds the average of the raw weights
+each checkpoint keeps, computed here from those checkpoints by the documented rule; a resumed run ends with the same
+average as an uninterrupted one; off, nothing changes (no state, the policy is the raw weights)."""
+import pytest
+import torch
+
+from sawam import preset
+from sawam.cli import main
+from sawam.io import read_safetensors
+from sawam.train import ema
+from tests.train.test_train import _sets
+
+DECAY = 0.5
+
+
+def _train(dataset, run, steps, *extra):
+    where = ["--resume", str(run)] if (run / "checkpoints").is_dir() else ["--output-dir", str(run)]
+    return main(["train", "--preset", "tiny", "--data", str(dataset), *where, "--quiet",
+                 *_sets([f"train.max_steps={steps}", "train.checkpoint_every=1", "train.keep_last=5", *extra])])
+
+
+def _raw(run, step):
+    state = read_safetensors(run / "checkpoints" / f"step-{step:08d}" / "model.safetensors")
+    return {k[len("dit."):]: v for k, v in state.items() if k.startswith("dit.")}
+
+
+def _policy(run):
+    return read_safetensors(run / "policy" / "model.safetensors")
+
+
+def test_the_warm_up_and_the_config_check():
+    assert [round(ema.decay_at(0.999, t), 4) for t in (1, 2, 10, 1000)] == [0.1818, 0.25, 0.55, 0.9911]
+    assert ema.decay_at(0.5, 100) == 0.5
+    with pytest.raises(ValueError, match=r"train.ema_decay must lie in \[0,1\) \(0: off\), got 1.0"):
+        preset("tiny").replace(**{"train.ema_decay": 1.0})
+
+
+def test_the_policy_is_the_average_of_the_checkpointed_weights_and_resumes_exactly(dataset, tmp_path):
+    run = tmp_path / "run"
+    assert _train(dataset, run, 3, f"train.ema_decay={DECAY}") == 0
+    raw = [_raw(run, t) for t in (1, 2, 3)]
+    expected = {k: v.clone() for k, v in raw[0].items()}
+    for t, w in ((2, raw[1]), (3, raw[2])):
+        d = ema.decay_at(DECAY, t)
+        expected = {k: d * expected[k] + (1 - d) * w[k] for k in expected}
+    policy = _policy(run)
+    assert set(policy) == set(expected)
+    moved = [k for k in expected if not torch.equal(raw[2][k], raw[1][k])]
+    assert moved  # the weights changed, so the average differs from the last ones
+    for k in expected:
+        torch.testing.assert_close(policy[k], expected[k], rtol=1e-5, atol=1e-6)
+    assert any(not torch.allclose(policy[k], raw[2][k], atol=1e-7) for k in moved)
+
+    resumed = tmp_path / "resumed"
+    assert _train(dataset, resumed, 2, f"train.ema_decay={DECAY}") == 0
+    assert _train(dataset, resumed, 3) == 0  # the average comes back with the optimizer state
+    for k, v in _policy(resumed).items():
+        torch.testing.assert_close(v, policy[k], rtol=1e-5, atol=1e-6)
+
+
+def test_off_the_policy_is_the_raw_weights(dataset, tmp_path):
+    run = tmp_path / "off"
+    assert _train(dataset, run, 2) == 0
+    last = _raw(run, 2)
+    for k, v in _policy(run).items():
+        assert torch.equal(v, last[k]), k
+    opt = read_safetensors(run / "checkpoints" / "step-00000002" / "optimizer.safetensors")
+    assert not any(k.endswith(f"/{ema.KEY}") for k in opt)
