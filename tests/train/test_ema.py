@@ -67,3 +67,11 @@ def test_off_the_policy_is_the_raw_weights(dataset, tmp_path):
         assert torch.equal(v, last[k]), k
     opt = read_safetensors(run / "checkpoints" / "step-00000002" / "optimizer.safetensors")
     assert not any(k.endswith(f"/{ema.KEY}") for k in opt)
+
+
+def test_the_planner_counts_the_average_in_the_optimizer_state():
+    from sawam.train.memory import static_memory
+
+    cfg = preset("libero")
+    off, on = static_memory(cfg, 8), static_memory(cfg.replace(**{"train.ema_decay": 0.999}), 8)
+    assert on.optimizer * 8 == off.optimizer * 12 and on.weights == off.weights

@@ -290,7 +290,8 @@ def static_memory(cfg: SAWAMConfig, gpus: int) -> Static:
     else:
         copies = 2 * p if t.bf16 else 0  # autocast's cached bf16 cast of every weight
     frozen = 4 * vae_parameters(cfg.tokenizer.vae)
-    return Static(weights=4 * p // share, gradients=grads, optimizer=8 * p // share, compute_copies=copies,
+    moments = 12 if t.ema_decay else 8  # AdamW's two float32 moments, and the weight average (sawam.train.ema)
+    return Static(weights=4 * p // share, gradients=grads, optimizer=moments * p // share, compute_copies=copies,
                   frozen=frozen)
 
 
@@ -421,7 +422,8 @@ def report(p: Plan) -> str:
         f"{shape.text_tokens} text tokens a sample",
         _row("weights (float32 master)", s.weights, shard.replace("+ DDP buckets", "")),
         _row("gradients (float32)", s.gradients, shard),
-        _row("AdamW moments (2 x float32)", s.optimizer, shard.replace("+ DDP buckets", "")),
+        _row("AdamW moments (2 x float32)" + (" + weight average" if cfg.train.ema_decay else ""), s.optimizer,
+             shard.replace("+ DDP buckets", "")),
         _row("bf16 compute copies of the weights", s.compute_copies,
              "all-gathered blocks" if sharded else "autocast's cast cache"),
         _row("frozen VAE (float32)", s.frozen, "no text encoder on the GPU"),
