@@ -43,19 +43,8 @@ def _cams(text: str | None):
     return None if not text else tuple(c.strip() for c in text.split(",") if c.strip())
 
 
-class _Help(argparse.ArgumentDefaultsHelpFormatter):
-    """Each flag's help with its default (``(default: X)``), except flags whose help already says it and
-    switches (``store_true``) and options without a default."""
-
-    def _get_help_string(self, action):
-        text = action.help or ""
-        if action.default is None or action.default is False or "default" in text:
-            return text
-        return super()._get_help_string(action)
-
-
 def _parser(subparsers, name: str, help: str):
-    return subparsers.add_parser(name, help=help, description=help, formatter_class=_Help)
+    return subparsers.add_parser(name, help=help, description=help)  # sawam.cli's parser: help lines show defaults
 
 
 def _sim_flag(p) -> None:
