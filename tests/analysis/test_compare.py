@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from sawam.analysis.compare import compare, load_runs, spread
+from sawam.analysis.compare import compare, load_runs, markdown, spread
 from sawam.cli import main
 
 REPO = Path(__file__).resolve().parents[2]
@@ -63,6 +63,8 @@ def test_seeds_missing_a_task_or_layout_stay_out_of_the_primary_test(records):
                 ["p1", "p2"])
     assert r["complete_seeds"] == [0, 1] and r["incomplete_seeds"] == [2]
     assert r["d_per_seed"] == pytest.approx([0.1, 0.2])
+    assert r["primary"]["ci95"] is not None and r["primary"]["registered"] is False  # 2 of the 3 seeds
+    assert "(preliminary: 2 of the 3 seeds the registered test needs)" in "\n".join(markdown(r))
     rows = {t["task"]: t for t in r["tasks"]}
     assert rows["p1"]["pairs"] == 30 and rows["p2"]["pairs"] == 20  # p1's seed 2 still counts per task
 
@@ -72,13 +74,33 @@ def test_the_spread_compares_the_weights_kinds_over_the_same_runs(records):
     assert len(s["groups"]) == 6 and s["runs"] == 18
     assert s["success_difference"]["difference"] == pytest.approx(0.1)  # one episode of 10, every run
     assert s["mean_sd"]["raw"] == pytest.approx(s["mean_sd"]["ema"])
+    # the same spread is not a lower one: the rule does not adopt the average, although it is better
+    assert s["adopt"] == {"kind": "ema", "lower_spread": False, "not_worse": True, "adopted": False,
+                          "registered": True}
+
+
+def test_the_average_is_adopted_only_with_a_lower_spread_and_registered_only_with_every_seed(records):
+    for task in ("p1", "p2", "c"):  # the average succeeds 5 of 10 in every run: spread 0, never worse by much
+        for layout in ("sawam", "rgb_only"):
+            for seed in range(3):
+                _write(records, task, layout, seed, "ema", 5)
+    s = spread(load_runs(records, ["p1", "p2", "c"], ("sawam", "rgb_only"), ("raw", "ema")))
+    assert s["mean_sd"]["ema"] == 0 and s["mean_sd"]["raw"] > 0
+    assert s["adopt"]["adopted"] is True and s["adopt"]["registered"] is True
+    shutil.rmtree(records / "c" / "sawam-s2" / "eval_ema")  # one group with 2 seeds: computed, not registered
+    s = spread(load_runs(records, ["p1", "p2", "c"], ("sawam", "rgb_only"), ("raw", "ema")))
+    assert s["adopt"]["adopted"] is True and s["adopt"]["registered"] is False
+    assert spread(load_runs(records, ["p1", "p2", "c"], ("sawam", "rgb_only"), ("raw", "ema")),
+                  seeds=2)["adopt"]["registered"] is True
 
 
 def test_the_command_writes_its_tables_and_refuses_unpaired_episodes(records, tmp_path, capsys):
     out = tmp_path / "report"
     assert main(["compare", str(records), "--primary", "p1,p2", "--controls", "c", "--out", str(out)]) == 0
     text = (out / "compare.md").read_text()
-    assert "+20.0 pp [t 95% -4.8, +44.8], p 0.0742: not supported" in text
+    assert "+20.0 pp [t 95% -4.8, +44.8], p 0.0742: not supported." in text
+    assert "Adopt ema: not adopted (mean sd not lower; success difference's upper bound above 0)." in text
+    assert main(["compare", str(records), "--primary", "p1", "--seeds", "1"]) == 2
     assert json.loads((out / "compare.json").read_text())["comparisons"][1]["weights"] == "ema"
     _report(records / "p1" / "rgb_only-s0" / "eval_raw", "p1", [True] * 8)  # 8 episodes, not the 10 of sawam's
     assert main(["compare", str(records), "--primary", "p1,p2"]) == 2

@@ -13,6 +13,11 @@ noise) and, within a seed, by episode. The tests (RESULTS.md's pre-registration)
     primary  = mean_s d_s with its Student t 95% interval over the seeds (needs 2+ seeds); supported if lo > 0
     per task = exact McNemar over all (seed, episode) pairs of the task, Holm-adjusted over the tasks
     spread   = per task and layout, the standard deviation of success over seeds, for each weights kind
+    adopt    = kind 2 lowers the mean spread and is not worse: mean sd_2 < mean sd_1 and the upper bound of the
+               paired t interval of (success_2 - success_1) over the runs is above 0
+
+Both verdicts are the registered ones only with ``seeds`` training seeds (3 in RESULTS.md's registration) in
+every group they average; with fewer they are computed and marked preliminary (``registered: false``).
 
 Only complete seeds enter the primary test (every primary task, both layouts, this weights kind); the others
 are listed as incomplete, never silently dropped from the per-task rows.
@@ -88,28 +93,32 @@ def _paired(a: Run, b: Run) -> tuple[int, int]:
 
 
 def compare(runs: Sequence[Run], a: str, b: str, primary: Sequence[str], controls: Sequence[str] = (),
-            weights: str = "raw") -> dict[str, Any]:
-    """The pre-registered analysis of ``runs`` for one weights kind: layout ``a`` minus ``b``."""
+            weights: str = "raw", seeds: int = 3) -> dict[str, Any]:
+    """The pre-registered analysis of ``runs`` for one weights kind: layout ``a`` minus ``b``; the primary
+    verdict is the registered one once ``seeds`` seeds are complete."""
     by = {(r.task, r.layout, r.seed): r for r in runs if r.weights == weights}
     tasks = list(primary) + [t for t in controls if t not in primary]
     rows = [_task_row(by, t, a, b, t in primary) for t in tasks]
     tested = [r for r in rows if r["pairs"]]
     for r, adj in zip(tested, holm([r["mcnemar_p"] for r in tested]) if tested else []):
         r["holm_p"] = adj
-    seeds = sorted({s for (_, _, s) in by})
-    complete = [s for s in seeds if all((t, lay, s) in by for t in primary for lay in (a, b))]
+    seen = sorted({s for (_, _, s) in by})
+    complete = [s for s in seen if all((t, lay, s) in by for t in primary for lay in (a, b))]
     d = [statistics.fmean(by[(t, a, s)].rate - by[(t, b, s)].rate for t in primary) for s in complete]
     out: dict[str, Any] = {"a": a, "b": b, "weights": weights, "primary_tasks": list(primary),
                            "controls": list(controls), "complete_seeds": complete,
-                           "incomplete_seeds": [s for s in seeds if s not in complete], "d_per_seed": d,
+                           "incomplete_seeds": [s for s in seen if s not in complete], "d_per_seed": d,
                            "tasks": rows}
     if len(d) >= 2:
         m, lo, hi = mean_interval(d)
         sd = statistics.stdev(d)
         p = t_p_value(m / (sd / len(d) ** 0.5), len(d) - 1) if sd > 0 else (1.0 if m == 0 else 0.0)
-        out["primary"] = {"difference": m, "ci95": [lo, hi], "p": p, "supported": lo > 0}
+        out["primary"] = {"difference": m, "ci95": [lo, hi], "p": p, "supported": lo > 0,
+                          "registered": len(d) >= seeds}
     else:
-        out["primary"] = {"difference": d[0] if d else None, "ci95": None, "p": None, "supported": None}
+        out["primary"] = {"difference": d[0] if d else None, "ci95": None, "p": None, "supported": None,
+                          "registered": False}
+    out["seeds_required"] = seeds
     return out
 
 
@@ -125,18 +134,19 @@ def _task_row(by: Mapping[tuple[str, str, int], Run], task: str, a: str, b: str,
             "only_a": only_a, "only_b": only_b, "mcnemar_p": mcnemar_exact(only_a, only_b) if pairs else None}
 
 
-def spread(runs: Sequence[Run], weights: Sequence[str] = ("raw", "ema")) -> dict[str, Any]:
+def spread(runs: Sequence[Run], weights: Sequence[str] = ("raw", "ema"), seeds: int = 3) -> dict[str, Any]:
     """Run-to-run spread per weights kind: per (task, layout) with 2+ seeds in every kind, the standard
-    deviation of success over its seeds; their mean; and the paired (second kind - first kind) success over
-    the runs both kinds evaluated, with its t 95% interval (2+ runs)."""
+    deviation of success over its seeds; their mean; the paired (second kind - first kind) success over
+    the runs both kinds evaluated, with its t 95% interval (2+ runs); and the adoption rule for the second
+    kind (module docstring), registered once every group has ``seeds`` seeds."""
     by = {(r.task, r.layout, r.seed, r.weights): r.rate for r in runs}
     groups = sorted({(t, lay) for (t, lay, _, _) in by})
     rows = []
     for t, lay in groups:
-        seeds = sorted({s for (tt, ll, s, _) in by if (tt, ll) == (t, lay)})
-        if all(len([s for s in seeds if (t, lay, s, w) in by]) >= 2 for w in weights):
-            rows.append({"task": t, "layout": lay, **{
-                w: statistics.stdev([by[(t, lay, s, w)] for s in seeds if (t, lay, s, w) in by]) for w in weights}})
+        per = {w: [by[k] for k in sorted(by) if k[:2] == (t, lay) and k[3] == w] for w in weights}
+        n = min(len(v) for v in per.values())
+        if n >= 2:
+            rows.append({"task": t, "layout": lay, "seeds": n, **{w: statistics.stdev(v) for w, v in per.items()}})
     first, second = weights[0], weights[-1]
     diffs = [by[(t, lay, s, second)] - by[(t, lay, s, first)] for (t, lay, s, w) in by
              if w == first and (t, lay, s, second) in by]
@@ -146,6 +156,11 @@ def spread(runs: Sequence[Run], weights: Sequence[str] = ("raw", "ema")) -> dict
     if len(diffs) >= 2:
         m, lo, hi = mean_interval(diffs)
         out["success_difference"] = {"difference": m, "ci95": [lo, hi]}
+        sd = out["mean_sd"]
+        if rows:
+            out["adopt"] = {"kind": second, "lower_spread": sd[second] < sd[first], "not_worse": hi > 0,
+                            "adopted": sd[second] < sd[first] and hi > 0,
+                            "registered": len(rows) == len(groups) and all(r["seeds"] >= seeds for r in rows)}
     return out
 
 
@@ -174,6 +189,9 @@ def markdown(result: Mapping[str, Any]) -> list[str]:
         lo, hi = pr["ci95"]
         verdict = (f"{100 * pr['difference']:+.1f} pp [t 95% {100 * lo:+.1f}, {100 * hi:+.1f}], p {pr['p']:.3g}: "
                    + ("supported" if pr["supported"] else "not supported"))
+        if not pr["registered"]:
+            verdict += (f" (preliminary: {len(result['complete_seeds'])} of the {result['seeds_required']} "
+                        "seeds the registered test needs)")
     lines += ["", f"Primary ({result['weights']} weights; {a} - {b} averaged over "
               f"{', '.join(result['primary_tasks'])}; complete seeds {seeds}): {verdict}."]
     if result["incomplete_seeds"]:

@@ -1,7 +1,8 @@
 """``sawam compare``: the pre-registered layout comparison over tasks and training seeds (sawam.analysis.compare).
 
     sawam compare results/metaworld_geometry --primary pick-place,push,coffee-push,stick-push \\
-        --controls button-press-topdown,handle-press [--layouts sawam,rgb_only] [--weights raw,ema] [--out DIR]
+        --controls button-press-topdown,handle-press [--layouts sawam,rgb_only] [--weights raw,ema] [--seeds 3]
+        [--out DIR]
 
 Prints the per-task table and the primary test per weights kind, then the run-to-run spread of each kind; with
 ``--out`` also writes ``compare.md`` and ``compare.json`` there (atomically).
@@ -16,7 +17,7 @@ from ..io import atomic_path
 from .compare import compare, load_runs, markdown, spread
 
 
-def _spread_lines(s: dict) -> list[str]:
+def _spread_lines(s: dict, seeds: int) -> list[str]:
     kinds = s["weights"]
     lines = ["| task | layout | " + " | ".join(f"sd over seeds ({w})" for w in kinds) + " |",
              "|---|---|" + "---|" * len(kinds)]
@@ -28,10 +29,20 @@ def _spread_lines(s: dict) -> list[str]:
         d = s["success_difference"]
         lines.append(f"Success {kinds[-1]} - {kinds[0]} over {s['runs']} runs: {100 * d['difference']:+.1f} pp "
                      f"[t 95% {100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}].")
+    if "adopt" in s:
+        ad = s["adopt"]
+        why = (f"mean sd {'lower' if ad['lower_spread'] else 'not lower'}; success difference's upper bound "
+               f"{'above' if ad['not_worse'] else 'at or below'} 0")
+        verdict = f"{'adopted' if ad['adopted'] else 'not adopted'} ({why})"
+        if not ad["registered"]:
+            verdict = f"preliminary (fewer than {seeds} seeds in some group), {verdict}"
+        lines.append(f"Adopt {ad['kind']}: {verdict}.")
     return lines
 
 
 def cmd_compare(args) -> int:
+    if args.seeds < 2:
+        raise ValueError(f"--seeds: the registered t tests need 2 or more training seeds, got {args.seeds}")
     if len(args.layouts) != 2:
         raise ValueError(f"--layouts: expected two layouts A,B, got {','.join(args.layouts)!r}")
     a, b = args.layouts
@@ -41,13 +52,13 @@ def cmd_compare(args) -> int:
     if not runs:
         raise FileNotFoundError(f"{args.root}: no records TASK/LAYOUT-sSEED/eval_WEIGHTS/eval_TASK.json for tasks "
                                 f"{', '.join(tasks)}, layouts {a}, {b}, weights {', '.join(args.weights)}")
-    results = [compare(runs, a, b, args.primary, controls, w) for w in args.weights]
+    results = [compare(runs, a, b, args.primary, controls, w, args.seeds) for w in args.weights]
     lines = []
     for r in results:
         lines += [f"## {a} - {b}, {r['weights']} weights", "", *markdown(r), ""]
-    s = spread(runs, args.weights) if len(args.weights) > 1 else None
+    s = spread(runs, args.weights, args.seeds) if len(args.weights) > 1 else None
     if s is not None:
-        lines += [f"## Run-to-run spread, {' vs '.join(args.weights)}", "", *_spread_lines(s), ""]
+        lines += [f"## Run-to-run spread, {' vs '.join(args.weights)}", "", *_spread_lines(s, args.seeds), ""]
     text = "\n".join(lines)
     print(text)
     if args.out:
@@ -71,5 +82,8 @@ def register(subparsers) -> None:
     p.add_argument("--layouts", type=name_list, default="sawam,rgb_only", help="layout A,B (A minus B)" + DEFAULT)
     p.add_argument("--weights", type=name_list, default="raw,ema",
                    help="weights kinds, the first primary (raw: policy_raw, ema: the average)" + DEFAULT)
+    p.add_argument("--seeds", type=int, default=3,
+                   help="training seeds the registered tests need; with fewer, verdicts are marked preliminary"
+                   + DEFAULT)
     p.add_argument("--out", help="folder for compare.md and compare.json")
     p.set_defaults(fn=cmd_compare)
