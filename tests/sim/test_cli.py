@@ -168,8 +168,8 @@ def test_libero_eval_runs_the_installed_harness_module(tmp_path, capfd):
     harness itself then stops with its own message, which shows it was the package module that ran."""
     import sys
 
-    fake = tmp_path / "bare-python"  # a python that cannot see sawam (no site-packages, no editable install)
-    fake.write_text(f"#!/bin/sh\nexec {sys.executable} -S \"$@\"\n")
+    fake = tmp_path / "bare-python"  # a python that cannot see sawam (no site-packages, editable install or PYTHONPATH)
+    fake.write_text(f"#!/bin/sh\nexec {sys.executable} -I -S \"$@\"\n")
     fake.chmod(0o755)
     base = ["libero-eval", "--suite", "libero_spatial", "--policy-url", "zero", "--out", str(tmp_path / "out")]
     with pytest.raises(ValueError, match=r"bare-python cannot import sawam\.sim\.libero_eval: install sawam"):
