@@ -13,12 +13,15 @@ from pathlib import Path
 
 import pytest
 import torch
-from diffusers import AutoencoderKLWan
+from diffusers import AutoencoderKLCosmos
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_flatten
 
 import sawam.models.fast_dit as fast_dit
 from sawam.cli import main
-from sawam.config import DiTConfig, VAEConfig, preset
+from sawam.config import CosmosVAEConfig, DiTConfig, TokenizerConfig, VAEConfig, preset
 from sawam.models.backbone import build_dit
+from sawam.models.tokenizers.registry import tokenizer_class
 from sawam.policy import SAWAMPolicy
 from sawam.train.memory import (
     DiTShape,
@@ -30,8 +33,9 @@ from sawam.train.memory import (
     report,
     resolve_micro_batch,
     static_memory,
+    tokenizer_parameters,
     usable_bytes,
-    vae_parameters,
+    vae_encode_per_sample,
 )
 from tests.helpers import codec_for, micro_config, synthetic_batch
 
@@ -111,11 +115,71 @@ def test_the_parameter_count_is_the_built_dit_s(dit):
     assert dit_parameters(dit) == sum(p.numel() for p in model.parameters())
 
 
-def test_the_vae_count_is_exact_for_the_released_vae_and_close_for_a_small_one():
-    for vae, tol in ((VAEConfig(), 0), (VAEConfig(base_dim=8), 0.1)):
-        with torch.device("meta"):
-            built = sum(p.numel() for p in AutoencoderKLWan(**vae.to_diffusers_kwargs()).parameters())
-        assert abs(vae_parameters(vae) - built) <= tol * built
+def test_the_tokenizer_count_is_its_kind_s_built_autoencoder_s():
+    """The released Wan2.1 VAE has 126,892,531 parameters; a Cosmos tokenizer is counted as a Cosmos one (the
+    frozen term of the plan follows the kind, it is no longer a Wan VAE's whatever the kind)."""
+    assert tokenizer_parameters(TokenizerConfig()) == 126_892_531
+    small = {"encoder_block_out_channels": (16, 32), "decode_block_out_channels": (32, 32), "latent_channels": 4,
+             "num_layers": 1, "spatial_compression_ratio": 8, "temporal_compression_ratio": 4}
+    for cosmos in (CosmosVAEConfig(), CosmosVAEConfig(**small)):
+        built = sum(p.numel() for p in AutoencoderKLCosmos(**cosmos.to_diffusers_kwargs()).parameters())
+        assert tokenizer_parameters(TokenizerConfig(kind="cosmos", cosmos=cosmos)) == built
+    wan, cos = preset("libero"), preset("libero").replace(**{"tokenizer.kind": "cosmos"})
+    assert static_memory(wan, 8).frozen == 4 * 126_892_531
+    assert static_memory(cos, 8).frozen == 4 * tokenizer_parameters(cos.tokenizer) != static_memory(wan, 8).frozen
+
+
+class LiveBytes(TorchDispatchMode):
+    """The peak bytes of the storages that the ops run inside the mode create and that are still alive."""
+
+    def __init__(self):
+        super().__init__()
+        self.live = self.peak = 0
+        self.seen = set()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        for t in tree_flatten(out)[0]:
+            if isinstance(t, torch.Tensor) and t.untyped_storage().data_ptr() not in self.seen:
+                storage = t.untyped_storage()
+                key, n = storage.data_ptr(), storage.nbytes()
+                self.seen.add(key)
+                self.live += n
+                self.peak = max(self.peak, self.live)
+                weakref.finalize(storage, self._free, key, n)
+        return out
+
+    def _free(self, key, n):
+        self.live -= n
+        self.seen.discard(key)
+
+
+@pytest.mark.parametrize("kind, clips, frames, size", [
+    ("wan2.1", 2, 1, 64), ("wan2.1", 1, 9, 64), ("wan2.1", 2, 1, 128), ("cosmos", 2, 1, 64), ("cosmos", 1, 9, 64)])
+def test_the_encode_estimate_is_within_a_quarter_of_what_an_encode_holds(kind, clips, frames, size):
+    """Small random-weight autoencoders of each kind (published weights cannot exist here; the peak depends on
+    the architecture's shapes, not its values). Cosmos at 64 px only: at larger sizes the CPU's math attention
+    holds a quadratic matrix that a GPU's fused attention does not, and the estimate is for the GPU."""
+    tok = TokenizerConfig(kind=kind, vae=VAEConfig(base_dim=8, z_dim=4), cosmos=CosmosVAEConfig(
+        encoder_block_out_channels=(16, 32), decode_block_out_channels=(32, 32), latent_channels=4,
+        attention_resolutions=(), resolution=64, num_layers=1, temporal_compression_ratio=4))
+    torch.manual_seed(0)
+    vae = tokenizer_class(kind).vae_class(**tok.architecture.to_diffusers_kwargs()).eval()
+    x = torch.randn(clips, 3, frames, size, size)
+    with torch.no_grad(), LiveBytes() as meter:
+        vae.encode(x)
+    estimate = tokenizer_class(kind).encode_bytes(tok, clips, frames, size, size)
+    assert 0.75 * meter.peak <= estimate <= 1.25 * meter.peak
+
+
+def test_the_plan_s_encode_term_is_the_kind_s_estimate_of_the_mode_s_clips():
+    cfg = micro_config()  # independent: every image slot one 1-frame clip
+    clips = sum(1 for s in cfg.layout().slots if s.is_image)
+    h, w = cfg.policy.image_size
+    assert vae_encode_per_sample(cfg) == tokenizer_class("wan2.1").encode_bytes(cfg.tokenizer, clips, 1, h, w)
+    seq = micro_config(**{"tokenizer.mode": "sequence"})
+    frames = 1 + seq.tokenizer.temporal_factor * len(seq.layout())
+    assert vae_encode_per_sample(seq) == tokenizer_class("wan2.1").encode_bytes(seq.tokenizer, 1, frames, h, w)
 
 
 @pytest.mark.parametrize("name", ["libero", "robocasa", "ur5-keystep"])
@@ -167,7 +231,7 @@ def test_sawam_plan_prints_the_parts_and_refuses_a_batch_that_does_not_split(cap
     assert main(["plan", "--preset", "robocasa", "--gpus", "8", "--gpu-memory", "80"]) == 0
     out = capsys.readouterr().out
     p = plan(preset("robocasa"), 8, 80 * GiB)
-    for part in ("weights (float32 master)", "AdamW moments", "frozen VAE (float32)", "no checkpointing",
+    for part in ("weights (float32 master)", "AdamW moments", "frozen tokenizer (wan2.1, float32)", "no checkpointing",
                  "per-block checkpoint", f"micro-batch {p.micro_batch} x grad_accum {p.grad_accum} x 8 GPU(s) = "
                  "global batch 800"):
         assert part in out, part

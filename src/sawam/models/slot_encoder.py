@@ -268,21 +268,21 @@ class SequenceEncoder(SlotEncoder):
 ENCODERS: dict[str, type[SlotEncoder]] = dict(zip(TOKENIZER_MODES, (IndependentEncoder, SequenceEncoder), strict=True))
 
 
-def frames_per_sample(cfg: SAWAMConfig) -> int:
-    """How many image frames the VAE encodes for one training sample in ``cfg.tokenizer.mode`` (the memory
-    planner's encode working set): one per image slot (``independent``), or the causal clip of the blank frame and
-    every slot repeated ``temporal_factor`` times (``sequence``)."""
+def clips_per_sample(cfg: SAWAMConfig) -> tuple[int, int]:
+    """``(clips, frames per clip)`` the tokenizer encodes for one training sample in ``cfg.tokenizer.mode`` (the
+    memory planner's encode working set): every image slot a 1-frame clip (``independent``), or one causal clip
+    of the blank frame and every slot repeated ``temporal_factor`` times (``sequence``)."""
     mode, layout = cfg.tokenizer.mode, cfg.layout()
     if mode not in ENCODERS:
         raise ValueError(f"tokenizer.mode must be one of {sorted(ENCODERS)}, got {mode!r}")
     if ENCODERS[mode] is SequenceEncoder:
-        return 1 + cfg.tokenizer.temporal_factor * len(layout)
-    return sum(1 for s in layout.slots if s.is_image)
+        return 1, 1 + cfg.tokenizer.temporal_factor * len(layout)
+    return sum(1 for s in layout.slots if s.is_image), 1
 
 
 def slot_encoder(cfg: SAWAMConfig, tokenizer: Tokenizer | None, layout: LatentLayout | None = None) -> SlotEncoder:
     """The encoder of ``cfg.tokenizer.mode`` over ``tokenizer`` and ``layout`` (default ``cfg.layout()``): with
-    :func:`frames_per_sample`, the only reader of the mode outside the config."""
+    :func:`clips_per_sample`, the only reader of the mode outside the config."""
     mode = cfg.tokenizer.mode
     if mode not in ENCODERS:
         raise ValueError(f"tokenizer.mode must be one of {sorted(ENCODERS)}, got {mode!r}")
@@ -305,5 +305,5 @@ def check_tokenizer(cfg: SAWAMConfig, tokenizer: Tokenizer) -> None:
                          f"config's tokenizer is {want}")
 
 
-__all__ = ["ENCODERS", "IndependentEncoder", "SequenceEncoder", "SlotEncoder", "check_tokenizer", "frames_per_sample",
+__all__ = ["ENCODERS", "IndependentEncoder", "SequenceEncoder", "SlotEncoder", "check_tokenizer", "clips_per_sample",
            "slot_encoder"]

@@ -1,5 +1,6 @@
-"""GPU memory of a training step, from the config alone (arithmetic: no tensor, no model built): what
-``sawam plan`` prints and what ``train.micro_batch = "auto"`` picks the micro-batch from.
+"""GPU memory of a training step, from the config alone (arithmetic; no tensor is allocated, the tokenizer is
+only built on the ``meta`` device to count its parameters): what ``sawam plan`` prints and what
+``train.micro_batch = "auto"`` picks the micro-batch from.
 
 What the trainer holds (``sawam.train.loop``, ``sawam.train.fsdp``), ``P`` the DiT's trainable parameters,
 ``N`` the GPUs:
@@ -11,8 +12,9 @@ What the trainer holds (``sawam.train.loop``, ``sawam.train.fsdp``), ``P`` the D
                  for the step (2 P); FSDP all-gathers bf16 weights one block at a time (two blocks alive, the
                  prefetched one included) and holds one block's gradients in bf16 and float32 for the
                  reduce-scatter, plus the DiT's own (non-block) weights in bf16
-    frozen       the Wan VAE's weights, float32 (the policy moves its tokenizer to the GPU); no text encoder
-                 (T5 is never loaded for training, its embeddings are cached; MiniLM runs on the CPU)
+    frozen       the tokenizer's weights, float32 (the policy moves its tokenizer to the GPU), counted by its
+                 kind on a ``meta``-device build; no text encoder (T5 is never loaded for training, its
+                 embeddings are cached; MiniLM runs on the CPU)
 
 Saved activations, per sample, of sawam's fused DiT forward (:mod:`sawam.models.fast_dit`) with
 ``L`` tokens, ``Lt`` text tokens, ``T`` latent frames, width ``D = H * Dh`` (``H`` heads), MLP width ``M``,
@@ -45,8 +47,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ..config import DiTConfig, SAWAMConfig, VAEConfig
-from ..models.slot_encoder import frames_per_sample
+from ..config import DiTConfig, SAWAMConfig, TokenizerConfig
+from ..models.slot_encoder import clips_per_sample
+from ..models.tokenizers.registry import tokenizer_class
 
 GiB = 2 ** 30
 DTYPE_BYTES = {"float32": 4, "bfloat16": 2}
@@ -54,11 +57,6 @@ DTYPE_BYTES = {"float32": 4, "bfloat16": 2}
 # fragmentation, as a share of the card
 RESERVED_BYTES = 3 * GiB
 FRAGMENTATION = 0.10
-PUBLISHED_VAE_PARAMETERS = 126_892_531  # diffusers AutoencoderKLWan with VAEConfig() (the released Wan2.1 VAE)
-# the Wan VAE encoder runs a clip causally, 4 frames at a time; per frame at full resolution it holds a few
-# feature maps of base_dim channels (an estimate for validation's encode, not a measured figure)
-VAE_ENCODE_FRAMES = 4
-VAE_FEATURE_MAPS = 6
 
 
 @dataclass(frozen=True)
@@ -114,10 +112,9 @@ def dit_parameters(dit: DiTConfig) -> int:
     return dit.num_layers * block_parameters(dit) + outside
 
 
-def vae_parameters(vae: VAEConfig) -> int:
-    """The Wan VAE's parameters: exact for the released architecture; other widths scale as ``base_dim^2``
-    (convolutions dominate; within a few percent at base_dim 8)."""
-    return round(PUBLISHED_VAE_PARAMETERS * (vae.base_dim / VAEConfig().base_dim) ** 2)
+def tokenizer_parameters(tokenizer: TokenizerConfig) -> int:
+    """The frozen tokenizer's parameters, by its kind (exact: its architecture built on ``meta``)."""
+    return tokenizer_class(tokenizer.kind).parameter_count(tokenizer)
 
 
 # ----------------------------------------------------------------------------------------- activations
@@ -289,19 +286,18 @@ def static_memory(cfg: SAWAMConfig, gpus: int) -> Static:
         copies = 2 * blk * pd + blk * (pd + DTYPE_BYTES[t.fsdp_reduce_dtype]) + (p - cfg.dit.num_layers * blk) * pd
     else:
         copies = 2 * p if t.bf16 else 0  # autocast's cached bf16 cast of every weight
-    frozen = 4 * vae_parameters(cfg.tokenizer.vae)
+    frozen = 4 * tokenizer_parameters(cfg.tokenizer)
     moments = 12 if t.ema_decay else 8  # AdamW's two float32 moments, and the weight average (sawam.train.ema)
     return Static(weights=4 * p // share, gradients=grads, optimizer=moments * p // share, compute_copies=copies,
                   frozen=frozen)
 
 
 def vae_encode_per_sample(cfg: SAWAMConfig) -> int:
-    """Estimated bytes of a no-grad VAE encode per sample (validation from pixels): its input frames in float32
-    and ``VAE_FEATURE_MAPS`` full-resolution feature maps of ``base_dim`` channels for ``VAE_ENCODE_FRAMES``."""
+    """Estimated bytes of a no-grad tokenizer encode per sample (validation from pixels): the clips of
+    ``cfg.tokenizer.mode`` at the policy's image size, by the tokenizer kind's own estimate."""
     h, w = cfg.policy.image_size
-    frames = frames_per_sample(cfg)
-    per_frame = VAE_FEATURE_MAPS * cfg.tokenizer.vae.base_dim * h * w * 4
-    return frames * 3 * h * w * 4 + min(frames, VAE_ENCODE_FRAMES) * per_frame
+    clips, frames = clips_per_sample(cfg)
+    return tokenizer_class(cfg.tokenizer.kind).encode_bytes(cfg.tokenizer, clips, frames, h, w)
 
 
 def divisors(n: int) -> list[int]:
@@ -426,14 +422,14 @@ def report(p: Plan) -> str:
              shard.replace("+ DDP buckets", "")),
         _row("bf16 compute copies of the weights", s.compute_copies,
              "all-gathered blocks" if sharded else "autocast's cast cache"),
-        _row("frozen VAE (float32)", s.frozen, "no text encoder on the GPU"),
+        _row(f"frozen tokenizer ({cfg.tokenizer.kind}, float32)", s.frozen, "no text encoder on the GPU"),
         _row("static per GPU", s.total),
         _row("activations/sample, no checkpointing", nock.per_sample),
         _row("activations/sample, per-block checkpoint", ck.per_sample,
              f"+ {ck.recompute_per_sample / GiB:.2f} GiB/sample while a block recomputes"),
         _row("backward temporaries/sample (estimate)", p.train.backward_per_sample),
         _row("batch-independent (weight copies, RoPE)", p.train.constant + p.train.recompute_constant),
-        _row("validation VAE encode/sample (estimate)", p.vae_per_sample),
+        _row("validation encode/sample (estimate)", p.vae_per_sample),
         _row("usable per GPU", p.usable, f"less {RESERVED_BYTES / GiB:.0f} GiB reserve and "
              f"{FRAGMENTATION:.0%} fragmentation"),
         f"  largest micro-batch that fits: {p.max_fit} per GPU (train.grad_checkpointing="
@@ -446,4 +442,4 @@ def report(p: Plan) -> str:
 
 __all__ = ["Activations", "DiTShape", "GiB", "Plan", "Static", "activations", "block_activations",
            "block_parameters", "dit_parameters", "grad_accum_for", "plan", "report", "resolve_micro_batch",
-           "static_memory", "usable_bytes", "vae_parameters"]
+           "static_memory", "tokenizer_parameters", "usable_bytes"]

@@ -130,6 +130,21 @@ class AutoencoderTokenizer(torch.nn.Module):
         """The autoencoder as the tokenizer runs it (a subclass may install faster equivalent forwards)."""
         return vae
 
+    @classmethod
+    def encode_bytes(cls, cfg: TokenizerConfig, clips: int, frames: int, height: int, width: int) -> int:
+        """Estimated peak bytes of a no-grad float32 encode of ``clips`` clips of ``frames`` frames at
+        ``height x width`` (the memory planner's validation term, sawam.train.memory)."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ planning, from the config alone
+    @classmethod
+    def parameter_count(cls, cfg: TokenizerConfig) -> int:
+        """The parameters of the autoencoder ``cfg.architecture`` describes, counted on a ``meta``-device build
+        (exact; nothing is allocated and no weights are read)."""
+        with torch.device("meta"):
+            vae = cls.vae_class(**cfg.architecture.to_diffusers_kwargs())
+        return sum(p.numel() for p in vae.parameters())
+
     def compile_targets(self) -> list[torch.nn.Module]:
         """The modules ``torch.compile`` compiles in place (the encoder and the decoder)."""
         return [self.vae.encoder, self.vae.decoder]

@@ -16,6 +16,8 @@ import torch
 from diffusers import AutoencoderKLCosmos
 from diffusers.models.autoencoders.autoencoder_kl_cosmos import CosmosDownsample3d, CosmosUpsample3d
 
+from sawam.config import TokenizerConfig
+
 from .base import AutoencoderTokenizer
 
 
@@ -53,3 +55,13 @@ class CosmosTokenizer(AutoencoderTokenizer):
     def factors(cls, config: Mapping[str, Any]) -> tuple[int, int, int]:
         return (int(config["latent_channels"]), int(config["spatial_compression_ratio"]),
                 int(config["temporal_compression_ratio"]))
+
+    # the whole clip is encoded at once, its first frame repeated patch_size times; the Haar patching's
+    # full-resolution intermediates, about 7 copies of that input, are the peak (measured, tests). Attention is
+    # counted as a fused kernel holds it (linear in tokens, as on a GPU); the CPU's math attention holds more.
+    ENCODE_INPUT_COPIES = 7
+
+    @classmethod
+    def encode_bytes(cls, cfg: TokenizerConfig, clips: int, frames: int, height: int, width: int) -> int:
+        """``ENCODE_INPUT_COPIES`` float32 copies of the patched input (``frames + patch_size - 1`` frames)."""
+        return 4 * cls.ENCODE_INPUT_COPIES * clips * 3 * (frames + cfg.cosmos.patch_size - 1) * height * width

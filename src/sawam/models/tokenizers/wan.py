@@ -72,6 +72,18 @@ class WanTokenizer(AutoencoderTokenizer):
     def factors(cls, config: Mapping[str, Any]) -> tuple[int, int, int]:
         return int(config["z_dim"]), 2 ** (len(config["dim_mult"]) - 1), 4
 
+    # diffusers encodes a clip causally in chunks of up to 4 frames; per frame of a chunk its first stage holds
+    # about 10 full-resolution maps of base_dim channels (measured with live-tensor accounting, tests)
+    ENCODE_CHUNK_FRAMES = 4
+    ENCODE_FEATURE_MAPS = 10
+
+    @classmethod
+    def encode_bytes(cls, cfg: TokenizerConfig, clips: int, frames: int, height: int, width: int) -> int:
+        """The input clips and ``ENCODE_FEATURE_MAPS`` first-stage maps per frame of one chunk, float32."""
+        pixels = height * width
+        maps = cls.ENCODE_FEATURE_MAPS * cfg.vae.base_dim * pixels * min(frames, cls.ENCODE_CHUNK_FRAMES)
+        return 4 * clips * (3 * frames * pixels + maps)
+
     @property
     def z_dim(self) -> int:
         return self.latent_channels
