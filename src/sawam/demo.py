@@ -16,7 +16,6 @@ Everything is resumable: a second run reuses the data, the cache, finished runs 
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from matplotlib.figure import Figure
 from .analysis.worldmodel import evaluate_world_model, save_examples
 from .experiment import CHECKPOINT_ASSET, TOKENIZER_ASSET, DemoConfig
 from .formats.dataset import open_dataset
+from .io import read_jsonl
 from .pipeline import ensure_data, evaluate_policy, log, shipped_policy, train_variant
 from .policy import SAWAMPolicy
 from .sim.evaluate import episode_count
@@ -37,7 +37,7 @@ def plot_curves(runs: dict[str, Path], path: Path) -> Path:
     FigureCanvasAgg(fig)  # files only: no pyplot, no global backend
     ax = fig.add_subplot(1, 1, 1)
     for name, run in runs.items():
-        rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+        rows = read_jsonl(run / "metrics.jsonl")
         train = [(r["step"], r["loss"]) for r in rows if "loss" in r]
         val = [(r["step"], r["val_loss"]) for r in rows if "val_loss" in r]
         ax.plot(*zip(*train), label=f"{name} train", alpha=0.8)

@@ -89,6 +89,22 @@ def read_json(path: str | os.PathLike) -> Any:
         raise ValueError(f"{path}: not valid JSON ({e})") from e
 
 
+def read_jsonl(path: str | os.PathLike) -> list[Any]:
+    """The rows of a JSON-lines file (``metrics.jsonl``); a row that does not parse is refused, naming the file
+    and the line."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    rows = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{path}, line {i}: not valid JSON ({e})") from e
+    return rows
+
+
 def write_safetensors(path: str | os.PathLike, tensors: Mapping[str, torch.Tensor],
                       metadata: Mapping[str, str] | None = None) -> None:
     """Save contiguous CPU copies of ``tensors`` atomically (safetensors, never pickle)."""

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from sawam.analysis.compare import compare, load_runs, markdown, spread
+from sawam.analysis.compare import compare, costs_markdown, load_runs, markdown, run_costs, spread
 from sawam.cli import main
 
 REPO = Path(__file__).resolve().parents[2]
@@ -119,3 +119,29 @@ def test_the_pilot_records_give_the_figures_results_md_quotes(tmp_path):
     assert (row["rates"]["sawam"][0], row["rates"]["rgb_only"][0]) == (0.56, 0.42)
     assert (row["only_a"], row["only_b"], round(row["mcnemar_p"], 3)) == (7, 0, 0.016)
     assert r["primary"]["ci95"] is None and r["primary"]["difference"] == pytest.approx(0.14)
+
+
+def test_every_run_is_listed_with_its_costs_where_its_cell_records_them(records, tmp_path):
+    cell = records / "p1" / "sawam-s1"
+    (cell / "cost.json").write_text(json.dumps({"train_s": 1530, "eval_raw_s": 61, "eval_ema_s": 58}))
+    (cell / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in (
+        {"step": 10, "samples_per_s": 9.0}, {"step": 20, "samples_per_s": 20.0}, {"step": 20, "val_loss": 0.1},
+        {"step": 30, "samples_per_s": 22.0})))
+    runs = load_runs(records, ["p1", "c"], ("sawam", "rgb_only"), ("raw", "ema"))
+    rows = {(r["task"], r["layout"], r["seed"]): r for r in run_costs(records, runs, ("raw", "ema"))}
+    assert len(rows) == 2 * 2 * 3
+    r = rows[("p1", "sawam", 1)]  # rgb_only has 3 + 1 of 10, sawam 2 more (seed 1's lead), the average one more
+    assert r["successes"] == {"raw": [6, 10], "ema": [7, 10]}
+    assert (r["train_min"], r["samples_per_s"], r["eval_s"]) == (25.5, 20.0, {"raw": 61, "ema": 58})
+    assert "train_min" not in rows[("p1", "sawam", 0)]  # no cost.json: successes only
+    lines = costs_markdown(list(rows.values()), ("raw", "ema"), ["p1", "c"], ("sawam", "rgb_only"))
+    assert "| p1 | sawam | 1 | 60% (6/10) | 70% (7/10) | 25.5 min | 20.0 | 61 s + 58 s |" in lines
+    assert lines[2] == "| p1 | sawam | 0 | 40% (4/10) | 50% (5/10) | - | - | - + - |"  # seed 0, p1, sawam first
+    out = tmp_path / "report"
+    assert main(["compare", str(records), "--primary", "p1", "--controls", "c", "--out", str(out)]) == 0
+    assert "| p1 | sawam | 1 | 60% (6/10) | 70% (7/10) | 25.5 min | 20.0 | 61 s + 58 s |" in (
+        out / "compare.md").read_text()
+    assert len(json.loads((out / "compare.json").read_text())["runs"]) == 12
+    (cell / "metrics.jsonl").write_text('{"step": 10, "samples_per_s": 9.0}\n{"step": 2')  # a line cut by a kill
+    with pytest.raises(ValueError, match=r"sawam-s1/metrics.jsonl, line 2: not valid JSON"):
+        run_costs(records, runs, ("raw", "ema"))

@@ -21,10 +21,13 @@ every group they average; with fewer they are computed and marked preliminary (`
 
 Only complete seeds enter the primary test (every primary task, both layouts, this weights kind); the others
 are listed as incomplete, never silently dropped from the per-task rows.
+
+Costs (:func:`run_costs`) come from each cell's ``cost.json`` (run.sh's wall seconds: ``train_s``, ``eval_W_s``
+per weights kind) and the training's ``metrics.jsonl`` (median ``samples_per_s``); a cell without them is listed
+with its successes and no costs.
 """
 from __future__ import annotations
 
-import json
 import re
 import statistics
 from collections.abc import Mapping, Sequence
@@ -33,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from ..intervals import holm, mcnemar_exact, mean_interval, t_p_value
+from ..io import read_json, read_jsonl
 from ..sim.evaluate import episode_rows
 
 CELL = re.compile(r"^(?P<layout>.+)-s(?P<seed>\d+)$")
@@ -73,8 +77,9 @@ def load_runs(root: str | Path, tasks: Sequence[str], layouts: Sequence[str], we
 
 
 def _outcomes(path: Path) -> dict[tuple[int, int], bool]:
+    report = read_json(path)
     try:
-        rows = episode_rows(json.loads(path.read_text()))
+        rows = episode_rows(report)
     except (ValueError, KeyError, TypeError) as e:
         raise ValueError(f"{path}: not an evaluation report with episode rows ({e})") from None
     if not rows:
@@ -164,6 +169,44 @@ def spread(runs: Sequence[Run], weights: Sequence[str] = ("raw", "ema"), seeds: 
     return out
 
 
+def run_costs(root: str | Path, runs: Sequence[Run], weights: Sequence[str]) -> list[dict[str, Any]]:
+    """One row per evaluated cell (task, layout, seed) of ``runs``: ``successes`` per weights kind as
+    ``[k, n]``, and where the cell holds them, ``train_min``, ``samples_per_s`` (the median over the logged
+    steps) and ``eval_s`` per kind (module docstring)."""
+    cells: dict[tuple[str, str, int], dict[str, Any]] = {}
+    for r in runs:
+        row = cells.setdefault((r.task, r.layout, r.seed), {"task": r.task, "layout": r.layout, "seed": r.seed,
+                                                             "successes": {}})
+        row["successes"][r.weights] = [sum(r.outcomes.values()), len(r.outcomes)]
+    for (task, layout, seed), row in cells.items():
+        cell = Path(root) / task / f"{layout}-s{seed}"
+        if (cell / "cost.json").is_file():
+            cost = read_json(cell / "cost.json")
+            row["train_min"] = cost["train_s"] / 60
+            row["eval_s"] = {w: cost[f"eval_{w}_s"] for w in weights if f"eval_{w}_s" in cost}
+        if (cell / "metrics.jsonl").is_file():
+            speed = [m["samples_per_s"] for m in read_jsonl(cell / "metrics.jsonl") if "samples_per_s" in m]
+            row["samples_per_s"] = statistics.median(speed) if speed else None
+    return list(cells.values())
+
+
+def costs_markdown(rows: Sequence[Mapping[str, Any]], weights: Sequence[str], tasks: Sequence[str],
+                   layouts: Sequence[str]) -> list[str]:
+    """Markdown lines of :func:`run_costs`, ordered by seed, then task and layout in the given orders."""
+    lines = ["| task | layout | seed | " + " | ".join(f"success, {w}" for w in weights)
+             + " | training | samples/s (median) | evaluation (" + " + ".join(weights) + ") |",
+             "|---|---|---|" + "---|" * (len(weights) + 3)]
+    for r in sorted(rows, key=lambda r: (r["seed"], tasks.index(r["task"]), layouts.index(r["layout"]))):
+        ok = [f"{_pct(k / n)} ({k}/{n})" if (k, n) != (0, 0) else "-"
+              for k, n in (r["successes"].get(w, (0, 0)) for w in weights)]
+        train = f"{r['train_min']:.1f} min" if "train_min" in r else "-"
+        speed = f"{r['samples_per_s']:.1f}" if r.get("samples_per_s") is not None else "-"
+        ev = " + ".join(f"{r['eval_s'][w]} s" if w in r.get("eval_s", {}) else "-" for w in weights)
+        lines.append(f"| {r['task']} | {r['layout']} | {r['seed']} | " + " | ".join(ok)
+                     + f" | {train} | {speed} | {ev} |")
+    return lines
+
+
 def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.0f}%"
 
@@ -199,4 +242,4 @@ def markdown(result: Mapping[str, Any]) -> list[str]:
     return lines
 
 
-__all__ = ["Run", "compare", "load_runs", "markdown", "spread"]
+__all__ = ["Run", "compare", "costs_markdown", "load_runs", "markdown", "run_costs", "spread"]

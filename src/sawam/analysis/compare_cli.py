@@ -4,7 +4,8 @@
         --controls button-press-topdown,handle-press [--layouts sawam,rgb_only] [--weights raw,ema] [--seeds 3]
         [--out DIR]
 
-Prints the per-task table and the primary test per weights kind, then the run-to-run spread of each kind; with
+Prints the per-task table and the primary test per weights kind, the run-to-run spread of each kind, then
+every run's successes and costs (training minutes, samples/s, evaluation seconds, from run.sh's records); with
 ``--out`` also writes ``compare.md`` and ``compare.json`` there (atomically).
 """
 from __future__ import annotations
@@ -14,7 +15,7 @@ from pathlib import Path
 
 from ..experiment import DEFAULT, name_list
 from ..io import atomic_path
-from .compare import compare, load_runs, markdown, spread
+from .compare import compare, costs_markdown, load_runs, markdown, run_costs, spread
 
 
 def _spread_lines(s: dict, seeds: int) -> list[str]:
@@ -59,6 +60,8 @@ def cmd_compare(args) -> int:
     s = spread(runs, args.weights, args.seeds) if len(args.weights) > 1 else None
     if s is not None:
         lines += [f"## Run-to-run spread, {' vs '.join(args.weights)}", "", *_spread_lines(s, args.seeds), ""]
+    costs = run_costs(args.root, runs, args.weights)
+    lines += ["## Runs: success and costs", "", *costs_markdown(costs, args.weights, tasks, (a, b)), ""]
     text = "\n".join(lines)
     print(text)
     if args.out:
@@ -67,7 +70,7 @@ def cmd_compare(args) -> int:
         with atomic_path(out / "compare.md") as tmp:
             tmp.write_text(text)
         with atomic_path(out / "compare.json") as tmp:
-            tmp.write_text(json.dumps({"comparisons": results, "spread": s}, indent=1) + "\n")
+            tmp.write_text(json.dumps({"comparisons": results, "spread": s, "runs": costs}, indent=1) + "\n")
     return 0
 
 
