@@ -5,7 +5,7 @@
 # run in one scratch folder (cells share data/TASK and cache_TASK_LAYOUT/, built once under a lock by whichever
 # cell comes first). It trains with the weight average on and both weights exported, evaluates RUN/policy_raw
 # (the primary, raw weights) and RUN/policy (the average) on the same 50 episodes, and copies the records into
-# this folder's TASK/LAYOUT-sSEED/. REPO defaults to this script's repository. ./run.sh queue N lists the cells
+# this folder's TASK/LAYOUT-sSEED/ (from seed 1 on with dataset.json, the fingerprint of the demonstrations). REPO defaults to this script's repository. ./run.sh queue N lists the cells
 # in the pre-registered order (seed 0 of every task and layout first), for xargs -P 2 -L 1 ./run.sh.
 # SAWAM (default REPO/.venv/bin/sawam) and HERE (where records go, default this folder) may be set, to run a
 # frozen checkout of the code while the working tree changes. Every cell so far ran commit 505b8e4 (cost.json); to go on
@@ -61,7 +61,7 @@ for w in raw ema; do
   EVAL_S[$w]=$(( $(date +%s) - e0 ))
 done
 mkdir -p "$OUT"
-cp "$RUN/config.json" "$RUN/metrics.jsonl" "$OUT/"
+cp "$RUN/config.json" "$RUN/metrics.jsonl" "$RUN/dataset.json" "$OUT/"
 for w in raw ema; do mkdir -p "$OUT/tmp_$w"; cp "eval_${RUN}_$w/eval_$T.json" "$OUT/tmp_$w/"; done
 printf '{"task": "%s", "layout": "%s", "seed": %s, "data_and_cache_s": %s, "train_s": %s, "eval_raw_s": %s, "eval_ema_s": %s, "commit": "%s", "cpu": "%s"}\n' \
   "$T" "$LAYOUT" "$SEED" $((t1 - t0)) $((t2 - t1)) "${EVAL_S[raw]}" "${EVAL_S[ema]}" "$(git -C "$REPO" rev-parse HEAD)" \
