@@ -8,7 +8,7 @@ import sys
 import pytest
 import torch
 
-from sawam.io import atomic_dir, read_json, read_safetensors, recover_atomic, write_json, write_safetensors
+from sawam.io import atomic_dir, read_json, read_jsonl, read_safetensors, recover_atomic, write_json, write_safetensors
 
 
 @pytest.fixture
@@ -114,6 +114,13 @@ def test_readers_name_the_file_and_what_is_wrong(tmp_path):
         read_safetensors(tmp_path / "w.safetensors")
     with pytest.raises(FileNotFoundError, match=r"none\.safetensors: no such file"):
         read_safetensors(tmp_path / "none.safetensors")
+    (tmp_path / "m.jsonl").write_text('{"step": 1}\n\n{"step": 2}\n{"step": 3')  # a blank line, a cut last line
+    with pytest.raises(ValueError, match=r"m\.jsonl, line 4: not valid JSON"):
+        read_jsonl(tmp_path / "m.jsonl")
+    (tmp_path / "m.jsonl").write_text('{"step": 1}\n\n{"step": 2}\n')
+    assert read_jsonl(tmp_path / "m.jsonl") == [{"step": 1}, {"step": 2}]
+    with pytest.raises(FileNotFoundError, match=r"none\.jsonl: no such file"):
+        read_jsonl(tmp_path / "none.jsonl")
 
 
 def test_safetensors_takes_views_and_tensors_with_gradients(tmp_path):
