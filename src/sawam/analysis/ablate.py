@@ -19,14 +19,13 @@ from RGB-only with Welch's interval (:mod:`sawam.analysis.runs`).
 """
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 from pathlib import Path
 
 from ..experiment import ABLATION_VARIANTS as VARIANTS
 from ..experiment import DemoConfig
 from ..intervals import wilson_interval
-from ..io import atomic_path, write_json
+from ..io import atomic_path, read_jsonl, write_json
 from ..pipeline import ensure_data, evaluate_policy, train_variant
 from ..sim.evaluate import episode_count
 from .runs import across_runs, paired_run_difference, run_difference
@@ -38,8 +37,7 @@ def _last_metrics(run: Path) -> dict:
     path = run / "metrics.jsonl"
     if not path.is_file():
         return out
-    for line in path.read_text().splitlines():
-        row = json.loads(line)
+    for row in read_jsonl(path):
         if "loss" in row:
             out["loss"], out["step"] = row["loss"], row["step"]
         for k, v in row.items():
