@@ -2,6 +2,7 @@
 
 The from-scratch path trains for 2 steps; the ablation reuses the demo's runs and trains one more variant.
 """
+import dataclasses
 import json
 import os
 
@@ -42,6 +43,11 @@ def test_short_demo_end_to_end(tmp_path):
     again = run_demo(cfg)
     assert again == report
     assert (cfg.out / "sawam" / "eval.json").stat().st_mtime_ns == mtime  # finished evaluation reused
+    # trained with the tiny preset's weight average; a resume under another recipe is refused, naming the field
+    assert json.loads((cfg.out / "sawam" / "config.json").read_text())["train"]["ema_decay"] == 0.999
+    with pytest.raises(ValueError, match=r"sawam: trained under another recipe than this protocol's "
+                                         r"\(train.ema_decay 0.999 -> 0.0; .*config.json\)"):
+        run_demo(dataclasses.replace(cfg, ema_decay=0.0))
 
     # the ablation: same protocol; the log and RGB-only variants are the demo's runs, linear is trained
     rows = run_ablation(cfg, ["rgb_only", "log", "linear"], data=cfg.out / "data" / "lift_64px")
@@ -161,6 +167,12 @@ def test_the_protocol_defaults_follow_the_simulator():
                                                                                          (100,))
     with pytest.raises(KeyError, match=r"it is a metaworld task \(--sim metaworld\)"):
         protocol_config(p.parse_args(["--task", "pick-place"]))
+    # the weight average: the tiny preset's unless --ema-decay says otherwise (0: the earlier Lift recipe)
+    assert lift.ema_decay is None and lift.policy_config(True).train.ema_decay == 0.999
+    off = protocol_config(p.parse_args(["--ema-decay", "0"]))
+    assert off.policy_config(False).train.ema_decay == 0.0 and off.policy_config(False).policy.with_depth is False
+    with pytest.raises(ValueError, match=r"ema_decay must lie in \[0, 1\) \(0: off\), got 1.5"):
+        DemoConfig(ema_decay=1.5)
 
 
 def test_a_short_metaworld_demo_from_scratch(tmp_path):

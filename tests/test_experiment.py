@@ -1,9 +1,9 @@
-"""The argparse types every command shares (``sawam.experiment``): whole numbers, fractions, image sizes."""
+"""The argparse types every command shares (``sawam.experiment``): whole numbers, fractions, decays, image sizes."""
 import argparse
 
 import pytest
 
-from sawam.experiment import count, fraction, image_size, positive_int
+from sawam.experiment import count, decay, fraction, image_size, positive_int
 
 
 def test_whole_numbers_and_fractions():
@@ -15,6 +15,10 @@ def test_whole_numbers_and_fractions():
     for bad in ("0", "1", "nan", "half", "-0.5"):
         with pytest.raises(argparse.ArgumentTypeError, match=f"strictly between 0 and 1, got '{bad}'"):
             fraction(bad)
+    assert decay("0") == 0.0 and decay("0.999") == 0.999
+    for bad in ("1", "-0.1", "nan", "off"):
+        with pytest.raises(argparse.ArgumentTypeError, match=f"expected a decay in \\[0, 1\\) \\(0: off\\), got '{bad}'"):
+            decay(bad)
 
 
 def test_image_size_is_n_or_height_by_width():

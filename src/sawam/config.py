@@ -397,7 +397,7 @@ class TrainConfig:
     eps: float = 1e-8
     grad_clip: float = 1.0
     # exponential moving average of the weights (sawam.train.ema): the exported policy and validation use it, the
-    # checkpoints keep the raw weights too; 0 = off (no preset turns it on until it is measured to help)
+    # checkpoints keep the raw weights too; 0 = off (the tiny preset: 0.999, as measured on Meta-World)
     ema_decay: float = 0.0
     # with ema_decay on, also export the raw weights as a policy (RUN/policy_raw): both from one run, to compare
     # (the average does not change the optimisation, so policy_raw is the run without it)
@@ -750,10 +750,12 @@ def _tiny() -> SAWAMConfig:
         # validation action error of RF's in 2.5x fewer steps on Lift (RESULTS.md); the paper presets keep RF,
         # the scaling the pretrained Cosmos-Predict2 weights were trained with
         diffusion=DiffusionConfig(precond="edm"),
-        # compile "auto": a 3000-step run is faster compiled, its compile time included (BENCHMARKS.md)
+        # compile "auto": a 3000-step run is faster compiled, its compile time included (BENCHMARKS.md);
+        # the weight average is the exported policy: over 3 training seeds x 12 Meta-World task-layout groups it cut
+        # the run-to-run spread (mean sd 9.1 -> 6.1 points) without costing success (RESULTS.md, issue 26)
         train=TrainConfig(lr=5e-4, weight_decay=0.01, warmup_steps=100, decay_until=3000, max_steps=4000,
                           batch_size=32, num_workers=0, val_every=500, checkpoint_every=500, val_batches=2,
-                          compile="auto"),
+                          compile="auto", ema_decay=0.999),
     )
 
 

@@ -50,6 +50,9 @@ class DemoConfig:
     eval_seeds: tuple[int, ...] = ()  # several evaluation seeds (each ``eval_episodes`` episodes); () = (eval_seed,)
     collect_seed: int = 1000
     train_seed: int = 0  # the run's ``seed``: train/validation split, initialisation, augmentation and noise draws
+    # the weight average's decay (train.ema_decay); None: the tiny preset's (0.999); 0: off, the recipe of every
+    # Lift record and shipped Lift checkpoint made before the preset adopted it (RESULTS.md)
+    ema_decay: float | None = None
     workers: int = 2
     eval_batch: int = 1  # environments in lockstep per evaluation worker (sawam.sim.lockstep)
     videos: int = 2
@@ -72,6 +75,8 @@ class DemoConfig:
             preset("tiny").replace(**{"policy.image_size": [s, s]})
         except ValueError as e:
             raise ValueError(f"image size {s}: {e}") from None
+        if self.ema_decay is not None and not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must lie in [0, 1) (0: off), got {self.ema_decay!r}")
 
     @property
     def shipped_asset(self) -> Path:
@@ -106,6 +111,7 @@ class DemoConfig:
             "policy.depth_mode": depth_mode, "seed": self.train_seed,
             "train.max_steps": self.steps, "train.batch_size": self.batch_size,
             "train.checkpoint_every": max(1, min(500, self.steps)), "train.val_every": max(1, min(500, self.steps)),
+            **({} if self.ema_decay is None else {"train.ema_decay": self.ema_decay}),
         })
 
 
@@ -121,7 +127,7 @@ def variant_name(with_depth: bool, depth_mode: str = "log") -> str:
 
 
 PROTOCOL_FIELDS = ("task", "episodes", "collect_seed", "image_size", "steps", "batch_size", "draws", "eval_episodes",
-                   "eval_seed", "workers", "eval_batch")
+                   "eval_seed", "workers", "eval_batch", "ema_decay")
 
 
 DEFAULT = " (default: %(default)s)"  # appended to a flag's help: argparse fills in the default
@@ -146,6 +152,10 @@ def add_protocol_arguments(p, steps: int | None = None) -> None:
     p.add_argument("--batch-size", type=positive_int, default=d.batch_size, help="training batch size" + DEFAULT)
     p.add_argument("--draws", type=positive_int, default=d.draws,
                    help="augmented draws per frame in the latent cache" + DEFAULT)
+    p.add_argument("--ema-decay", type=decay,
+                   help=f"decay of the weight average each training exports (default: the tiny preset's, "
+                        f"{preset('tiny').train.ema_decay}; 0: off, as the Lift records and shipped Lift checkpoints "
+                        f"made before the preset adopted it)")
     p.add_argument("--eval-episodes", type=positive_int,
                    help=_sim_default("eval_episodes", "closed-loop evaluation episodes per evaluation seed"))
     p.add_argument("--eval-seed", type=int, help=f"evaluation run seed, disjoint from --collect-seed's episodes "
@@ -188,6 +198,17 @@ def fraction(text: str) -> float:
         value = math.nan
     if not 0.0 < value < 1.0:
         raise argparse.ArgumentTypeError(f"expected a number strictly between 0 and 1, got {text!r}")
+    return value
+
+
+def decay(text: str) -> float:
+    """A number in [0, 1): an exponential moving average's decay, 0 for off (an ``argparse`` type)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a decay in [0, 1) (0: off), got {text!r}")
     return value
 
 
@@ -253,5 +274,5 @@ def protocol_config(a, **kw) -> DemoConfig:
 
 __all__ = ["ABLATION_VARIANTS", "CHECKPOINT_ASSET", "DEFAULT", "PROTOCOL_FIELDS", "SHIPPED_ASSETS", "SHIPPED_PROTOCOL",
            "SHIPPED_PROTOCOLS", "SIM_DEFAULTS", "TOKENIZER_ASSET", "name_list",
-           "DemoConfig", "add_protocol_arguments", "count", "positive_int", "protocol_config", "seed_list",
+           "DemoConfig", "add_protocol_arguments", "count", "decay", "positive_int", "protocol_config", "seed_list",
            "variant_name"]

@@ -14,11 +14,13 @@ import json
 import shutil
 from pathlib import Path
 
+from .config import SAWAMConfig
 from .experiment import DemoConfig, variant_name
 from .formats.dataset import open_dataset
+from .io import read_json
 from .sim.collect import collect
 from .sim.evaluate import EvalConfig, evaluate, format_report
-from .train.builder import RunSpec, build_run, resume_point
+from .train.builder import RunSpec, build_run, config_diff, resume_point
 from .train.run import DatasetMismatch
 
 
@@ -65,6 +67,8 @@ def train_variant(cfg: DemoConfig, data: Path, with_depth: bool, depth_mode: str
     name = cfg.run_name(with_depth, depth_mode)
     run = cfg.out / name
     point = resume_point(run)
+    if point is not None:
+        _check_same_recipe(run, pcfg)
     if point is not None and point.step >= pcfg.train.max_steps and (run / "policy").is_dir():
         log(cfg, f"{name}: finished at step {point.step} ({run})")
         return run, {}
@@ -80,6 +84,24 @@ def train_variant(cfg: DemoConfig, data: Path, with_depth: bool, depth_mode: str
     log(cfg, f"{name}: training to step {t.max_steps} (batch {t.batch_size}, {len(built.train_set)} samples)")
     last = trainer.fit() if trainer.step < t.max_steps else {}
     return run, last
+
+
+# what a resume may change in a variant's config: the length of the run (``--steps``: the schedule does not depend
+# on it) and where the shipped tokenizer lies
+_RESUMABLE_CHANGES = ("train.max_steps", "train.checkpoint_every", "train.val_every", "tokenizer.weights")
+
+
+def _check_same_recipe(run: Path, pcfg: SAWAMConfig) -> None:
+    """Refuse to resume ``run`` under a recipe other than the one it was trained with (an option given, or the
+    preset changed since: e.g. the tiny preset's weight average), naming the fields; a silent switch mid-run would
+    mix two recipes in one set of weights."""
+    changed = {f: v for f, v in config_diff(SAWAMConfig.from_dict(read_json(run / "config.json")), pcfg).items()
+               if f not in _RESUMABLE_CHANGES}
+    if changed:
+        diff = ", ".join(f"{f} {old!r} -> {new!r}" for f, (old, new) in changed.items())
+        raise ValueError(f"{run}: trained under another recipe than this protocol's ({diff}; "
+                         f"{run / 'config.json'}); resuming would mix the two in one set of weights: give the "
+                         f"options it was trained with (e.g. --ema-decay) to finish it, or another --out")
 
 
 def evaluate_policy(cfg: DemoConfig, run: Path) -> dict:

@@ -2,7 +2,8 @@
 config of tests.train.test_train, a checkpoint every step): the exported policy holds the average of the raw weights
 each checkpoint keeps, computed here from those checkpoints by the documented rule; a resumed run ends with the same
 average as an uninterrupted one; off, nothing changes (no state, the policy is the raw weights); with
-train.export_raw, RUN/policy_raw is the run without the average."""
+train.export_raw, RUN/policy_raw is the run without the average. The tiny preset has it on (0.999, adopted by the
+registered rule of RESULTS.md's Meta-World comparison); the paper presets, never measured with it, have it off."""
 import pytest
 import torch
 
@@ -30,7 +31,9 @@ def _policy(run, name="policy"):
     return read_safetensors(run / name / "model.safetensors")
 
 
-def test_the_warm_up_and_the_config_check():
+def test_the_warm_up_the_presets_and_the_config_check():
+    assert preset("tiny").train.ema_decay == 0.999 and not preset("tiny").train.export_raw
+    assert [preset(p).train.ema_decay for p in ("libero", "robocasa", "ur5-keystep")] == [0.0, 0.0, 0.0]
     assert [round(ema.decay_at(0.999, t), 4) for t in (1, 2, 10, 1000)] == [0.1818, 0.25, 0.55, 0.9911]
     assert ema.decay_at(0.5, 100) == 0.5
     with pytest.raises(ValueError, match=r"train.ema_decay must lie in \[0,1\) \(0: off\), got 1.0"):
@@ -62,7 +65,7 @@ def test_the_policy_is_the_average_of_the_checkpointed_weights_and_resumes_exact
 
 def test_off_the_policy_is_the_raw_weights(dataset, tmp_path):
     run = tmp_path / "off"
-    assert _train(dataset, run, 2) == 0
+    assert _train(dataset, run, 2, "train.ema_decay=0") == 0
     last = _raw(run, 2)
     for k, v in _policy(run).items():
         assert torch.equal(v, last[k]), k
@@ -83,7 +86,7 @@ def test_export_raw_gives_the_run_without_the_average_beside_it(dataset, tmp_pat
     the optimisation), while policy holds the average; export_raw without an average is refused."""
     both, off = tmp_path / "both", tmp_path / "off"
     assert _train(dataset, both, 2, f"train.ema_decay={DECAY}", "train.export_raw=true") == 0
-    assert _train(dataset, off, 2) == 0
+    assert _train(dataset, off, 2, "train.ema_decay=0") == 0
     raw, plain, average = _policy(both, "policy_raw"), _policy(off), _policy(both)
     assert set(raw) == set(plain) == set(average)
     for k in plain:
@@ -91,4 +94,4 @@ def test_export_raw_gives_the_run_without_the_average_beside_it(dataset, tmp_pat
     assert any(not torch.allclose(average[k], raw[k], atol=1e-7) for k in raw)
     assert (both / "policy_raw" / "sawam.json").is_file()
     with pytest.raises(ValueError, match="train.export_raw needs train.ema_decay > 0"):
-        preset("tiny").replace(**{"train.export_raw": True})
+        preset("tiny").replace(**{"train.ema_decay": 0, "train.export_raw": True})

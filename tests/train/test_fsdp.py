@@ -76,6 +76,10 @@ def _sharded_model(run, step):
     return {k[len("model."):]: v for k, v in state.items() if k.startswith("model.")}
 
 
+def _policy(run):
+    return SAWAMPolicy.from_pretrained(Path(run) / "policy").denoiser.state_dict()
+
+
 def _worst(a, b):
     assert a.keys() == b.keys()
     return max(((a[k] - b[k]).abs().max() / b[k].abs().max().clamp_min(1e-12)).item() for k in a)
@@ -117,7 +121,8 @@ def _state(pid: int) -> str:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """1 process; 2-process FSDP; 2-process FSDP killed after its step-2 checkpoint, then resumed to step 4."""
+    """1 process; 2-process FSDP; 2-process FSDP killed after its step-2 checkpoint, then resumed to step 4. The tiny
+    preset's weight average is on, so the resumes carry it in the sharded optimizer state too."""
     root = tmp_path_factory.mktemp("fsdp")
     data = root / "lift"
     with LeRobotWriter(data, fps=20, rgb_storage="image") as w:
@@ -153,8 +158,11 @@ def test_two_process_fsdp_matches_one_process(runs):
     assert sorted(g1) == sorted(g2) == list(range(1, STEPS + 1))
     assert all(abs(g2[s] - g1[s]) <= 1e-5 * g1[s] for s in g1), (g1, g2)
     exported = SAWAMPolicy.from_pretrained(two / "policy").denoiser.state_dict()
+    average = {k[len("optim."):-len(".ema")]: v for k, v in fsdp.read_sharded(_step_dir(two, STEPS)).items()
+               if k.startswith("optim.") and k.endswith(".ema")}  # the tiny preset's weight average
     full = _sharded_model(two, STEPS)
-    assert all(torch.equal(exported[k], full[k]) for k in full)  # policy/ holds the gathered weights
+    assert average.keys() == full.keys()
+    assert all(torch.equal(exported[k], average[k]) for k in full)  # policy/ holds the gathered average
 
 
 def test_the_weights_average_under_fsdp_equals_one_process(tmp_path):
@@ -194,6 +202,7 @@ def test_one_process_resumes_from_a_sharded_checkpoint(runs, tmp_path):
     a = read_safetensors(_step_dir(run, STEPS) / "model.safetensors")  # one process writes a full checkpoint
     b = read_safetensors(_step_dir(runs["one"], STEPS) / "model.safetensors")
     assert _worst(a, b) < 1e-5
+    assert _worst(_policy(run), _policy(runs["one"])) < 1e-5  # the weight average came along, gathered
 
 
 def test_fsdp_resumes_a_one_process_checkpoint(runs, tmp_path):
@@ -207,6 +216,7 @@ def test_fsdp_resumes_a_one_process_checkpoint(runs, tmp_path):
     assert ckpt.verify_checkpoint(_step_dir(run, STEPS))["sharded"] == {"world": 2}
     b = read_safetensors(_step_dir(runs["one"], STEPS) / "model.safetensors")
     assert _worst(_sharded_model(run, STEPS), b) < 1e-5
+    assert _worst(_policy(run), _policy(runs["one"])) < 1e-5  # the weight average came along, sharded
 
 
 def test_a_corrupt_shard_is_refused_and_the_previous_checkpoint_used(runs, tmp_path):

@@ -140,8 +140,11 @@ def test_corrupt_newest_goes_aside_and_the_resume_matches_the_intact_run(run, ba
     assert _same_weights(_weights(run, 4), _weights(base, 4))
     assert _metric_steps(run) == _metric_steps(base)  # steps 3-4 logged once, not twice
     assert not (run / ".policy.5e6f7a8b.tmp").exists()
-    policy = SAWAMPolicy.from_pretrained(run / "policy")
-    assert all(torch.equal(policy.denoiser.state_dict()[k], v) for k, v in _weights(run, 4).items())
+    policy = SAWAMPolicy.from_pretrained(run / "policy").denoiser.state_dict()  # the weight average (tiny preset)
+    intact = SAWAMPolicy.from_pretrained(base / "policy").denoiser.state_dict()
+    assert policy.keys() == intact.keys()
+    for k in intact:
+        torch.testing.assert_close(policy[k], intact[k], rtol=1e-5, atol=1e-6)
     for path in (run / "policy" / "model.safetensors", run / "policy" / "training.json", run / "metrics.jsonl"):
         assert path.stat().st_mode & 0o777 == 0o644, path  # re-written by this resume, under umask 022
     assert (run / "policy").stat().st_mode & 0o777 == 0o755

@@ -42,9 +42,10 @@ def _final_weights(run, step):
 
 
 def test_train_writes_a_complete_run(dataset, tmp_path, capsys):
+    """Without the weight average the policy is the last checkpoint's weights (with it: tests/train/test_ema.py)."""
     run = tmp_path / "run"
     assert main(["train", "--preset", "tiny", "--data", str(dataset), "--output-dir", str(run), "--quiet",
-                 *_sets(["train.max_steps=4"])]) == 0
+                 *_sets(["train.max_steps=4", "train.ema_decay=0"])]) == 0
     for name in ("config.json", "stats.json", "normalization.json", "depth_codec.json", "metrics.jsonl"):
         assert (run / name).is_file(), name
     assert read_json(run / "config.json")["train"]["max_steps"] == 4

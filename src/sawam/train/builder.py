@@ -109,10 +109,15 @@ def _leaves(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def config_diff(old: SAWAMConfig, new: SAWAMConfig) -> dict[str, tuple[Any, Any]]:
+    """The dotted fields whose values differ between two configs, sorted: field -> (old value, new value)."""
+    a, b = _leaves(old.to_dict()), _leaves(new.to_dict())
+    return {k: (a.get(k), b.get(k)) for k in sorted(a.keys() | b.keys()) if a.get(k) != b.get(k)}
+
+
 def config_changes(old: SAWAMConfig, new: SAWAMConfig) -> list[str]:
     """The dotted fields whose values differ between two configs, sorted."""
-    a, b = _leaves(old.to_dict()), _leaves(new.to_dict())
-    return sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
+    return list(config_diff(old, new))
 
 
 def reconfigurable(field: str) -> bool:
@@ -314,7 +319,7 @@ def resume_point(run_dir: str | Path) -> ckpt.ResumePoint | None:
     return point if point.found is not None else None
 
 
-__all__ = ["RECONFIGURABLE", "Run", "RunSpec", "build_run", "check_frames", "config_changes", "init_config",
+__all__ = ["RECONFIGURABLE", "Run", "RunSpec", "build_run", "check_frames", "config_changes", "config_diff", "init_config",
            "init_policy",
            "load_data", "new_policy", "open_cache", "reconfigurable", "resume_point", "resumed_policy",
            "training_sets", "with_config"]

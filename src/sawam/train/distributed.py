@@ -152,6 +152,7 @@ def load_full_state(model: nn.Module, optimizer: torch.optim.Optimizer, model_st
         return
     set_state_dict(_inner(model), optimizer, model_state_dict=model_state,
                    optim_state_dict=_by_name(optim_state, model, optimizer), options=StateDictOptions(full_state_dict=True))
+    fsdp.shard_full_state(optimizer)  # the weight average, which set_state_dict leaves whole
 
 
 @dataclass(frozen=True)

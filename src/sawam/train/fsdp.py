@@ -49,6 +49,7 @@ from torch.distributed.checkpoint.state_dict import (
     set_state_dict,
 )
 from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
+from torch.distributed.tensor import DTensor, distribute_tensor
 
 from ..io import atomic_dir, write_json
 from ..models.backbone import on_meta
@@ -249,6 +250,35 @@ def _check_against(path: Path, manifest: Mapping[str, Any], reader, target: Mapp
         raise ckpt.CheckpointError(f"{path}: does not match the model being trained: " + "; ".join(problems))
 
 
+def _allocate_extra_state(tensors: dict[str, dict[str, torch.Tensor]], saved: Mapping[str, Any],
+                          like: str = "exp_avg") -> None:
+    """Per-parameter optimizer state the checkpoint holds beyond what a fresh optimizer allocates (the weight
+    average, ``sawam.train.ema``), allocated like the parameter's AdamW first moment (same shape, dtype and
+    sharding), so DCP can load into it. Entries of another shape are left for the check to refuse."""
+    for key, meta in saved.items():
+        if not key.startswith("optim."):
+            continue
+        fqn, name = key[len("optim."):].rsplit(".", 1)
+        state = tensors.get(fqn)
+        if state is None or name in state or like not in state or tuple(meta.size) != tuple(state[like].shape):
+            continue
+        state[name] = torch.empty_like(state[like])
+
+
+def shard_full_state(optimizer: torch.optim.Optimizer) -> None:
+    """After a full (unsharded) optimizer state was loaded into sharded parameters: every per-parameter entry that
+    came in whole (``set_state_dict`` shards AdamW's moments but not the weight average) is sharded like its
+    parameter, so the update never mixes a full tensor with a DTensor."""
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            if not isinstance(p, DTensor):
+                continue
+            state = optimizer.state.get(p, {})
+            for name, value in list(state.items()):
+                if isinstance(value, torch.Tensor) and not isinstance(value, DTensor) and value.shape == p.shape:
+                    state[name] = distribute_tensor(value.to(p.to_local().device), p.device_mesh, p.placements)
+
+
 def load_sharded(path: str | Path, manifest: Mapping[str, Any], model: nn.Module,
                  optimizer: torch.optim.Optimizer) -> dict[str, Any]:
     """Restore a verified sharded checkpoint into ``model`` and ``optimizer`` (sharded or not: any world size,
@@ -256,8 +286,9 @@ def load_sharded(path: str | Path, manifest: Mapping[str, Any], model: nn.Module
     path = Path(path)
     model_state, optim_state = get_state_dict(model, optimizer)  # allocates AdamW state when still empty
     tensors, _ = _split_optimizer(optim_state)
-    target = {"model": model_state, "optim": tensors}
     reader = dcp.HuggingFaceStorageReader(str(path))
+    _allocate_extra_state(tensors, reader.read_metadata().state_dict_metadata)
+    target = {"model": model_state, "optim": tensors}
     _check_against(path, manifest, reader, target)
     with _single_process_ok():
         dcp.load(target, storage_reader=reader, no_dist=not _distributed())
