@@ -171,7 +171,7 @@ def test_the_protocol_defaults_follow_the_simulator():
     assert lift.ema_decay is None and lift.policy_config(True).train.ema_decay == 0.999
     off = protocol_config(p.parse_args(["--ema-decay", "0"]))
     assert off.policy_config(False).train.ema_decay == 0.0 and off.policy_config(False).policy.with_depth is False
-    with pytest.raises(ValueError, match=r"ema_decay must lie in \[0, 1\) \(0: off\), got 1.5"):
+    with pytest.raises(ValueError, match=r"train.ema_decay must lie in \[0,1\) \(0: off\), got 1.5"):
         DemoConfig(ema_decay=1.5)
 
 

@@ -75,8 +75,8 @@ class DemoConfig:
             preset("tiny").replace(**{"policy.image_size": [s, s]})
         except ValueError as e:
             raise ValueError(f"image size {s}: {e}") from None
-        if self.ema_decay is not None and not 0.0 <= self.ema_decay < 1.0:
-            raise ValueError(f"ema_decay must lie in [0, 1) (0: off), got {self.ema_decay!r}")
+        if self.ema_decay is not None:  # the train config's own check
+            preset("tiny").replace(**{"train.ema_decay": self.ema_decay})
 
     @property
     def shipped_asset(self) -> Path:
@@ -192,23 +192,21 @@ def _int_at_least(text: str, low: int) -> int:
 
 def fraction(text: str) -> float:
     """A number strictly between 0 and 1 (an ``argparse`` type)."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not 0.0 < value < 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number strictly between 0 and 1, got {text!r}")
-    return value
+    return _number_where(text, lambda v: 0.0 < v < 1.0, "a number strictly between 0 and 1")
 
 
 def decay(text: str) -> float:
     """A number in [0, 1): an exponential moving average's decay, 0 for off (an ``argparse`` type)."""
+    return _number_where(text, lambda v: 0.0 <= v < 1.0, "a decay in [0, 1) (0: off)")
+
+
+def _number_where(text: str, ok, expected: str) -> float:
     try:
         value = float(text)
     except ValueError:
         value = math.nan
-    if not 0.0 <= value < 1.0:
-        raise argparse.ArgumentTypeError(f"expected a decay in [0, 1) (0: off), got {text!r}")
+    if not ok(value):  # nan fails every comparison
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
     return value
 
 
